@@ -1,0 +1,34 @@
+"""Sources of 2D traffic-element boxes: annotations (OpenLane-V2), plain boxes files, detectors.
+
+A box source answers, per frame, the list of ``Detection2D`` in its cameras, or ``None`` when
+it has no entry for the frame ("no annotation", which is not the same as "no TE").
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Optional, Protocol
+
+if TYPE_CHECKING:
+    from te_label.records import Detection2D, Frame
+
+
+class BoxSource(Protocol):
+    name: str
+    cameras: tuple[str, ...]  # cameras the source labels
+
+    def boxes_for(self, frame: "Frame") -> Optional[list["Detection2D"]]:
+        ...
+
+
+def open_box_source(kind: str, path: str, **options) -> BoxSource:
+    if kind == "openlanev2":
+        from te_label.detect.openlanev2 import OpenLaneV2Boxes
+
+        return OpenLaneV2Boxes(path, **options)
+    if kind == "boxes":
+        from te_label.detect.boxes_file import BoxesFile
+
+        return BoxesFile(path, **options)
+    from te_label.errors import ConfigError
+
+    raise ConfigError(f"unknown box source {kind!r} (known: openlanev2, boxes)")

@@ -1,0 +1,102 @@
+"""A plain boxes file, so that any detector's output can be lifted.
+
+Formats: JSON lines (``.jsonl``), a JSON list (``.json``) or Parquet (``.parquet``); one row per
+box with ``frame_token``, ``camera`` (default CAM_FRONT), ``x_min, y_min, x_max, y_max`` (pixels),
+``class_id`` (0-12) or ``class_name``, optional ``score`` (default 1.0) and ``te_id``.
+A row whose box fields are null marks a frame that was looked at and has no TE. Frames with no
+row at all are "no annotation".
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Optional
+
+from te_label.errors import ConfigError, DatasetError, FrameError
+from te_label.records import Box2D, Detection2D, Frame, UnknownClassError, te_class, te_class_by_name
+
+BOX_FIELDS = ("x_min", "y_min", "x_max", "y_max")
+
+
+def read_rows(path: Path) -> list[dict]:
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".parquet":
+            import pyarrow.parquet as pq
+
+            return pq.read_table(path).to_pylist()
+        if suffix == ".json":
+            rows = json.loads(path.read_text())
+            if not isinstance(rows, list):
+                raise DatasetError(f"boxes file {path} must hold a JSON list of rows")
+            return rows
+        if suffix in (".jsonl", ".ndjson"):
+            rows = []
+            with path.open() as fh:
+                for line_no, line in enumerate(fh, 1):
+                    if line.strip():
+                        try:
+                            rows.append(json.loads(line))
+                        except ValueError as exc:
+                            raise DatasetError(f"boxes file {path} line {line_no}: not JSON ({exc})") from None
+            return rows
+    except OSError as exc:
+        raise DatasetError(f"boxes file {path} cannot be read: {exc}") from None
+    raise ConfigError(f"boxes file {path}: unknown format {suffix!r} (use .jsonl, .json or .parquet)")
+
+
+class BoxesFile:
+    name = "boxes"
+
+    def __init__(self, path: str | Path, cameras: tuple[str, ...] = ("CAM_FRONT",), **_: object) -> None:
+        self.path = Path(path).expanduser().resolve()
+        if not self.path.is_file():
+            raise DatasetError(f"boxes file does not exist: {self.path}")
+        self.cameras = tuple(cameras)
+        self._rows: dict[str, list[tuple[int, dict]]] = {}
+        for i, row in enumerate(read_rows(self.path)):
+            if not isinstance(row, dict) or "frame_token" not in row:
+                raise DatasetError(f"boxes file {self.path} row {i + 1}: needs a frame_token ({row!r})")
+            self._rows.setdefault(str(row["frame_token"]), []).append((i + 1, row))
+
+    def frame_tokens(self) -> set[str]:
+        return set(self._rows)
+
+    def boxes_for(self, frame: Frame) -> Optional[list[Detection2D]]:
+        rows = self._rows.get(frame.key.frame_token)
+        if rows is None:
+            return None
+        token = frame.key.frame_token
+        out = []
+        for row_no, row in rows:
+            vals = [row.get(k) for k in BOX_FIELDS]
+            if all(v is None or (isinstance(v, float) and math.isnan(v)) for v in vals):
+                continue  # frame seen, no TE
+            where = f"row {row_no}"
+            try:
+                box = Box2D(*(float(v) for v in vals))
+            except (TypeError, ValueError):
+                raise FrameError(token, f"{where}: box {vals} is not numeric", self.path, "boxes") from None
+            try:
+                if row.get("class_id") is not None:
+                    cls = te_class(int(row["class_id"]) if float(row["class_id"]).is_integer() else row["class_id"])
+                elif row.get("class_name") is not None:
+                    cls = te_class_by_name(str(row["class_name"]))
+                else:
+                    raise FrameError(token, f"{where}: needs class_id or class_name", self.path, "boxes")
+            except UnknownClassError as exc:
+                raise FrameError(token, f"{where}: {exc}", self.path, "boxes") from None
+            score = row.get("score")
+            te_id = row.get("te_id")
+            out.append(
+                Detection2D(
+                    camera=str(row.get("camera") or "CAM_FRONT"),
+                    box=box,
+                    class_id=cls.class_id,
+                    score=1.0 if score is None else float(score),
+                    te_id=None if te_id is None else str(te_id),
+                )
+            )
+        return out

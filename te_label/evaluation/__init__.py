@@ -1,0 +1,1 @@
+"""Label-quality evaluation against ground truth."""

@@ -1,0 +1,158 @@
+"""Run configuration: pipeline YAML, overridden by the command line, hashed for the shards.
+
+Every option can be set in the YAML; a command-line value (not None) wins. Unknown keys are
+errors, so a typo never silently changes a run. The config hash covers what changes the
+output content (dataset selection, box source kind, depth, fusion, sharding), not where files
+live or how the run is shown.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Optional
+
+import yaml
+
+from te_label.errors import ConfigError
+from te_label.shards.schema import SCHEMA_VERSION
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    backend: str = "size-prior"
+    light_long_side_m: float = 0.90
+    sign_long_side_m: float = 0.75
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    method: str = "reference"
+    tolerance_rel: float = 0.2
+    tolerance_abs_m: float = 1.0
+    band_m: float = 0.5
+    min_depth_m: float = 1.0
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    out: str
+    dataset: str = "nuscenes"
+    dataroot: Optional[str] = None
+    version: Optional[str] = None
+    cameras: tuple[str, ...] = ("CAM_FRONT",)
+    scenes: Optional[tuple[str, ...]] = None
+    limit: Optional[int] = None  # only the first N frames (trials)
+    box_source: str = "openlanev2"  # openlanev2 | boxes
+    openlanev2: Optional[str] = None
+    boxes: Optional[str] = None
+    stages: tuple[str, ...] = ("lift",)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    frames_per_shard: int = 500
+    strict: bool = False
+    force: bool = False
+    progress: bool = True
+
+    # fields that do not change what is written
+    _NOT_HASHED = ("out", "dataroot", "openlanev2", "boxes", "limit", "strict", "force", "progress")
+
+    def validate(self) -> "RunConfig":
+        if not self.out:
+            raise ConfigError("an output folder is required (--out)")
+        if not self.dataroot:
+            raise ConfigError("a dataset root is required (--dataroot)")
+        if self.box_source not in ("openlanev2", "boxes"):
+            raise ConfigError(f"box_source must be openlanev2 or boxes, got {self.box_source!r}")
+        if self.box_source == "openlanev2" and not self.openlanev2:
+            raise ConfigError("box_source is openlanev2 but no OpenLane-V2 folder was given (--openlanev2), or give --boxes FILE")
+        if self.box_source == "boxes" and not self.boxes:
+            raise ConfigError("box_source is boxes but no boxes file was given (--boxes)")
+        if self.frames_per_shard < 1:
+            raise ConfigError(f"frames_per_shard must be >= 1, got {self.frames_per_shard}")
+        if self.limit is not None and self.limit < 1:
+            raise ConfigError(f"limit must be >= 1, got {self.limit}")
+        if self.fusion.method != "reference":
+            raise ConfigError(f"unknown fusion method {self.fusion.method!r} (known: reference)")
+        if not self.cameras:
+            raise ConfigError("at least one camera is required")
+        unknown_stages = set(self.stages) - {"lift"}
+        if unknown_stages:
+            raise ConfigError(f"unknown stages {sorted(unknown_stages)} (known: lift)")
+        return self
+
+    def hashed_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        for k in self._NOT_HASHED:
+            d.pop(k, None)
+        d["schema_version"] = SCHEMA_VERSION
+        return d
+
+    def config_hash(self) -> str:
+        blob = json.dumps(self.hashed_dict(), sort_keys=True, default=list).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self), default=list))
+
+
+_SECTIONS = {"depth": DepthConfig, "fusion": FusionConfig}
+_TUPLES = ("cameras", "scenes", "stages")
+
+
+def _build(cls: type, values: Mapping[str, Any], where: str) -> Any:
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown option(s) {unknown}; known: {sorted(names)}")
+    kwargs = {}
+    for k, v in values.items():
+        if k in _SECTIONS and isinstance(v, Mapping):
+            v = _build(_SECTIONS[k], v, f"{where}.{k}")
+        elif k in _TUPLES and v is not None:
+            v = tuple([v] if isinstance(v, str) else v)
+        kwargs[k] = v
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
+def _merge(base: dict, override: Mapping[str, Any]) -> dict:
+    out = dict(base)
+    for k, v in override.items():
+        if v is None:
+            continue
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = _merge(dict(out[k]), v)
+        else:
+            out[k] = v
+    return out
+
+
+def read_pipeline_yaml(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"pipeline file does not exist: {p}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"pipeline file {p} is not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"pipeline file {p} must hold a mapping of options")
+    return data
+
+
+def load_config(pipeline: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> RunConfig:
+    """Options from the pipeline YAML (if any), then the non-None overrides on top."""
+    values: dict[str, Any] = read_pipeline_yaml(pipeline) if pipeline else {}
+    values = _merge(values, overrides or {})
+    if "box_source" not in values and values.get("boxes"):
+        values["box_source"] = "boxes"
+    where = str(pipeline) if pipeline else "config"
+    if "out" not in values:
+        raise ConfigError("an output folder is required (--out)")
+    return _build(RunConfig, values, where).validate()

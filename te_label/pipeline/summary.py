@@ -1,0 +1,76 @@
+"""Summaries of written shards (used by ``run`` and ``inspect``)."""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import pyarrow.parquet as pq
+
+from te_label.records import STATUS_ERROR, TE_CLASSES
+
+
+@dataclass
+class ShardSummary:
+    frames: int = 0
+    scenes: int = 0
+    status: Counter = field(default_factory=Counter)
+    frames_with_te: int = 0
+    tes: int = 0
+    tes_per_class: Counter = field(default_factory=Counter)
+    depth_sources: Counter = field(default_factory=Counter)
+    errors: list[str] = field(default_factory=list)
+    config_hashes: set = field(default_factory=set)
+
+    def as_dict(self, max_errors: int = 100) -> dict:
+        return {
+            "frames": self.frames,
+            "scenes": self.scenes,
+            "status": dict(self.status),
+            "frames_with_te": self.frames_with_te,
+            "tes": self.tes,
+            "tes_per_class": {c.name: self.tes_per_class.get(c.name, 0) for c in TE_CLASSES},
+            "depth_sources": dict(self.depth_sources),
+            "errors": self.errors[:max_errors],
+            "num_errors": self.status.get(STATUS_ERROR, 0),
+        }
+
+
+def summarize_shards(files: Sequence[Path]) -> ShardSummary:
+    s = ShardSummary()
+    scenes = set()
+    for f in files:
+        meta = pq.read_schema(f).metadata or {}
+        s.config_hashes.add(meta.get(b"te_label.config_hash", b"").decode())
+        t = pq.read_table(f, columns=["scene_token", "frame_token", "status", "error", "num_tes", "tes"]).to_pylist()
+        for row in t:
+            s.frames += 1
+            scenes.add(row["scene_token"])
+            s.status[row["status"]] += 1
+            if row["status"] == STATUS_ERROR and row["error"]:
+                s.errors.append(row["error"])
+            if row["num_tes"]:
+                s.frames_with_te += 1
+            for te in row["tes"]:
+                s.tes += 1
+                s.tes_per_class[te["class_name"]] += 1
+                s.depth_sources[te["depth_source"]] += 1
+    s.scenes = len(scenes)
+    return s
+
+
+def format_summary(s: ShardSummary) -> str:
+    lines = [
+        f"frames: {s.frames}  scenes: {s.scenes}  status: " + ", ".join(f"{k}={v}" for k, v in sorted(s.status.items())),
+        f"frames with >=1 TE: {s.frames_with_te} ({100.0 * s.frames_with_te / max(s.frames, 1):.1f}%)  TEs: {s.tes}",
+        "TEs per class: " + ", ".join(f"{c.name}={s.tes_per_class[c.name]}" for c in TE_CLASSES if s.tes_per_class[c.name]),
+        "depth sources: " + (", ".join(f"{k}={v}" for k, v in sorted(s.depth_sources.items())) or "-"),
+    ]
+    if s.errors:
+        lines.append(f"errors ({len(s.errors)}):")
+        lines.extend(f"  {e}" for e in s.errors[:20])
+        if len(s.errors) > 20:
+            lines.append(f"  ... and {len(s.errors) - 20} more")
+    return "\n".join(lines)

@@ -1,0 +1,66 @@
+"""2D boxes and detections in image pixels."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+
+class BoxError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class Box2D:
+    """Axis-aligned box in pixels; x to the right, y down, (0, 0) the top-left image corner."""
+
+    x_min_px: float
+    y_min_px: float
+    x_max_px: float
+    y_max_px: float
+
+    @property
+    def width_px(self) -> float:
+        return self.x_max_px - self.x_min_px
+
+    @property
+    def height_px(self) -> float:
+        return self.y_max_px - self.y_min_px
+
+    @property
+    def area_px2(self) -> float:
+        return max(self.width_px, 0.0) * max(self.height_px, 0.0)
+
+    @property
+    def center_px(self) -> tuple[float, float]:
+        return (0.5 * (self.x_min_px + self.x_max_px), 0.5 * (self.y_min_px + self.y_max_px))
+
+    def validated(self, width_px: int, height_px: int, tolerance_px: float = 1.0) -> "Box2D":
+        """This box clipped to the image, or BoxError when it is not finite, empty or outside."""
+        vals = (self.x_min_px, self.y_min_px, self.x_max_px, self.y_max_px)
+        if not all(v == v and abs(v) != float("inf") for v in vals):
+            raise BoxError(f"box {vals} is not finite")
+        if self.x_max_px <= self.x_min_px or self.y_max_px <= self.y_min_px:
+            raise BoxError(f"box {vals} has zero area")
+        t = tolerance_px
+        if self.x_min_px < -t or self.y_min_px < -t or self.x_max_px > width_px + t or self.y_max_px > height_px + t:
+            raise BoxError(f"box {vals} lies outside the {width_px}x{height_px} image")
+        return Box2D(max(self.x_min_px, 0.0), max(self.y_min_px, 0.0), min(self.x_max_px, float(width_px)), min(self.y_max_px, float(height_px)))
+
+    def iou(self, other: "Box2D") -> float:
+        ix = max(0.0, min(self.x_max_px, other.x_max_px) - max(self.x_min_px, other.x_min_px))
+        iy = max(0.0, min(self.y_max_px, other.y_max_px) - max(self.y_min_px, other.y_min_px))
+        inter = ix * iy
+        union = self.area_px2 + other.area_px2 - inter
+        return inter / union if union > 0 else 0.0
+
+
+@dataclass(frozen=True)
+class Detection2D:
+    """A traffic element seen in one camera: from annotations (score 1) or a detector."""
+
+    camera: str
+    box: Box2D
+    class_id: int
+    score: float = 1.0
+    te_id: Optional[str] = None

@@ -1,0 +1,53 @@
+"""Read shards back: files of a run folder, metadata, and frames as records or a table."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Iterator, Sequence
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from te_label.records import FrameRecord
+from te_label.records.arrow import from_row
+from te_label.shards.writer import META_PREFIX
+
+SHARD_DIR = "shards"
+
+
+def shard_files(paths: str | Path | Sequence[str | Path]) -> list[Path]:
+    """Shard files of a run folder (or its shards/ folder), or the given files, sorted."""
+    items = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    out: list[Path] = []
+    for item in items:
+        p = Path(item)
+        if p.is_dir():
+            folder = p / SHARD_DIR if (p / SHARD_DIR).is_dir() else p
+            out.extend(sorted(f for f in folder.glob("*.parquet") if not f.name.startswith(".")))
+        else:
+            out.append(p)
+    return out
+
+
+def read_shard_metadata(path: Path) -> dict[str, str]:
+    meta = pq.read_schema(path).metadata or {}
+    return {k.decode()[len(META_PREFIX):]: v.decode() for k, v in meta.items() if k.decode().startswith(META_PREFIX)}
+
+
+def read_table(paths: str | Path | Sequence[str | Path], columns: Sequence[str] | None = None) -> pa.Table:
+    files = shard_files(paths)
+    if not files:
+        raise FileNotFoundError(f"no shards found in {paths}")
+    return pa.concat_tables([pq.read_table(f, columns=columns) for f in files])
+
+
+def read_frames(paths: str | Path | Sequence[str | Path]) -> Iterator[FrameRecord]:
+    """Frame records, one shard in memory at a time."""
+    for f in shard_files(paths):
+        for row in pq.read_table(f).to_pylist():
+            yield from_row(FrameRecord, row)
+
+
+def iter_tables(paths: Iterable[Path], columns: Sequence[str] | None = None) -> Iterator[pa.Table]:
+    for f in paths:
+        yield pq.read_table(f, columns=columns)

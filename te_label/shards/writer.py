@@ -1,0 +1,62 @@
+"""Atomic shard writes: a temporary file in the same folder, fsync, then rename."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from te_label import __version__
+from te_label.records import FrameRecord
+from te_label.records.arrow import to_row
+from te_label.shards.schema import FRAME_SCHEMA, SCHEMA_VERSION
+
+META_PREFIX = "te_label."
+TMP_SUFFIX = ".tmp"
+
+
+def shard_metadata(config_hash: str, shard_id: str, extra: Mapping[str, object] | None = None) -> dict[bytes, bytes]:
+    meta = {
+        "schema_version": SCHEMA_VERSION,
+        "version": __version__,
+        "config_hash": config_hash,
+        "shard_id": shard_id,
+    }
+    for k, v in (extra or {}).items():
+        meta[k] = v if isinstance(v, str) else json.dumps(v, sort_keys=True)
+    return {f"{META_PREFIX}{k}".encode(): str(v).encode() for k, v in meta.items()}
+
+
+def records_table(records: Sequence[FrameRecord], metadata: dict[bytes, bytes] | None = None) -> pa.Table:
+    table = pa.Table.from_pylist([to_row(r) for r in records], schema=FRAME_SCHEMA)
+    return table.replace_schema_metadata(metadata) if metadata else table
+
+
+def write_shard(path: Path, records: Sequence[FrameRecord], config_hash: str, shard_id: str, extra_metadata: Mapping[str, object] | None = None) -> Path:
+    """Write ``records`` to ``path`` atomically; a reader never sees a partial file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    table = records_table(records, shard_metadata(config_hash, shard_id, extra_metadata))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
+    try:
+        with tmp.open("wb") as fh:
+            pq.write_table(table, fh, compression="zstd")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    try:  # make the rename durable
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except OSError:
+        pass
+    return path
