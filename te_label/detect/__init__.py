@@ -20,6 +20,28 @@ class BoxSource(Protocol):
         ...
 
 
+def validated(frame: "Frame", detections: list["Detection2D"], path: object, where: list[str]) -> list["Detection2D"]:
+    """Detections with boxes clipped to their image; FrameError naming ``path`` when one is bad.
+
+    ``where[i]`` says where detection i comes from (e.g. "traffic_element 3", "row 17").
+    """
+    from te_label.errors import FrameError
+    from te_label.records import BoxError, Detection2D
+
+    out = []
+    for det, w in zip(detections, where):
+        try:
+            view = frame.camera(det.camera)
+        except KeyError as exc:
+            raise FrameError(frame.key.frame_token, f"{w}: {exc.args[0]}", path, "boxes") from None
+        try:
+            box = det.box.validated(view.camera.width_px, view.camera.height_px)
+        except BoxError as exc:
+            raise FrameError(frame.key.frame_token, f"{w}: {det.camera} {exc}", path, "boxes") from None
+        out.append(Detection2D(det.camera, box, det.class_id, det.score, det.te_id))
+    return out
+
+
 def open_box_source(kind: str, path: str, **options) -> BoxSource:
     if kind == "openlanev2":
         from te_label.detect.openlanev2 import OpenLaneV2Boxes

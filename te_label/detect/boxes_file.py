@@ -14,6 +14,7 @@ import math
 from pathlib import Path
 from typing import Optional
 
+from te_label.detect import validated
 from te_label.errors import ConfigError, DatasetError, FrameError
 from te_label.records import Box2D, Detection2D, Frame, UnknownClassError, te_class, te_class_by_name
 
@@ -47,6 +48,15 @@ def read_rows(path: Path) -> list[dict]:
     raise ConfigError(f"boxes file {path}: unknown format {suffix!r} (use .jsonl, .json or .parquet)")
 
 
+def _as_int(value: object) -> object:
+    """An integral class id as int; anything else unchanged (te_class then refuses it)."""
+    try:
+        as_float = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return value
+    return int(as_float) if as_float.is_integer() else value
+
+
 class BoxesFile:
     name = "boxes"
 
@@ -69,25 +79,25 @@ class BoxesFile:
         if rows is None:
             return None
         token = frame.key.frame_token
-        out = []
+        out, where = [], []
         for row_no, row in rows:
             vals = [row.get(k) for k in BOX_FIELDS]
             if all(v is None or (isinstance(v, float) and math.isnan(v)) for v in vals):
                 continue  # frame seen, no TE
-            where = f"row {row_no}"
+            where_row = f"row {row_no}"
             try:
                 box = Box2D(*(float(v) for v in vals))
             except (TypeError, ValueError):
-                raise FrameError(token, f"{where}: box {vals} is not numeric", self.path, "boxes") from None
+                raise FrameError(token, f"{where_row}: box {vals} is not numeric", self.path, "boxes") from None
             try:
                 if row.get("class_id") is not None:
-                    cls = te_class(int(row["class_id"]) if float(row["class_id"]).is_integer() else row["class_id"])
+                    cls = te_class(_as_int(row["class_id"]))
                 elif row.get("class_name") is not None:
                     cls = te_class_by_name(str(row["class_name"]))
                 else:
-                    raise FrameError(token, f"{where}: needs class_id or class_name", self.path, "boxes")
+                    raise FrameError(token, f"{where_row}: needs class_id or class_name", self.path, "boxes")
             except UnknownClassError as exc:
-                raise FrameError(token, f"{where}: {exc}", self.path, "boxes") from None
+                raise FrameError(token, f"{where_row}: {exc}", self.path, "boxes") from None
             score = row.get("score")
             te_id = row.get("te_id")
             out.append(
@@ -99,4 +109,5 @@ class BoxesFile:
                     te_id=None if te_id is None else str(te_id),
                 )
             )
-        return out
+            where.append(where_row)
+        return validated(frame, out, self.path, where)

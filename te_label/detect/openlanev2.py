@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 from typing import Optional
 
+from te_label.detect import validated
 from te_label.errors import DatasetError, FrameError
 from te_label.records import Box2D, Detection2D, Frame, te_class, UnknownClassError
 
@@ -38,14 +39,14 @@ class OpenLaneV2Boxes:
     def __len__(self) -> int:
         return sum(len(v) for v in self._index.values())
 
-    def info_path(self, frame: Frame) -> Optional[Path]:
-        """The info JSON joined to a frame, or None. Reads candidate files to check the scene token."""
+    def read_info(self, frame: Frame) -> Optional[tuple[Path, dict]]:
+        """The info JSON joined to a frame (by CAM_FRONT timestamp, checked against the scene token), or None."""
         ts = frame.camera(self.camera).timestamp_us
         for path in self._index.get(ts, []):
             info = self._read(path, frame.key.frame_token)
             source_id = str(info.get("meta_data", {}).get("source_id", ""))
             if not source_id or source_id == frame.key.scene_token:
-                return path
+                return path, info
         return None
 
     def _read(self, path: Path, frame_token: str) -> dict:
@@ -58,12 +59,6 @@ class OpenLaneV2Boxes:
             raise FrameError(frame_token, "OpenLane-V2 info file is not a JSON object", path, "boxes")
         return info
 
-    def read_info(self, frame: Frame) -> Optional[tuple[Path, dict]]:
-        path = self.info_path(frame)
-        if path is None:
-            return None
-        return path, self._read(path, frame.key.frame_token)
-
     def boxes_for(self, frame: Frame) -> Optional[list[Detection2D]]:
         found = self.read_info(frame)
         if found is None:
@@ -71,7 +66,7 @@ class OpenLaneV2Boxes:
         path, info = found
         token = frame.key.frame_token
         elements = info.get("annotation", {}).get("traffic_element", [])
-        out = []
+        out, where = [], []
         for i, te in enumerate(elements):
             try:
                 (x1, y1), (x2, y2) = te["points"]
@@ -83,4 +78,5 @@ class OpenLaneV2Boxes:
                 raise FrameError(token, f"traffic_element {i} is malformed: {te!r}", path, "boxes") from None
             box = Box2D(float(min(x1, x2)), float(min(y1, y2)), float(max(x1, x2)), float(max(y1, y2)))
             out.append(Detection2D(self.camera, box, int(class_id), 1.0, str(te.get("id", i))))
-        return out
+            where.append(f"traffic_element {i} (id {te.get('id')!r})")
+        return validated(frame, out, path, where)

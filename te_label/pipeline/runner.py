@@ -26,6 +26,7 @@ from te_label.depth import DepthBackend, open_depth_backend
 from te_label.detect import BoxSource, open_box_source
 from te_label.errors import ConfigError, FrameError, OutputError, StrictModeError
 from te_label.lift import FusionParams, lift_frame
+from te_label.pipeline.components import COMPONENTS, open_component
 from te_label.pipeline.config import RunConfig
 from te_label.pipeline.summary import ShardSummary, summarize_shards
 from te_label.pipeline.timers import StageTimers
@@ -38,8 +39,9 @@ from te_label.records import (
     FrameKey,
     FrameRecord,
 )
+from te_label.records.arrow import schema_of
 from te_label.shards.reader import SHARD_DIR, read_shard_metadata
-from te_label.shards.writer import TMP_SUFFIX, write_shard
+from te_label.shards.writer import TMP_SUFFIX, write_records, write_shard
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,10 @@ class FrameLabeller:
         self.adapter, self.boxes, self.depth, self.fusion, self.timers = adapter, boxes, depth, fusion, timers
 
     def __call__(self, key: FrameKey) -> FrameRecord:
+        return self.label(key)[0]
+
+    def label(self, key: FrameKey) -> tuple[FrameRecord, Optional[Frame]]:
+        """The frame's record, and the loaded frame (None when it could not be loaded)."""
         frame: Optional[Frame] = None
         try:
             with self.timers("load"):
@@ -108,7 +114,7 @@ class FrameLabeller:
             with self.timers("boxes"):
                 detections = self.boxes.boxes_for(frame)
             if detections is None:
-                return make_record(key, frame, STATUS_NO_ANNOTATION, None, ())
+                return make_record(key, frame, STATUS_NO_ANNOTATION, None, ()), frame
             with self.timers("image"):
                 for view in frame.cameras:
                     check_image(view, key.frame_token)
@@ -118,9 +124,9 @@ class FrameLabeller:
                     points = frame.lidar.load()
             with self.timers("lift"):
                 tes = lift_frame(frame, detections, self.depth, self.fusion, points)
-            return make_record(key, frame, STATUS_OK, None, tuple(tes))
+            return make_record(key, frame, STATUS_OK, None, tuple(tes)), frame
         except FrameError as exc:
-            return make_record(key, frame, STATUS_ERROR, str(exc), ())
+            return make_record(key, frame, STATUS_ERROR, str(exc), ()), frame
 
 
 def make_record(key: FrameKey, frame: Optional[Frame], status: str, error: Optional[str], tes: tuple) -> FrameRecord:
@@ -154,14 +160,16 @@ def open_sources(cfg: RunConfig) -> tuple[DatasetAdapter, BoxSource, DepthBacken
     return adapter, boxes, depth
 
 
-def _prepare_out(shard_dir: Path, config_hash: str, force: bool, planned: set[str]) -> None:
+def _prepare_out(shard_dir: Path, config_hash: str, force: bool, planned: set[str], component_dirs: Sequence[Path] = ()) -> None:
     shard_dir.mkdir(parents=True, exist_ok=True)
-    for tmp in shard_dir.glob(f".*{TMP_SUFFIX}"):
-        tmp.unlink()  # left by a killed run; never a complete shard
+    for folder in (shard_dir, *component_dirs):
+        for tmp in folder.glob(f".*{TMP_SUFFIX}"):
+            tmp.unlink()  # left by a killed run; never a complete shard
     existing = [p for p in shard_dir.glob("*.parquet")]
     if force:
-        for p in existing:
-            p.unlink()
+        for folder in (shard_dir, *component_dirs):
+            for p in folder.glob("*.parquet"):
+                p.unlink()
         return
     foreign = []
     for p in existing:
@@ -192,7 +200,8 @@ def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys
     plans = plan_shards(keys, cfg.frames_per_shard, config_hash, cfg.dataset)
     out = Path(cfg.out)
     shard_dir = out / SHARD_DIR
-    _prepare_out(shard_dir, config_hash, cfg.force, {p.file_name for p in plans})
+    components = [open_component(stage) for stage in cfg.stages if stage in COMPONENTS]
+    _prepare_out(shard_dir, config_hash, cfg.force, {p.file_name for p in plans}, [out / c.name for c in components])
     (out / "config.json").write_text(json.dumps({"config_hash": config_hash, "config": cfg.to_dict()}, indent=2) + "\n")
 
     todo = [p for p in plans if not (shard_dir / p.file_name).exists()]
@@ -207,8 +216,14 @@ def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys
     try:
         for plan in todo:
             records = []
+            extra_rows: dict[str, list] = {c.name: [] for c in components}
             for key in plan.keys:
-                record = labeller(key)
+                record, frame = labeller.label(key)
+                for comp in components:
+                    with timers(comp.name):
+                        row = comp.compute(frame, record)
+                    if row is not None:
+                        extra_rows[comp.name].append(row)
                 if record.status == STATUS_ERROR:
                     if cfg.strict:
                         raise StrictModeError(f"--strict: {record.error}")
@@ -217,6 +232,9 @@ def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys
                 labelled += 1
                 bar.update(1)
             with timers("write"):
+                for comp in components:  # components first: the frames shard marks the unit complete
+                    write_records(out / comp.name / plan.file_name, extra_rows[comp.name], schema_of(comp.record_type),
+                                  config_hash, plan.shard_id, fusion_meta, comp.schema_version)
                 write_shard(shard_dir / plan.file_name, records, config_hash, plan.shard_id, fusion_meta)
     finally:
         bar.close()

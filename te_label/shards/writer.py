@@ -19,9 +19,9 @@ META_PREFIX = "te_label."
 TMP_SUFFIX = ".tmp"
 
 
-def shard_metadata(config_hash: str, shard_id: str, extra: Mapping[str, object] | None = None) -> dict[bytes, bytes]:
+def shard_metadata(config_hash: str, shard_id: str, extra: Mapping[str, object] | None = None, schema_version: str = SCHEMA_VERSION) -> dict[bytes, bytes]:
     meta = {
-        "schema_version": SCHEMA_VERSION,
+        "schema_version": schema_version,
         "version": __version__,
         "config_hash": config_hash,
         "shard_id": shard_id,
@@ -31,16 +31,15 @@ def shard_metadata(config_hash: str, shard_id: str, extra: Mapping[str, object] 
     return {f"{META_PREFIX}{k}".encode(): str(v).encode() for k, v in meta.items()}
 
 
-def records_table(records: Sequence[FrameRecord], metadata: dict[bytes, bytes] | None = None) -> pa.Table:
-    table = pa.Table.from_pylist([to_row(r) for r in records], schema=FRAME_SCHEMA)
+def records_table(records: Sequence[object], schema: pa.Schema = FRAME_SCHEMA, metadata: dict[bytes, bytes] | None = None) -> pa.Table:
+    table = pa.Table.from_pylist([to_row(r) for r in records], schema=schema)
     return table.replace_schema_metadata(metadata) if metadata else table
 
 
-def write_shard(path: Path, records: Sequence[FrameRecord], config_hash: str, shard_id: str, extra_metadata: Mapping[str, object] | None = None) -> Path:
-    """Write ``records`` to ``path`` atomically; a reader never sees a partial file."""
+def write_table_atomic(path: Path, table: pa.Table) -> Path:
+    """Write ``table`` to ``path`` through a temporary file and a rename; never a partial file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    table = records_table(records, shard_metadata(config_hash, shard_id, extra_metadata))
     tmp = path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
     try:
         with tmp.open("wb") as fh:
@@ -60,3 +59,14 @@ def write_shard(path: Path, records: Sequence[FrameRecord], config_hash: str, sh
     except OSError:
         pass
     return path
+
+
+def write_records(path: Path, records: Sequence[object], schema: pa.Schema, config_hash: str, shard_id: str,
+                  extra_metadata: Mapping[str, object] | None = None, schema_version: str = SCHEMA_VERSION) -> Path:
+    meta = shard_metadata(config_hash, shard_id, extra_metadata, schema_version)
+    return write_table_atomic(path, records_table(records, schema, meta))
+
+
+def write_shard(path: Path, records: Sequence[FrameRecord], config_hash: str, shard_id: str, extra_metadata: Mapping[str, object] | None = None) -> Path:
+    """Write frame records to ``path`` atomically; a reader never sees a partial file."""
+    return write_records(path, records, FRAME_SCHEMA, config_hash, shard_id, extra_metadata)

@@ -1,39 +1,15 @@
-"""The te-label command line: parses options, builds a config, calls the runner.
-
-Domain errors map to exit codes (see ``te_label.errors``): 2 config, 3 dataset, 4 frame,
-5 strict-mode failure, 6 output folder conflict, 130 interrupted.
-"""
+"""``te-label run`` and ``te-label lift``: label a dataset (resumable)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from pathlib import Path
 from typing import Callable, List, Optional
 
 import typer
 
-from te_label import __version__
-from te_label.errors import TELabelError
-
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="Offline 3D traffic-element labels for driving datasets.")
-
-
-def _err(msg: str) -> None:
-    typer.echo(msg, err=True)
-
-
-def _guard(fn: Callable[[], int | None]) -> None:
-    try:
-        code = fn() or 0
-    except TELabelError as exc:
-        _err(f"error: {exc}")
-        raise typer.Exit(exc.exit_code)
-    except KeyboardInterrupt:
-        _err("interrupted: written shards are kept; rerun the same command to resume")
-        raise typer.Exit(130)
-    raise typer.Exit(code)
+from te_label.cli import app, guard
 
 
 def _split(values: Optional[List[str]]) -> Optional[tuple[str, ...]]:
@@ -98,7 +74,7 @@ def _label_command(stages: tuple[str, ...]) -> Callable:
                 summary_json.write_text(json.dumps(summary.as_dict(), indent=2) + "\n")
             return 0
 
-        _guard(go)
+        guard(go)
 
     return command
 
@@ -107,92 +83,3 @@ app.command("run", help="Chain the stages over a dataset (resumable: rerun to co
 app.command("lift", help="Lift 2D boxes (OpenLane-V2 or a boxes file) to 3D with LiDAR and depth.")(_label_command(("lift",)))
 
 
-@app.command("sample")
-def sample_cmd(
-    out_dir: Path = typer.Argument(..., help="Folder to write nuscenes/, openlanev2/ and truth.parquet into."),
-    frames: int = typer.Option(20, "--frames", "-n", help="Number of keyframes."),
-    seed: int = typer.Option(0, "--seed", help="Random seed (the sample is deterministic for a seed)."),
-    frames_per_scene: int = typer.Option(10, "--frames-per-scene", help="Keyframes per scene."),
-) -> None:
-    """Generate the built-in sample: a nuScenes-layout dataset with OpenLane-V2 boxes and exact truth."""
-
-    def go() -> int:
-        from te_label.errors import ConfigError
-        from te_label.sample import generate_sample
-
-        if frames < 1 or frames_per_scene < 1:
-            raise ConfigError("--frames and --frames-per-scene must be >= 1")
-        s = generate_sample(out_dir, frames=frames, seed=seed, frames_per_scene=frames_per_scene)
-        typer.echo(f"wrote {s.frames} frame(s) in {s.scenes} scene(s), {s.tes} TE(s) to {out_dir}")
-        return 0
-
-    _guard(go)
-
-
-@app.command("inspect")
-def inspect_cmd(
-    run_dir: Path = typer.Argument(..., help="A run folder (or its shards/ folder, or shard files)."),
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
-) -> None:
-    """Summarise written shards: frames, TEs per class, depth sources, errors."""
-
-    def go() -> int:
-        from te_label.errors import OutputError
-        from te_label.pipeline.summary import format_summary, summarize_shards
-        from te_label.shards.reader import shard_files
-
-        files = shard_files(run_dir)
-        if not files:
-            raise OutputError(f"no shards in {run_dir}")
-        s = summarize_shards(files)
-        typer.echo(json.dumps(s.as_dict(), indent=2) if as_json else f"{len(files)} shard(s)\n" + format_summary(s))
-        return 0
-
-    _guard(go)
-
-
-@app.command("eval-3d")
-def eval3d_cmd(
-    run_dir: Path = typer.Argument(..., help="A run folder with shards."),
-    truth: Path = typer.Option(..., "--truth", help="Truth table (e.g. the sample's truth.parquet)."),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON here."),
-) -> None:
-    """3D center error of lifted elements against ground truth (median / p90, by source, kind, range)."""
-
-    def go() -> int:
-        from te_label.evaluation.lift3d import evaluate, format_report
-
-        report = evaluate(run_dir, truth)
-        typer.echo(format_report(report))
-        if json_out:
-            json_out.write_text(json.dumps(report, indent=2) + "\n")
-        return 0
-
-    _guard(go)
-
-
-@app.command("schema")
-def schema_cmd(folder: Path = typer.Argument(Path("schemas"), help="Folder to write the schema JSON into.")) -> None:
-    """Write the shard schema derived from the records (checked in under schemas/)."""
-
-    def go() -> int:
-        from te_label.shards.schema import write_schema_file
-
-        typer.echo(str(write_schema_file(folder)))
-        return 0
-
-    _guard(go)
-
-
-@app.command("version")
-def version_cmd() -> None:
-    """Print the te-label version."""
-    typer.echo(__version__)
-
-
-def main() -> None:
-    app()
-
-
-if __name__ == "__main__":
-    sys.exit(main())
