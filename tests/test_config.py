@@ -1,0 +1,46 @@
+import pytest
+
+from te_label.errors import ConfigError
+from te_label.pipeline.config import load_config
+
+
+def _yaml(tmp_path, text):
+    p = tmp_path / "p.yaml"
+    p.write_text(text)
+    return p
+
+
+def test_cli_overrides_yaml_and_nested_sections(tmp_path):
+    p = _yaml(tmp_path, "dataroot: /a\nopenlanev2: /o\nframes_per_shard: 7\nfusion: {tolerance_rel: 0.3}\n")
+    cfg = load_config(p, {"out": "/x", "frames_per_shard": 9, "fusion": {"band_m": 0.2}, "limit": None})
+    assert cfg.frames_per_shard == 9  # the command line wins
+    assert cfg.fusion.tolerance_rel == 0.3 and cfg.fusion.band_m == 0.2  # merged, not replaced
+    assert cfg.dataroot == "/a"
+
+
+def test_unknown_option_is_an_error(tmp_path):
+    p = _yaml(tmp_path, "dataroot: /a\nopenlanev2: /o\nfusion: {tolerance: 0.3}\n")
+    with pytest.raises(ConfigError, match="unknown option.*tolerance"):
+        load_config(p, {"out": "/x"})
+
+
+def test_boxes_file_selects_the_boxes_source():
+    cfg = load_config(None, {"out": "/x", "dataroot": "/d", "boxes": "/b.jsonl"})
+    assert cfg.box_source == "boxes"
+
+
+def test_missing_box_source_is_explained():
+    with pytest.raises(ConfigError, match="--openlanev2"):
+        load_config(None, {"out": "/x", "dataroot": "/d"})
+
+
+def test_hash_ignores_paths_but_not_method(tmp_path):
+    a = load_config(None, {"out": "/x", "dataroot": "/d", "openlanev2": "/o"})
+    b = load_config(None, {"out": "/y", "dataroot": "/e", "openlanev2": "/p", "progress": False})
+    c = load_config(None, {"out": "/x", "dataroot": "/d", "openlanev2": "/o", "fusion": {"tolerance_rel": 0.5}})
+    assert a.config_hash() == b.config_hash() != c.config_hash()
+
+
+def test_shipped_pipeline_loads():
+    cfg = load_config("pipelines/nuscenes.yaml", {"out": "/x", "dataroot": "/d", "openlanev2": "/o"})
+    assert cfg.cameras == ("CAM_FRONT",) and cfg.depth.backend == "size-prior"
