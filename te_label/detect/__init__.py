@@ -47,10 +47,14 @@ def open_box_source(kind: str, path: str, **options) -> BoxSource:
         from te_label.detect.openlanev2 import OpenLaneV2Boxes
 
         return OpenLaneV2Boxes(path, **options)
+    if kind == "detector":
+        from te_label.detect.yolo import YoloDetector
+
+        return YoloDetector(path, **options)
     if kind == "boxes":
         from te_label.detect.boxes_file import BoxesFile
 
         return BoxesFile(path, **options)
     from te_label.errors import ConfigError
 
-    raise ConfigError(f"unknown box source {kind!r} (known: openlanev2, boxes)")
+    raise ConfigError(f"unknown box source {kind!r} (known: openlanev2, boxes, detector)")

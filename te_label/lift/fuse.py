@@ -20,6 +20,7 @@ from te_label.records import DEPTH_LIDAR, DEPTH_MONO
 
 @dataclass(frozen=True)
 class FusionParams:
+    method: str = "reference"
     tolerance_rel: float = 0.2
     tolerance_abs_m: float = 1.0
     band_m: float = 0.5
@@ -44,3 +45,7 @@ def fuse_reference(lidar_depths_m: np.ndarray, reference_m: float, params: Fusio
         return FusedDepth(float(reference_m), DEPTH_MONO, closest, 0)
     band = np.abs(depths - closest) <= params.band_m
     return FusedDepth(float(np.median(depths[band])), DEPTH_LIDAR, closest, int(band.sum()))
+
+
+# method name -> fusion function (depths in the box, reference depth, params) -> FusedDepth
+FUSION_METHODS = {"reference": fuse_reference}

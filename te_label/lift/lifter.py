@@ -8,7 +8,7 @@ import numpy as np
 
 from te_label.depth import DepthBackend
 from te_label.errors import FrameError
-from te_label.lift.fuse import FusionParams, fuse_reference
+from te_label.lift.fuse import FUSION_METHODS, FusionParams
 from te_label.lift.project import ProjectedPoints, project_to_camera
 from te_label.records import BoxError, Detection2D, Frame, TrafficElement3D, te_class
 
@@ -33,6 +33,7 @@ def lift_frame(
     for i, det in enumerate(detections):
         by_camera.setdefault(det.camera, []).append((i, det))
     results: dict[int, TrafficElement3D] = {}
+    fuse = FUSION_METHODS[params.method]
     for cam_name, items in by_camera.items():
         try:
             view = frame.camera(cam_name)
@@ -71,7 +72,7 @@ def lift_frame(
                 depths = projected.depth_m[inside]
             else:
                 depths = np.zeros(0)
-            fused = fuse_reference(depths, ref_z, params)
+            fused = fuse(depths, ref_z, params)
             p_cam = cam.backproject(centers_uv[j : j + 1], np.array([fused.depth_m]))[0]
             p_ego = cam.ego_SE3_cam.transform_points(p_cam)
             p_lidar = lidar_SE3_cam.transform_points(p_cam) if lidar_SE3_cam is not None else None

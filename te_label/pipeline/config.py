@@ -26,6 +26,22 @@ class DepthConfig:
     backend: str = "size-prior"
     light_long_side_m: float = 0.90
     sign_long_side_m: float = 0.75
+    model: Optional[str] = None  # network backends: a local folder / weights file, or a hub id the user names
+    device: str = "cpu"
+    cache_dir: Optional[str] = None  # dense maps cached here (float16) so re-lifting skips the network
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    model: Optional[str] = None  # Ultralytics weights (.pt) or model yaml (random weights, for tests)
+    imgsz: int = 1280  # tiny, distant lights want a large input
+    conf: float = 0.25
+    iou: float = 0.6
+    max_det: int = 100
+    device: str = "cpu"  # cpu | cuda:N
+    tta_scales: Optional[tuple[float, ...]] = None  # multi-scale TTA, e.g. [0.7, 1.0, 1.4]; None: one scale
+    batch: int = 1
+    decode_workers: int = 2
 
 
 @dataclass(frozen=True)
@@ -46,10 +62,11 @@ class RunConfig:
     cameras: tuple[str, ...] = ("CAM_FRONT",)
     scenes: Optional[tuple[str, ...]] = None
     limit: Optional[int] = None  # only the first N frames (trials)
-    box_source: str = "openlanev2"  # openlanev2 | boxes
+    box_source: str = "openlanev2"  # openlanev2 | boxes | detector (the detect stage)
     openlanev2: Optional[str] = None
     boxes: Optional[str] = None
     stages: tuple[str, ...] = ("lift",)
+    detect: DetectConfig = field(default_factory=DetectConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     frames_per_shard: int = 500
@@ -65,8 +82,12 @@ class RunConfig:
             raise ConfigError("an output folder is required (--out)")
         if not self.dataroot:
             raise ConfigError("a dataset root is required (--dataroot)")
-        if self.box_source not in ("openlanev2", "boxes"):
-            raise ConfigError(f"box_source must be openlanev2 or boxes, got {self.box_source!r}")
+        if self.box_source not in ("openlanev2", "boxes", "detector"):
+            raise ConfigError(f"box_source must be openlanev2, boxes or detector, got {self.box_source!r}")
+        if ("detect" in self.stages) != (self.box_source == "detector"):
+            raise ConfigError("the detect stage and box_source: detector go together (boxes come from the detector)")
+        if self.box_source == "detector" and not self.detect.model:
+            raise ConfigError("the detect stage needs a model (--model weights.pt or a model yaml)")
         if self.box_source == "openlanev2" and not self.openlanev2:
             raise ConfigError("box_source is openlanev2 but no OpenLane-V2 folder was given (--openlanev2), or give --boxes FILE")
         if self.box_source == "boxes" and not self.boxes:
@@ -75,13 +96,18 @@ class RunConfig:
             raise ConfigError(f"frames_per_shard must be >= 1, got {self.frames_per_shard}")
         if self.limit is not None and self.limit < 1:
             raise ConfigError(f"limit must be >= 1, got {self.limit}")
-        if self.fusion.method != "reference":
-            raise ConfigError(f"unknown fusion method {self.fusion.method!r} (known: reference)")
+        from te_label.lift.fuse import FUSION_METHODS
+
+        if self.fusion.method not in FUSION_METHODS:
+            raise ConfigError(f"unknown fusion method {self.fusion.method!r} (known: {sorted(FUSION_METHODS)})")
         if not self.cameras:
             raise ConfigError("at least one camera is required")
-        unknown_stages = set(self.stages) - {"lift"}
+        from te_label.pipeline.components import COMPONENTS
+
+        known = {"detect", "lift", *COMPONENTS}
+        unknown_stages = set(self.stages) - known
         if unknown_stages:
-            raise ConfigError(f"unknown stages {sorted(unknown_stages)} (known: lift)")
+            raise ConfigError(f"unknown stages {sorted(unknown_stages)} (known: {sorted(known)})")
         return self
 
     def hashed_dict(self) -> dict[str, Any]:
@@ -99,8 +125,8 @@ class RunConfig:
         return json.loads(json.dumps(dataclasses.asdict(self), default=list))
 
 
-_SECTIONS = {"depth": DepthConfig, "fusion": FusionConfig}
-_TUPLES = ("cameras", "scenes", "stages")
+_SECTIONS = {"depth": DepthConfig, "fusion": FusionConfig, "detect": DetectConfig}
+_TUPLES = ("cameras", "scenes", "stages", "tta_scales")
 
 
 def _build(cls: type, values: Mapping[str, Any], where: str) -> Any:

@@ -148,15 +148,16 @@ def make_record(key: FrameKey, frame: Optional[Frame], status: str, error: Optio
 
 def open_sources(cfg: RunConfig) -> tuple[DatasetAdapter, BoxSource, DepthBackend]:
     adapter = open_adapter(cfg.dataset, cfg.dataroot, version=cfg.version, cameras=cfg.cameras, scenes=cfg.scenes)
-    if cfg.box_source == "openlanev2":
+    if cfg.box_source == "detector":
+        boxes = open_box_source("detector", cfg.detect.model, cameras=cfg.cameras, **{k: v for k, v in vars(cfg.detect).items() if k != "model"})
+    elif cfg.box_source == "openlanev2":
         boxes = open_box_source("openlanev2", cfg.openlanev2)
         missing = [c for c in boxes.cameras if c not in cfg.cameras]
         if missing:
             raise ConfigError(f"OpenLane-V2 boxes are in {missing}, which is not among the selected cameras {list(cfg.cameras)}")
     else:
         boxes = open_box_source("boxes", cfg.boxes, cameras=cfg.cameras)
-    d = cfg.depth
-    depth = open_depth_backend(d.backend, light_long_side_m=d.light_long_side_m, sign_long_side_m=d.sign_long_side_m)
+    depth = open_depth_backend(cfg.depth.backend, **{k: v for k, v in vars(cfg.depth).items() if k != "backend"})
     return adapter, boxes, depth
 
 
@@ -208,7 +209,7 @@ def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys
     skipped = len(plans) - len(todo)
     if skipped:
         log(f"resuming: {skipped} of {len(plans)} shard(s) already written, {sum(len(p.keys) for p in todo)} frame(s) to go")
-    labeller = FrameLabeller(adapter, boxes, depth, FusionParams(**{k: v for k, v in vars(cfg.fusion).items() if k != "method"}), timers)
+    labeller = FrameLabeller(adapter, boxes, depth, FusionParams(**vars(cfg.fusion)), timers)
     fusion_meta = {"config": cfg.hashed_dict()}
     labelled = 0
     bar = tqdm(total=len(keys), initial=len(keys) - sum(len(p.keys) for p in todo), unit="frame",
