@@ -1,0 +1,71 @@
+"""Lifting any detector's output from a plain boxes file (JSON lines or Parquet)."""
+
+import json
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import run_cli
+from te_label.shards.reader import read_table
+
+
+def _truth_rows(sample):
+    return pq.read_table(sample / "truth.parquet").to_pylist()
+
+
+def test_boxes_jsonl_equals_openlanev2_source(sample6, tmp_path):
+    truth = [t for t in _truth_rows(sample6) if t["in_openlanev2"]]
+    lines = [json.dumps({"frame_token": t["frame_token"], "camera": "CAM_FRONT", "x_min": t["x_min_px"], "y_min": t["y_min_px"],
+                         "x_max": t["x_max_px"], "y_max": t["y_max_px"], "class_id": t["class_id"], "score": 0.5, "te_id": t["te_id"]})
+             for t in truth]
+    olv2 = tmp_path / "olv2"
+    run_cli("run", "--dataroot", sample6 / "nuscenes", "--openlanev2", sample6 / "openlanev2", "--out", olv2, "--no-progress", check=True)
+    ok_frames = [r["frame_token"] for r in read_table(olv2).to_pylist() if r["status"] == "ok"]
+    # annotated frames with no TE are declared with a null box
+    for token in ok_frames:
+        if token not in {t["frame_token"] for t in truth}:
+            lines.append(json.dumps({"frame_token": token, "x_min": None, "y_min": None, "x_max": None, "y_max": None}))
+    boxes = tmp_path / "boxes.jsonl"
+    boxes.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "run"
+    run_cli("lift", "--dataroot", sample6 / "nuscenes", "--boxes", boxes, "--out", out, "--no-progress", check=True)
+    a = {r["frame_token"]: r for r in read_table(out).to_pylist()}
+    b = {r["frame_token"]: r for r in read_table(olv2).to_pylist()}
+    assert a.keys() == b.keys()
+    for token in a:
+        assert a[token]["status"] == b[token]["status"]
+        ca = sorted((te["te_id"], te["center_ego_m"], te["depth_source"]) for te in a[token]["tes"])
+        cb = sorted((te["te_id"], te["center_ego_m"], te["depth_source"]) for te in b[token]["tes"])
+        assert ca == cb
+        assert all(te["score"] == 0.5 for te in a[token]["tes"])
+
+
+def test_boxes_parquet_with_class_names_and_errors(sample6, tmp_path):
+    truth = [t for t in _truth_rows(sample6) if t["in_openlanev2"]]
+    names = ["unknown", "red", "green", "yellow", "go_straight", "turn_left", "turn_right", "no_left_turn",
+             "no_right_turn", "u_turn", "no_u_turn", "slight_left", "slight_right"]
+    rows = [{"frame_token": t["frame_token"], "camera": "CAM_FRONT", "x_min": float(t["x_min_px"]), "y_min": float(t["y_min_px"]),
+             "x_max": float(t["x_max_px"]), "y_max": float(t["y_max_px"]), "class_name": names[t["class_id"]]} for t in truth]
+    bad_token = truth[0]["frame_token"]
+    rows.append({"frame_token": bad_token, "camera": "CAM_FRONT", "x_min": 1.0, "y_min": 1.0, "x_max": 5.0, "y_max": 9.0, "class_name": "purple"})
+    path = tmp_path / "b.parquet"
+    pq.write_table(pa.Table.from_pylist(rows), path)
+    out = tmp_path / "run"
+    run_cli("lift", "--dataroot", sample6 / "nuscenes", "--boxes", path, "--out", out, "--no-progress", check=True)
+    got = {r["frame_token"]: r for r in read_table(out).to_pylist()}
+    assert got[bad_token]["status"] == "error"
+    assert "unknown traffic-element class name 'purple'" in got[bad_token]["error"] and str(path) in got[bad_token]["error"]
+    assert f"row {len(rows)}" in got[bad_token]["error"]
+    good = [t for t in truth if t["frame_token"] != bad_token]
+    lifted = sum(r["num_tes"] for r in got.values())
+    assert lifted == len(good) and good
+    frames_without_rows = set(got) - {r["frame_token"] for r in rows}
+    assert all(got[t]["status"] == "no_annotation" for t in frames_without_rows)
+
+
+def test_unknown_boxes_format_is_a_config_error(sample6, tmp_path):
+    p = tmp_path / "b.csv"
+    p.write_text("frame_token\n")
+    proc = run_cli("lift", "--dataroot", sample6 / "nuscenes", "--boxes", p, "--out", tmp_path / "o")
+    assert proc.returncode == 2 and "unknown format '.csv'" in proc.stderr
