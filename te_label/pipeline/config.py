@@ -152,8 +152,10 @@ def _merge(base: dict, override: Mapping[str, Any]) -> dict:
     for k, v in override.items():
         if v is None:
             continue
-        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
-            out[k] = _merge(dict(out[k]), v)
+        if isinstance(v, Mapping):  # a section: merge its non-None options (an all-None section adds nothing)
+            merged = _merge(dict(out[k]) if isinstance(out.get(k), Mapping) else {}, v)
+            if merged or k in out:
+                out[k] = merged
         else:
             out[k] = v
     return out
