@@ -44,3 +44,8 @@ def test_hash_ignores_paths_but_not_method(tmp_path):
 def test_shipped_pipeline_loads():
     cfg = load_config("pipelines/nuscenes.yaml", {"out": "/x", "dataroot": "/d", "openlanev2": "/o"})
     assert cfg.cameras == ("CAM_FRONT",) and cfg.depth.backend == "size-prior"
+
+
+def test_all_none_section_from_the_command_line_keeps_defaults():
+    cfg = load_config(None, {"out": "/x", "dataroot": "/d", "openlanev2": "/o", "depth": {"backend": None}, "fusion": {}})
+    assert cfg.depth.backend == "size-prior" and cfg.fusion.method == "reference"
