@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Any, Callable, Mapping, Optional
 
 import numpy as np
 
@@ -54,6 +54,9 @@ class Frame:
     key: FrameKey
     cameras: tuple[CameraView, ...]
     lidar: Optional[LidarSweep] = None
+    # dataset-specific facts an adapter passes on as they are (e.g. NAVSIM traffic_lights,
+    # a nuScenes scene description); typed consumers read them by documented keys
+    metadata: Mapping[str, Any] = field(default_factory=dict)
 
     def camera(self, name: str) -> CameraView:
         for view in self.cameras:
