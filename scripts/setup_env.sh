@@ -22,5 +22,5 @@ PIP="$VENV/bin/pip"
 "$PIP" install -q --upgrade pip
 # torch and torchvision together, pinned (constraints.txt), before anything that depends on them.
 "$PIP" install -q -c constraints.txt torch torchvision
-"$PIP" install -q -c constraints.txt -e ".[models,pointcloud,readers,dev]"
+"$PIP" install -q -c constraints.txt -e ".[models,pointcloud,readers,ray,dev]"
 echo "environment ready: $VENV"

@@ -21,7 +21,7 @@ def _split(values: Optional[List[str]]) -> Optional[tuple[str, ...]]:
     return tuple(out)
 
 
-def _label_command(stages: tuple[str, ...]) -> Callable:
+def _label_command(command_stages: tuple[str, ...]) -> Callable:
     def command(
         out: Path = typer.Option(None, "--out", "-o", help="Output run folder (shards/, run.json)."),
         pipeline: Optional[Path] = typer.Option(None, "--pipeline", "-p", help="Pipeline YAML (e.g. pipelines/nuscenes.yaml)."),
@@ -35,6 +35,13 @@ def _label_command(stages: tuple[str, ...]) -> Callable:
         limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N frames."),
         depth_backend: Optional[str] = typer.Option(None, "--depth-backend", help="Monocular reference depth backend (size-prior)."),
         frames_per_shard: Optional[int] = typer.Option(None, "--frames-per-shard", help="Frames per Parquet shard (default 500)."),
+        stages: Optional[str] = typer.Option(None, "--stages", help="Stages to chain, comma-separated (e.g. detect,lift,topo)."),
+        workers: Optional[int] = typer.Option(None, "--workers", "-j", help="Worker processes for the CPU stages (Ray: actors)."),
+        device: Optional[str] = typer.Option(None, "--device", help="Model stages: cpu, cuda:0, or cuda:0,cuda:1 (one worker per GPU)."),
+        executor: Optional[str] = typer.Option(None, "--executor", help="local (default) or ray."),
+        ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (default: start Ray locally)."),
+        shard: Optional[str] = typer.Option(None, "--shard", help="Run only units i, i+N, ... of the work list: i/N (job arrays)."),
+        retries: Optional[int] = typer.Option(None, "--retries", help="Retries of a failed unit before it is reported (default 2)."),
         strict: bool = typer.Option(False, "--strict", help="Fail (exit 5) at the first frame error."),
         force: bool = typer.Option(False, "--force", help="Redo everything: remove this folder's shards first."),
         progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
@@ -57,13 +64,20 @@ def _label_command(stages: tuple[str, ...]) -> Callable:
                 "limit": limit,
                 "depth": {"backend": depth_backend},
                 "frames_per_shard": frames_per_shard,
+                "stages": _split([stages]) if stages else None,
+                "workers": workers,
+                "device": device,
+                "executor": executor,
+                "ray_address": ray_address,
+                "shard": shard,
+                "retries": retries,
                 "strict": strict or None,
                 "force": force or None,
                 "progress": None if progress else False,
             }
             cfg = load_config(pipeline, overrides)
-            if stages != ("run",):
-                cfg = dataclasses.replace(cfg, stages=stages)
+            if command_stages != ("run",):  # `te-label lift`: just that stage
+                cfg = dataclasses.replace(cfg, stages=command_stages)
             summary = run(cfg)
             typer.echo(format_summary(summary.totals))
             typer.echo(

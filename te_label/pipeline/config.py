@@ -54,6 +54,20 @@ class FusionConfig:
 
 
 @dataclass(frozen=True)
+class BevConfig:
+    """The BEV target grid planners train on (read by ``te_label.planner``; not part of the shards).
+
+    Ego frame: x forward (longitudinal), y left (lateral).
+    """
+
+    lateral_range_m: tuple[float, float] = (-15.0, 15.0)
+    longitudinal_range_m: tuple[float, float] = (0.0, 30.0)
+    resolution_m: float = 0.5
+    radius_cells: int = 2
+    channels: str = "per-class"  # per-class | grouped (lights by state, signs)
+
+
+@dataclass(frozen=True)
 class RunConfig:
     out: str
     dataset: str = "nuscenes"
@@ -69,13 +83,22 @@ class RunConfig:
     detect: DetectConfig = field(default_factory=DetectConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
+    bev: BevConfig = field(default_factory=BevConfig)
     frames_per_shard: int = 500
+    # execution (none of it changes what is written)
+    workers: int = 1  # processes for the CPU stages (local) or actors (ray)
+    device: Optional[str] = None  # model stages: cpu, cuda:0, or cuda:0,cuda:1 (one worker per GPU)
+    executor: str = "local"  # local | ray
+    ray_address: Optional[str] = None
+    shard: Optional[str] = None  # "i/N": only every N-th unit starting at i (Slurm/Kubernetes arrays)
+    retries: int = 2  # a failed unit is retried this many times, then reported
     strict: bool = False
     force: bool = False
     progress: bool = True
 
     # fields that do not change what is written
-    _NOT_HASHED = ("out", "dataroot", "openlanev2", "boxes", "limit", "strict", "force", "progress")
+    _NOT_HASHED = ("out", "dataroot", "openlanev2", "boxes", "limit", "strict", "force", "progress", "bev",
+                   "workers", "device", "executor", "ray_address", "shard", "retries")
 
     def validate(self) -> "RunConfig":
         if not self.out:
@@ -92,6 +115,13 @@ class RunConfig:
             raise ConfigError("box_source is openlanev2 but no OpenLane-V2 folder was given (--openlanev2), or give --boxes FILE")
         if self.box_source == "boxes" and not self.boxes:
             raise ConfigError("box_source is boxes but no boxes file was given (--boxes)")
+        if self.workers < 1:
+            raise ConfigError(f"workers must be >= 1, got {self.workers}")
+        if self.executor not in ("local", "ray"):
+            raise ConfigError(f"executor must be local or ray, got {self.executor!r}")
+        if self.retries < 0:
+            raise ConfigError(f"retries must be >= 0, got {self.retries}")
+        self.shard_slice()
         if self.frames_per_shard < 1:
             raise ConfigError(f"frames_per_shard must be >= 1, got {self.frames_per_shard}")
         if self.limit is not None and self.limit < 1:
@@ -110,10 +140,25 @@ class RunConfig:
             raise ConfigError(f"unknown stages {sorted(unknown_stages)} (known: {sorted(known)})")
         return self
 
+    def shard_slice(self) -> tuple[int, int]:
+        """(i, N) of ``--shard i/N``; (0, 1) when unset."""
+        if not self.shard:
+            return 0, 1
+        try:
+            i, n = (int(x) for x in str(self.shard).split("/"))
+        except ValueError:
+            raise ConfigError(f"--shard must look like i/N (e.g. 0/4), got {self.shard!r}") from None
+        if n < 1 or not 0 <= i < n:
+            raise ConfigError(f"--shard {self.shard}: need 0 <= i < N")
+        return i, n
+
     def hashed_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         for k in self._NOT_HASHED:
             d.pop(k, None)
+        for section in ("detect", "depth"):  # where a model runs does not change what it labels
+            d[section].pop("device", None)
+            d[section].pop("decode_workers", None)
         d["schema_version"] = SCHEMA_VERSION
         return d
 
@@ -125,8 +170,8 @@ class RunConfig:
         return json.loads(json.dumps(dataclasses.asdict(self), default=list))
 
 
-_SECTIONS = {"depth": DepthConfig, "fusion": FusionConfig, "detect": DetectConfig}
-_TUPLES = ("cameras", "scenes", "stages", "tta_scales")
+_SECTIONS = {"depth": DepthConfig, "fusion": FusionConfig, "detect": DetectConfig, "bev": BevConfig}
+_TUPLES = ("cameras", "scenes", "stages", "tta_scales", "lateral_range_m", "longitudinal_range_m")
 
 
 def _build(cls: type, values: Mapping[str, Any], where: str) -> Any:

@@ -1,9 +1,12 @@
-"""Chain the stages over a dataset: plan shards, skip what is written, label, write atomically.
+"""Chain the stages over a dataset: plan units, skip what is written, label, write atomically.
 
 The unit of work is a shard: a fixed-size chunk of the dataset's frames in their stable order
 (scene, then time). Its file name carries its index and a digest of the configuration hash and
 its frame tokens, so a rerun with the same configuration finds it and skips it, and a rerun
-with another configuration never mistakes it for its own. Memory is bounded by one shard.
+with another configuration never mistakes it for its own. Processing a unit is a pure function
+of (configuration, unit) whose output is written with a temporary file and a rename: resume,
+retries, ``--shard i/N`` slices and Ray all rest on that. Memory is bounded by the frames in
+flight plus one shard's rows.
 """
 
 from __future__ import annotations
@@ -11,37 +14,34 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
+import socket
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional, Sequence
+from typing import Callable, Iterable, Optional, Sequence
 
 from tqdm import tqdm
 
 from te_label import __version__
-from te_label.datasets import DatasetAdapter, open_adapter
-from te_label.datasets.images import check_image
-from te_label.depth import DepthBackend, open_depth_backend
-from te_label.detect import BoxSource, open_box_source
-from te_label.errors import ConfigError, FrameError, OutputError, StrictModeError
-from te_label.lift import FusionParams, lift_frame
-from te_label.pipeline.components import COMPONENTS, open_component
+from te_label.errors import OutputError, StrictModeError, TELabelError
 from te_label.pipeline.config import RunConfig
+from te_label.pipeline.executors import LocalExecutor, Outcome, run_shards_on_ray
+from te_label.pipeline.labeller import FrameLabeller, Worker, make_record, open_components  # noqa: F401 (re-exported)
+from te_label.pipeline.sources import open_sources
 from te_label.pipeline.summary import ShardSummary, summarize_shards
 from te_label.pipeline.timers import StageTimers
-from te_label.records import (
-    STATUS_ERROR,
-    STATUS_NO_ANNOTATION,
-    STATUS_OK,
-    CameraRef,
-    Frame,
-    FrameKey,
-    FrameRecord,
-)
+from te_label.records import STATUS_ERROR, FrameKey
 from te_label.records.arrow import schema_of
 from te_label.shards.reader import SHARD_DIR, read_shard_metadata
 from te_label.shards.writer import TMP_SUFFIX, write_records, write_shard
+
+
+class UnitsFailedError(TELabelError):
+    """Some units failed after their retries; the others were written."""
+
+    exit_code = 7
 
 
 @dataclass(frozen=True)
@@ -75,6 +75,7 @@ class RunSummary:
     elapsed_s: float
     timers: dict
     totals: ShardSummary = field(repr=False)
+    failed_units: list = field(default_factory=list)
 
     @property
     def num_errors(self) -> int:
@@ -89,6 +90,7 @@ class RunSummary:
             "frames_labelled_this_run": self.frames_labelled,
             "shards_written": self.shards_written,
             "shards_skipped": self.shards_skipped,
+            "failed_units": self.failed_units,
             "elapsed_s": round(self.elapsed_s, 3),
             "frames_per_s": round(self.frames_labelled / self.elapsed_s, 3) if self.elapsed_s > 0 else None,
             "timers": self.timers,
@@ -96,81 +98,39 @@ class RunSummary:
         }
 
 
-class FrameLabeller:
-    """Labels one frame at a time: load, boxes, image check, LiDAR, depth and lift."""
-
-    def __init__(self, adapter: DatasetAdapter, boxes: BoxSource, depth: DepthBackend, fusion: FusionParams, timers: StageTimers) -> None:
-        self.adapter, self.boxes, self.depth, self.fusion, self.timers = adapter, boxes, depth, fusion, timers
-
-    def __call__(self, key: FrameKey) -> FrameRecord:
-        return self.label(key)[0]
-
-    def label(self, key: FrameKey) -> tuple[FrameRecord, Optional[Frame]]:
-        """The frame's record, and the loaded frame (None when it could not be loaded)."""
-        frame: Optional[Frame] = None
-        try:
-            with self.timers("load"):
-                frame = self.adapter.load_frame(key)
-            with self.timers("boxes"):
-                detections = self.boxes.boxes_for(frame)
-            if detections is None:
-                return make_record(key, frame, STATUS_NO_ANNOTATION, None, ()), frame
-            with self.timers("image"):
-                for view in frame.cameras:
-                    check_image(view, key.frame_token)
-            points = None
-            if frame.lidar is not None:
-                with self.timers("lidar"):
-                    points = frame.lidar.load()
-            with self.timers("lift"):
-                tes = lift_frame(frame, detections, self.depth, self.fusion, points)
-            return make_record(key, frame, STATUS_OK, None, tuple(tes)), frame
-        except FrameError as exc:
-            return make_record(key, frame, STATUS_ERROR, str(exc), ()), frame
+_TMP_NAME = re.compile(r"^\.(?P<name>.+\.(?:parquet|json))\.(?P<host>.+)-(?P<pid>\d+)" + re.escape(TMP_SUFFIX) + "$")
 
 
-def make_record(key: FrameKey, frame: Optional[Frame], status: str, error: Optional[str], tes: tuple) -> FrameRecord:
-    cameras: tuple[CameraRef, ...] = ()
-    lidar_path = lidar_ts = pose = None
-    if frame is not None:
-        cameras = tuple(CameraRef(v.name, v.image_relpath, v.timestamp_us) for v in frame.cameras)
-        if frame.lidar is not None:
-            lidar_path, lidar_ts = frame.lidar.relpath, frame.lidar.timestamp_us
-        if frame.cameras:
-            pose = tuple(float(x) for x in frame.cameras[0].world_SE3_ego.matrix.reshape(-1))
-    return FrameRecord(
-        dataset=key.dataset, log=key.log, scene=key.scene, scene_token=key.scene_token,
-        frame_token=key.frame_token, timestamp_us=key.timestamp_us, status=status, error=error,
-        cameras=cameras, lidar_path=lidar_path, lidar_timestamp_us=lidar_ts, world_SE3_ego=pose,
-        num_tes=len(tes), tes=tes,
-    )
-
-
-def open_sources(cfg: RunConfig) -> tuple[DatasetAdapter, BoxSource, DepthBackend]:
-    adapter = open_adapter(cfg.dataset, cfg.dataroot, version=cfg.version, cameras=cfg.cameras, scenes=cfg.scenes)
-    if cfg.box_source == "detector":
-        boxes = open_box_source("detector", cfg.detect.model, cameras=cfg.cameras, **{k: v for k, v in vars(cfg.detect).items() if k != "model"})
-    elif cfg.box_source == "openlanev2":
-        boxes = open_box_source("openlanev2", cfg.openlanev2)
-        missing = [c for c in boxes.cameras if c not in cfg.cameras]
-        if missing:
-            raise ConfigError(f"OpenLane-V2 boxes are in {missing}, which is not among the selected cameras {list(cfg.cameras)}")
-    else:
-        boxes = open_box_source("boxes", cfg.boxes, cameras=cfg.cameras)
-    depth = open_depth_backend(cfg.depth.backend, **{k: v for k, v in vars(cfg.depth).items() if k != "backend"})
-    return adapter, boxes, depth
+def _tmp_is_stale(path: Path) -> bool:
+    """A temporary file left by a dead process on this host (others may be live writers)."""
+    m = _TMP_NAME.match(path.name)
+    if m is None:
+        return True
+    if m["host"] != socket.gethostname():
+        return False
+    pid = int(m["pid"])
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
 
 
 def _prepare_out(shard_dir: Path, config_hash: str, force: bool, planned: set[str], component_dirs: Sequence[Path] = ()) -> None:
     shard_dir.mkdir(parents=True, exist_ok=True)
     for folder in (shard_dir, *component_dirs):
         for tmp in folder.glob(f".*{TMP_SUFFIX}"):
-            tmp.unlink()  # left by a killed run; never a complete shard
+            if _tmp_is_stale(tmp):
+                tmp.unlink(missing_ok=True)  # left by a killed run; never a complete shard
     existing = [p for p in shard_dir.glob("*.parquet")]
     if force:
         for folder in (shard_dir, *component_dirs):
             for p in folder.glob("*.parquet"):
-                p.unlink()
+                p.unlink(missing_ok=True)
         return
     foreign = []
     for p in existing:
@@ -181,7 +141,7 @@ def _prepare_out(shard_dir: Path, config_hash: str, force: bool, planned: set[st
         if h != config_hash:
             foreign.append(p.name)
         elif p.name not in planned:
-            p.unlink()  # same configuration, superseded selection (e.g. another --limit)
+            p.unlink(missing_ok=True)  # same configuration, superseded selection (e.g. another --limit)
     if foreign:
         raise OutputError(
             f"{shard_dir} holds {len(foreign)} shard(s) of another configuration (e.g. {foreign[0]}); "
@@ -189,59 +149,125 @@ def _prepare_out(shard_dir: Path, config_hash: str, force: bool, planned: set[st
         )
 
 
+class UnitWriter:
+    """Turns a unit's frame outcomes into its files (components first, the frames shard last)."""
+
+    def __init__(self, cfg: RunConfig, out: Path, config_hash: str, components: Sequence, log: Callable[[str], None]) -> None:
+        self.cfg, self.out, self.config_hash, self.components, self.log = cfg, out, config_hash, list(components), log
+        self.meta = {"config": cfg.hashed_dict()}
+
+    def __call__(self, plan: ShardPlan, outcomes: Iterable[Outcome], on_frame: Callable[[], None] = lambda: None) -> dict:
+        path = self.out / SHARD_DIR / plan.file_name
+        if path.exists():  # another worker (or an earlier run) finished it
+            return {"shard_id": plan.shard_id, "skipped": True, "frames": 0, "seconds": {}}
+        records, rows = [], {c.name: [] for c in self.components}
+        timers = StageTimers()
+        for o in outcomes:
+            if o.error is not None:
+                raise o.error
+            r = o.result
+            if r.record.status == STATUS_ERROR:
+                if self.cfg.strict:
+                    raise StrictModeError(f"--strict: {r.record.error}")
+                self.log(f"error: {r.record.error}")
+            records.append(r.record)
+            for name, row in r.component_rows.items():
+                if row is not None:
+                    rows[name].append(row)
+            timers.add(r.seconds)
+            on_frame()
+        t0 = time.perf_counter()
+        for comp in self.components:
+            write_records(self.out / comp.name / plan.file_name, rows[comp.name], schema_of(comp.record_type),
+                          self.config_hash, plan.shard_id, self.meta, comp.schema_version)
+        write_shard(path, records, self.config_hash, plan.shard_id, self.meta)
+        timers.add({"write": time.perf_counter() - t0})
+        return {"shard_id": plan.shard_id, "skipped": False, "frames": len(records), "seconds": dict(timers.seconds)}
+
+
+def _group_by_plan(outcomes: Iterable[Outcome], plans: Sequence[ShardPlan]) -> Iterable[tuple[ShardPlan, list[Outcome]]]:
+    """Consecutive outcomes of each plan (they arrive in plan order), one plan at a time."""
+    it = iter(outcomes)
+    for plan in plans:
+        yield plan, [next(it) for _ in plan.keys]
+
+
 def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr)) -> RunSummary:
     t0 = time.perf_counter()
     timers = StageTimers()
     config_hash = cfg.config_hash()
     with timers("index"):
-        adapter, boxes, depth = open_sources(cfg)
+        adapter, _, _ = open_sources(cfg)  # fails fast on a bad dataroot or option
         keys = adapter.frame_keys()
     if cfg.limit is not None:
         keys = keys[: cfg.limit]
     plans = plan_shards(keys, cfg.frames_per_shard, config_hash, cfg.dataset)
+    slice_i, slice_n = cfg.shard_slice()
+    mine = [p for p in plans if p.index % slice_n == slice_i]
     out = Path(cfg.out)
     shard_dir = out / SHARD_DIR
-    components = [open_component(stage) for stage in cfg.stages if stage in COMPONENTS]
+    components = open_components(cfg)
     _prepare_out(shard_dir, config_hash, cfg.force, {p.file_name for p in plans}, [out / c.name for c in components])
     (out / "config.json").write_text(json.dumps({"config_hash": config_hash, "config": cfg.to_dict()}, indent=2) + "\n")
 
-    todo = [p for p in plans if not (shard_dir / p.file_name).exists()]
-    skipped = len(plans) - len(todo)
+    todo = [p for p in mine if not (shard_dir / p.file_name).exists()]
+    skipped = len(mine) - len(todo)
     if skipped:
-        log(f"resuming: {skipped} of {len(plans)} shard(s) already written, {sum(len(p.keys) for p in todo)} frame(s) to go")
-    labeller = FrameLabeller(adapter, boxes, depth, FusionParams(**vars(cfg.fusion)), timers)
-    fusion_meta = {"config": cfg.hashed_dict()}
-    labelled = 0
-    bar = tqdm(total=len(keys), initial=len(keys) - sum(len(p.keys) for p in todo), unit="frame",
+        log(f"resuming: {skipped} of {len(mine)} shard(s) already written, {sum(len(p.keys) for p in todo)} frame(s) to go")
+    writer = UnitWriter(cfg, out, config_hash, components, log)
+    frames_mine = sum(len(p.keys) for p in mine)
+    bar = tqdm(total=frames_mine, initial=frames_mine - sum(len(p.keys) for p in todo), unit="frame",
                disable=not cfg.progress, dynamic_ncols=True, file=sys.stderr)
+    results: list[dict] = []
+    failed: list[dict] = []
     try:
-        for plan in todo:
-            records = []
-            extra_rows: dict[str, list] = {c.name: [] for c in components}
-            for key in plan.keys:
-                record, frame = labeller.label(key)
-                for comp in components:
-                    with timers(comp.name):
-                        row = comp.compute(frame, record)
-                    if row is not None:
-                        extra_rows[comp.name].append(row)
-                if record.status == STATUS_ERROR:
-                    if cfg.strict:
-                        raise StrictModeError(f"--strict: {record.error}")
-                    log(f"error: {record.error}")
-                records.append(record)
-                labelled += 1
-                bar.update(1)
-            with timers("write"):
-                for comp in components:  # components first: the frames shard marks the unit complete
-                    write_records(out / comp.name / plan.file_name, extra_rows[comp.name], schema_of(comp.record_type),
-                                  config_hash, plan.shard_id, fusion_meta, comp.schema_version)
-                write_shard(shard_dir / plan.file_name, records, config_hash, plan.shard_id, fusion_meta)
+        if cfg.executor == "ray":
+            results = run_shards_on_ray(cfg, todo, writer, cfg.retries, log)
+            bar.update(sum(r.get("frames", 0) for r in results))
+        else:
+            results, failed = _run_local(cfg, todo, writer, bar, log)
     finally:
         bar.close()
-    totals = summarize_shards([shard_dir / p.file_name for p in plans])
-    summary = RunSummary(out, config_hash, len(keys), labelled, len(todo), skipped, time.perf_counter() - t0, timers.as_dict(), totals)
-    tmp = out / f".run.json.{os.getpid()}{TMP_SUFFIX}"
+    failed += [r for r in results if "failed" in r]
+    written = [r for r in results if "failed" not in r and not r.get("skipped")]
+    for r in written:
+        timers.add(r["seconds"], calls=r["frames"])
+    present = [shard_dir / p.file_name for p in mine if (shard_dir / p.file_name).exists()]
+    totals = summarize_shards(present)
+    summary = RunSummary(out, config_hash, len(keys), sum(r["frames"] for r in written), len(written), skipped,
+                         time.perf_counter() - t0, timers.as_dict(), totals, failed)
+    tmp = out / f".run.json.{socket.gethostname()}-{os.getpid()}{TMP_SUFFIX}"
     tmp.write_text(json.dumps(summary.as_dict(), indent=2) + "\n")
-    os.replace(tmp, out / "run.json")
+    name = "run.json" if slice_n == 1 else f"run.{slice_i}-of-{slice_n}.json"
+    os.replace(tmp, out / name)
+    if failed:
+        raise UnitsFailedError(f"{len(failed)} unit(s) failed after {cfg.retries} retries (the rest were written; rerun to retry): "
+                               + "; ".join(f"{f['shard_id']}: {f['failed']}" for f in failed[:5]))
     return summary
+
+
+def _run_local(cfg: RunConfig, todo: Sequence[ShardPlan], writer: UnitWriter, bar, log) -> tuple[list[dict], list[dict]]:
+    executor = LocalExecutor(cfg, cfg.workers)
+    results: list[dict] = []
+    try:
+        pending = list(todo)
+        for attempt in range(cfg.retries + 1):
+            failed: list[tuple[ShardPlan, BaseException]] = []
+            items = ((plan, key) for plan in pending for key in plan.keys)
+            for plan, outcomes in _group_by_plan(executor.imap(items), pending):
+                try:
+                    results.append(writer(plan, outcomes, lambda: bar.update(1)))
+                except (StrictModeError, KeyboardInterrupt):
+                    raise
+                except Exception as exc:
+                    failed.append((plan, exc))
+                    log(f"unit {plan.shard_id} failed: {type(exc).__name__}: {exc}")
+            if not failed:
+                return results, []
+            pending = [p for p, _ in failed]
+            executor.reset()  # a dead worker breaks the pool: start fresh
+            if attempt < cfg.retries:
+                log(f"retrying {len(pending)} failed unit(s) (attempt {attempt + 2} of {cfg.retries + 1})")
+        return results, [{"shard_id": p.shard_id, "failed": f"{type(e).__name__}: {e}"} for p, e in failed]
+    finally:
+        executor.close()

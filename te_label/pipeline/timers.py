@@ -22,5 +22,11 @@ class StageTimers:
             self.seconds[stage] += time.perf_counter() - t0
             self.calls[stage] += 1
 
+    def add(self, seconds: dict[str, float], calls: int = 1) -> None:
+        """Merge timings measured elsewhere (another process)."""
+        for k, v in seconds.items():
+            self.seconds[k] += v
+            self.calls[k] += calls
+
     def as_dict(self) -> dict[str, dict[str, float]]:
         return {k: {"seconds": round(v, 6), "calls": self.calls[k]} for k, v in sorted(self.seconds.items())}

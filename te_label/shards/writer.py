@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -40,7 +41,7 @@ def write_table_atomic(path: Path, table: pa.Table) -> Path:
     """Write ``table`` to ``path`` through a temporary file and a rename; never a partial file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}{TMP_SUFFIX}")
+    tmp = path.with_name(f".{path.name}.{socket.gethostname()}-{os.getpid()}{TMP_SUFFIX}")
     try:
         with tmp.open("wb") as fh:
             pq.write_table(table, fh, compression="zstd")

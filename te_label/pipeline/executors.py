@@ -1,0 +1,191 @@
+"""How frames get labelled: in this process, in a local process pool, or by Ray actors.
+
+Local execution streams frame keys through ``--workers`` processes and yields results in input
+order (so the shards are identical whatever the worker count), with a bounded number of frames
+in flight (memory stays bounded). Model stages get one device per worker when several devices
+are named (``--device cuda:0,cuda:1``). Ray runs whole shards on actors that load their models
+once and write their shard files themselves, with the same atomic rename and skip-if-present
+rule as a local run.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections import deque
+from concurrent.futures import Future, ProcessPoolExecutor
+from typing import Iterable, Iterator, Optional, Sequence
+
+from te_label.pipeline.config import RunConfig
+from te_label.pipeline.labeller import FrameResult, Worker
+from te_label.records import FrameKey
+
+_WORKER: Optional[Worker] = None
+
+
+def _init_worker(cfg: RunConfig, devices: "mp.Queue | None") -> None:
+    global _WORKER
+    device = devices.get() if devices is not None else None
+    _WORKER = Worker(cfg, device)
+
+
+def _label_in_worker(key: FrameKey) -> FrameResult:
+    assert _WORKER is not None, "worker not initialised"
+    return _WORKER.label(key)
+
+
+class Outcome:
+    """A frame's result, or the exception that stopped it (a unit failure, not a frame error)."""
+
+    __slots__ = ("key", "tag", "result", "error")
+
+    def __init__(self, key: FrameKey, tag: object, result: Optional[FrameResult], error: Optional[BaseException]) -> None:
+        self.key, self.tag, self.result, self.error = key, tag, result, error
+
+
+def devices_of(cfg: RunConfig) -> list[str]:
+    """Devices named for the model stages: ``cuda:0,cuda:1`` gives two; ``cpu`` none in particular."""
+    names = [d.strip() for d in (cfg.device or "").split(",") if d.strip()]
+    return [d for d in names if d != "cpu"]
+
+
+class LocalExecutor:
+    """Labels frames in order with ``workers`` processes (1: in this process)."""
+
+    def __init__(self, cfg: RunConfig, workers: int = 1, window_per_worker: int = 8) -> None:
+        self.cfg = cfg
+        devices = devices_of(cfg)
+        self.workers = max(1, workers, len(devices))
+        self.devices = devices
+        self.window = self.workers * window_per_worker
+        self._pool: Optional[ProcessPoolExecutor] = None
+        self._local: Optional[Worker] = None
+
+    def _start(self) -> None:
+        if self.workers == 1:
+            if self._local is None:
+                self._local = Worker(self.cfg, self.devices[0] if self.devices else None)
+            return
+        if self._pool is None:
+            ctx = mp.get_context("spawn")  # safe with threads (tqdm, torch) in the parent
+            queue = None
+            if self.devices:
+                queue = ctx.Queue()
+                for i in range(self.workers):
+                    queue.put(self.devices[i % len(self.devices)])
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker, initargs=(self.cfg, queue))
+
+    def imap(self, items: Iterable[tuple[object, FrameKey]]) -> Iterator[Outcome]:
+        """(tag, key) pairs in, outcomes out in the same order."""
+        self._start()
+        if self._local is not None:
+            for tag, key in items:
+                try:
+                    yield Outcome(key, tag, self._local.label(key), None)
+                except (KeyboardInterrupt, SystemExit):
+                    raise
+                except Exception as exc:  # a bug or an I/O failure: the unit fails, the run goes on
+                    yield Outcome(key, tag, None, exc)
+            return
+        assert self._pool is not None
+        pending: deque[tuple[object, FrameKey, Future]] = deque()
+        for tag, key in items:
+            pending.append((tag, key, self._pool.submit(_label_in_worker, key)))
+            if len(pending) >= self.window:
+                yield self._collect(*pending.popleft())
+        while pending:
+            yield self._collect(*pending.popleft())
+
+    def _collect(self, tag: object, key: FrameKey, fut: Future) -> Outcome:
+        try:
+            return Outcome(key, tag, fut.result(), None)
+        except Exception as exc:
+            return Outcome(key, tag, None, exc)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def reset(self) -> None:
+        """Drop a broken pool (a worker died) so the next call starts a fresh one."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+
+def run_shards_on_ray(cfg: RunConfig, plans: Sequence, write_unit, retries: int, log) -> list[dict]:
+    """Run shard plans on Ray actors; each actor writes its own shard. Returns per-unit results."""
+    import os
+
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+        from ray.util import ActorPool
+    except ImportError:
+        from te_label.errors import ConfigError
+
+        raise ConfigError("--executor ray needs Ray: pip install 'te-label[ray]'") from None
+
+    started_here = False
+    if not ray.is_initialized():
+        kwargs = {"include_dashboard": False, "log_to_driver": False}
+        if cfg.ray_address:
+            ray.init(address=cfg.ray_address, **kwargs)
+        else:
+            ray.init(num_cpus=max(1, cfg.workers), **kwargs)
+        started_here = True
+
+    @ray.remote
+    class ShardActor:
+        def __init__(self, cfg: RunConfig) -> None:
+            self.worker = Worker(cfg)  # models load once per actor
+
+        def process(self, plan) -> dict:
+            return write_unit(plan, (Outcome(k, plan, *_safe(self.worker, k)) for k in plan.keys))
+
+    def _submit(actor, plan):
+        return actor.process.remote(plan)
+
+    try:
+        actors = [ShardActor.remote(cfg) for _ in range(max(1, cfg.workers))]
+        results: list[dict] = []
+        todo = list(plans)
+        for attempt in range(retries + 1):
+            failed = []
+            pool = ActorPool(actors)
+            for plan, res in zip(todo, _ordered(pool, _submit, todo, ray)):
+                if isinstance(res, Exception):
+                    failed.append((plan, res))
+                else:
+                    results.append(res)
+            if not failed:
+                break
+            todo = [p for p, _ in failed]
+            if attempt < retries:
+                log(f"retrying {len(todo)} failed unit(s) (attempt {attempt + 2} of {retries + 1})")
+                actors = [ShardActor.remote(cfg) for _ in range(max(1, cfg.workers))]
+        else:
+            for plan, exc in failed:
+                results.append({"shard_id": plan.shard_id, "failed": f"{type(exc).__name__}: {exc}"})
+        return results
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def _safe(worker: Worker, key: FrameKey):
+    try:
+        return worker.label(key), None
+    except Exception as exc:
+        return None, exc
+
+
+def _ordered(pool, submit, plans, ray) -> Iterator:
+    """Results of ``pool.map`` with each failure returned as its exception instead of raised."""
+    for plan in plans:
+        pool.submit(submit, plan)
+    for _ in plans:
+        try:
+            yield pool.get_next()
+        except Exception as exc:  # RayTaskError / RayActorError
+            yield exc

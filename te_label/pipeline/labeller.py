@@ -1,0 +1,120 @@
+"""Label frames: one frame in, its record (and component rows, and stage timings) out.
+
+A ``Worker`` holds everything one process needs (opened sources, components); executors
+create one per process and feed it frame keys.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from te_label.datasets import DatasetAdapter
+from te_label.datasets.images import check_image
+from te_label.depth import DepthBackend
+from te_label.detect import BoxSource
+from te_label.errors import FrameError
+from te_label.lift import FusionParams, lift_frame
+from te_label.pipeline.components import COMPONENTS, FrameComponent, open_component
+from te_label.pipeline.config import RunConfig
+from te_label.pipeline.sources import open_sources
+from te_label.pipeline.timers import StageTimers
+from te_label.records import (
+    STATUS_ERROR,
+    STATUS_NO_ANNOTATION,
+    STATUS_OK,
+    CameraRef,
+    Frame,
+    FrameKey,
+    FrameRecord,
+)
+
+
+class FrameLabeller:
+    """Labels one frame at a time: load, boxes, image check, LiDAR, depth and lift."""
+
+    def __init__(self, adapter: DatasetAdapter, boxes: BoxSource, depth: DepthBackend, fusion: FusionParams, timers: StageTimers) -> None:
+        self.adapter, self.boxes, self.depth, self.fusion, self.timers = adapter, boxes, depth, fusion, timers
+
+    def __call__(self, key: FrameKey) -> FrameRecord:
+        return self.label(key)[0]
+
+    def label(self, key: FrameKey) -> tuple[FrameRecord, Optional[Frame]]:
+        """The frame's record, and the loaded frame (None when it could not be loaded)."""
+        frame: Optional[Frame] = None
+        try:
+            with self.timers("load"):
+                frame = self.adapter.load_frame(key)
+            with self.timers("boxes"):
+                detections = self.boxes.boxes_for(frame)
+            if detections is None:
+                return make_record(key, frame, STATUS_NO_ANNOTATION, None, ()), frame
+            with self.timers("image"):
+                for view in frame.cameras:
+                    check_image(view, key.frame_token)
+            points = None
+            if frame.lidar is not None:
+                with self.timers("lidar"):
+                    points = frame.lidar.load()
+            with self.timers("lift"):
+                tes = lift_frame(frame, detections, self.depth, self.fusion, points)
+            return make_record(key, frame, STATUS_OK, None, tuple(tes)), frame
+        except FrameError as exc:
+            return make_record(key, frame, STATUS_ERROR, str(exc), ()), frame
+
+
+def make_record(key: FrameKey, frame: Optional[Frame], status: str, error: Optional[str], tes: tuple) -> FrameRecord:
+    cameras: tuple[CameraRef, ...] = ()
+    lidar_path = lidar_ts = pose = None
+    if frame is not None:
+        cameras = tuple(CameraRef(v.name, v.image_relpath, v.timestamp_us) for v in frame.cameras)
+        if frame.lidar is not None:
+            lidar_path, lidar_ts = frame.lidar.relpath, frame.lidar.timestamp_us
+        if frame.cameras:
+            pose = tuple(float(x) for x in frame.cameras[0].world_SE3_ego.matrix.reshape(-1))
+    return FrameRecord(
+        dataset=key.dataset, log=key.log, scene=key.scene, scene_token=key.scene_token,
+        frame_token=key.frame_token, timestamp_us=key.timestamp_us, status=status, error=error,
+        cameras=cameras, lidar_path=lidar_path, lidar_timestamp_us=lidar_ts, world_SE3_ego=pose,
+        num_tes=len(tes), tes=tes,
+    )
+
+
+@dataclass
+class FrameResult:
+    record: FrameRecord
+    component_rows: dict[str, Any] = field(default_factory=dict)  # component name -> row (or None)
+    seconds: dict[str, float] = field(default_factory=dict)  # stage -> seconds spent on this frame
+
+
+def with_device(cfg: RunConfig, device: Optional[str]) -> RunConfig:
+    """The config with its model stages on ``device`` (one GPU per worker process)."""
+    if not device:
+        return cfg
+    return dataclasses.replace(cfg, detect=dataclasses.replace(cfg.detect, device=device),
+                               depth=dataclasses.replace(cfg.depth, device=device))
+
+
+def open_components(cfg: RunConfig) -> list[FrameComponent]:
+    return [open_component(stage) for stage in cfg.stages if stage in COMPONENTS]
+
+
+class Worker:
+    """Opened sources + components; labels frames one at a time."""
+
+    def __init__(self, cfg: RunConfig, device: Optional[str] = None) -> None:
+        cfg = with_device(cfg, device)
+        adapter, boxes, depth = open_sources(cfg)
+        self.components = open_components(cfg)
+        self.labeller = FrameLabeller(adapter, boxes, depth, FusionParams(**vars(cfg.fusion)), StageTimers())
+
+    def label(self, key: FrameKey) -> FrameResult:
+        timers = StageTimers()
+        self.labeller.timers = timers
+        record, frame = self.labeller.label(key)
+        rows = {}
+        for comp in self.components:
+            with timers(comp.name):
+                rows[comp.name] = comp.compute(frame, record)
+        return FrameResult(record, rows, dict(timers.seconds))
