@@ -1,25 +1,37 @@
-"""Image checks shared by the stages (a frame's image must exist, decode and match its camera)."""
+"""Image checks shared by the stages (a frame's image must exist, be readable and match its camera)."""
 
 from __future__ import annotations
+
+import os
 
 from PIL import Image, UnidentifiedImageError
 
 from te_label.errors import FrameError
 from te_label.records import CameraView
 
+_JPEG_EOI = b"\xff\xd9"
 
-def check_image(view: CameraView, frame_token: str) -> None:
-    """Raise FrameError unless the image exists, decodes, and has the calibrated size.
 
-    JPEGs are decoded in draft mode (1/8 scale), which reads every block and so detects
-    truncation, at a fraction of the cost of a full decode.
+def check_image(view: CameraView, frame_token: str, decode: bool = False) -> None:
+    """Raise FrameError unless the image exists, is readable, and has the calibrated size.
+
+    By default the header is parsed and a JPEG must end with its end-of-image marker (which
+    catches truncated files) — cheap, since stages that need pixels decode the image anyway.
+    ``decode=True`` decodes the whole image (JPEGs in draft mode, 1/8 scale).
     """
     path = view.image_path
     try:
         with Image.open(path) as im:
-            size = im.size
-            im.draft("RGB", (max(1, size[0] // 8), max(1, size[1] // 8)))
-            im.load()
+            size, fmt = im.size, im.format
+            if decode:
+                im.draft("RGB", (max(1, size[0] // 8), max(1, size[1] // 8)))
+                im.load()
+        if fmt == "JPEG" and not decode:
+            with open(path, "rb") as fh:
+                fh.seek(max(0, os.path.getsize(path) - 64))
+                tail = fh.read()
+            if _JPEG_EOI not in tail:
+                raise OSError("JPEG is truncated (no end-of-image marker)")
     except FileNotFoundError:
         raise FrameError(frame_token, f"{view.name} image is missing", path, "image") from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:

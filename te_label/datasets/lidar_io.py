@@ -37,7 +37,10 @@ def load_nuscenes_bin(path: Path, frame_token: str) -> np.ndarray:
 
 
 def check_points(points: np.ndarray, frame_token: str, path: Path) -> np.ndarray:
-    bad = ~np.all(np.isfinite(points[:, :3]), axis=1)
+    xyz = points[:, :3]
+    if np.isfinite(xyz.sum(dtype=np.float64)):  # fast path: NaN and inf propagate through the sum
+        return points
+    bad = ~np.all(np.isfinite(xyz), axis=1)
     if bad.any():
         first = int(np.argmax(bad))
         raise FrameError(

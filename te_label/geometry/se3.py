@@ -91,6 +91,17 @@ class SE3:
         object.__setattr__(self, "translation", t)
 
     @classmethod
+    def _trusted(cls, rotation: np.ndarray, translation: np.ndarray) -> "SE3":
+        """An SE3 from parts known to be valid (products and inverses of valid transforms)."""
+        obj = object.__new__(cls)
+        r, t = np.asarray(rotation, dtype=np.float64), np.asarray(translation, dtype=np.float64)
+        r.setflags(write=False)
+        t.setflags(write=False)
+        object.__setattr__(obj, "rotation", r)
+        object.__setattr__(obj, "translation", t)
+        return obj
+
+    @classmethod
     def identity(cls) -> "SE3":
         return cls(np.eye(3), np.zeros(3))
 
@@ -116,11 +127,11 @@ class SE3:
 
     def inverse(self) -> "SE3":
         r_t = self.rotation.T
-        return SE3(r_t, -r_t @ self.translation)
+        return SE3._trusted(r_t.copy(), -r_t @ self.translation)
 
     def compose(self, right: "SE3") -> "SE3":
         """``self ∘ right``: with self = a_SE3_b and right = b_SE3_c, returns a_SE3_c."""
-        return SE3(self.rotation @ right.rotation, self.rotation @ right.translation + self.translation)
+        return SE3._trusted(self.rotation @ right.rotation, self.rotation @ right.translation + self.translation)
 
     def transform_points(self, points_src: np.ndarray) -> np.ndarray:
         """Map an (N, 3) array of points from ``src`` to ``target``."""

@@ -11,6 +11,8 @@ rule as a local run.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import sys
 from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Iterable, Iterator, Optional, Sequence
@@ -22,8 +24,23 @@ from te_label.records import FrameKey
 _WORKER: Optional[Worker] = None
 
 
+def _single_threaded_math() -> None:
+    """One BLAS/OpenMP thread per worker process: N workers on N cores, not N x N threads."""
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:
+        pass
+
+
+def _init_forked() -> None:
+    _single_threaded_math()
+
+
 def _init_worker(cfg: RunConfig, devices: "mp.Queue | None") -> None:
     global _WORKER
+    _single_threaded_math()
     device = devices.get() if devices is not None else None
     _WORKER = Worker(cfg, device)
 
@@ -40,6 +57,14 @@ class Outcome:
 
     def __init__(self, key: FrameKey, tag: object, result: Optional[FrameResult], error: Optional[BaseException]) -> None:
         self.key, self.tag, self.result, self.error = key, tag, result, error
+
+
+MODEL_FREE_DEPTH = ("size-prior", "none")
+
+
+def _model_free(cfg: RunConfig) -> bool:
+    """True when no stage loads a neural network (forking the parent is then safe and fast)."""
+    return cfg.box_source != "detector" and cfg.depth.backend in MODEL_FREE_DEPTH and os.name == "posix"
 
 
 def devices_of(cfg: RunConfig) -> list[str]:
@@ -66,7 +91,15 @@ class LocalExecutor:
                 self._local = Worker(self.cfg, self.devices[0] if self.devices else None)
             return
         if self._pool is None:
-            ctx = mp.get_context("spawn")  # safe with threads (tqdm, torch) in the parent
+            global _WORKER
+            if not self.devices and _model_free(self.cfg):
+                # No model in the parent: build the worker once here (tables read once) and fork it.
+                _WORKER = Worker(self.cfg)
+                if "torch" not in sys.modules:
+                    self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("fork"), initializer=_init_forked)
+                    return
+                _WORKER = None  # something loaded torch: forking it is not safe, spawn instead
+            ctx = mp.get_context("spawn")  # safe with threads and CUDA in the parent
             queue = None
             if self.devices:
                 queue = ctx.Queue()
@@ -115,8 +148,6 @@ class LocalExecutor:
 
 def run_shards_on_ray(cfg: RunConfig, plans: Sequence, write_unit, retries: int, log) -> list[dict]:
     """Run shard plans on Ray actors; each actor writes its own shard. Returns per-unit results."""
-    import os
-
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     try:
         import ray

@@ -20,6 +20,7 @@ from te_label.pipeline.components import COMPONENTS, FrameComponent, open_compon
 from te_label.pipeline.config import RunConfig
 from te_label.pipeline.sources import open_sources
 from te_label.pipeline.timers import StageTimers
+from te_label.records.arrow import to_row
 from te_label.records import (
     STATUS_ERROR,
     STATUS_NO_ANNOTATION,
@@ -83,8 +84,13 @@ def make_record(key: FrameKey, frame: Optional[Frame], status: str, error: Optio
 
 @dataclass
 class FrameResult:
-    record: FrameRecord
-    component_rows: dict[str, Any] = field(default_factory=dict)  # component name -> row (or None)
+    """A labelled frame as it travels back from a worker: plain rows, cheap to pickle."""
+
+    frame_token: str
+    status: str
+    error: Optional[str]
+    row: dict  # the FrameRecord as ``to_row`` gives it
+    component_rows: dict[str, Optional[dict]] = field(default_factory=dict)  # component name -> row (or None)
     seconds: dict[str, float] = field(default_factory=dict)  # stage -> seconds spent on this frame
 
 
@@ -116,5 +122,8 @@ class Worker:
         rows = {}
         for comp in self.components:
             with timers(comp.name):
-                rows[comp.name] = comp.compute(frame, record)
-        return FrameResult(record, rows, dict(timers.seconds))
+                row = comp.compute(frame, record)
+                rows[comp.name] = None if row is None else to_row(row)
+        with timers("rows"):
+            row = to_row(record)
+        return FrameResult(record.frame_token, record.status, record.error, row, rows, dict(timers.seconds))

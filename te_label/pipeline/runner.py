@@ -35,7 +35,8 @@ from te_label.pipeline.timers import StageTimers
 from te_label.records import STATUS_ERROR, FrameKey
 from te_label.records.arrow import schema_of
 from te_label.shards.reader import SHARD_DIR, read_shard_metadata
-from te_label.shards.writer import TMP_SUFFIX, write_records, write_shard
+from te_label.shards.schema import FRAME_SCHEMA
+from te_label.shards.writer import TMP_SUFFIX, write_rows
 
 
 class UnitsFailedError(TELabelError):
@@ -160,17 +161,17 @@ class UnitWriter:
         path = self.out / SHARD_DIR / plan.file_name
         if path.exists():  # another worker (or an earlier run) finished it
             return {"shard_id": plan.shard_id, "skipped": True, "frames": 0, "seconds": {}}
-        records, rows = [], {c.name: [] for c in self.components}
+        frame_rows, rows = [], {c.name: [] for c in self.components}
         timers = StageTimers()
         for o in outcomes:
             if o.error is not None:
                 raise o.error
             r = o.result
-            if r.record.status == STATUS_ERROR:
+            if r.status == STATUS_ERROR:
                 if self.cfg.strict:
-                    raise StrictModeError(f"--strict: {r.record.error}")
-                self.log(f"error: {r.record.error}")
-            records.append(r.record)
+                    raise StrictModeError(f"--strict: {r.error}")
+                self.log(f"error: {r.error}")
+            frame_rows.append(r.row)
             for name, row in r.component_rows.items():
                 if row is not None:
                     rows[name].append(row)
@@ -178,11 +179,11 @@ class UnitWriter:
             on_frame()
         t0 = time.perf_counter()
         for comp in self.components:
-            write_records(self.out / comp.name / plan.file_name, rows[comp.name], schema_of(comp.record_type),
-                          self.config_hash, plan.shard_id, self.meta, comp.schema_version)
-        write_shard(path, records, self.config_hash, plan.shard_id, self.meta)
+            write_rows(self.out / comp.name / plan.file_name, rows[comp.name], schema_of(comp.record_type),
+                       self.config_hash, plan.shard_id, self.meta, comp.schema_version)
+        write_rows(path, frame_rows, FRAME_SCHEMA, self.config_hash, plan.shard_id, self.meta)
         timers.add({"write": time.perf_counter() - t0})
-        return {"shard_id": plan.shard_id, "skipped": False, "frames": len(records), "seconds": dict(timers.seconds)}
+        return {"shard_id": plan.shard_id, "skipped": False, "frames": len(frame_rows), "seconds": dict(timers.seconds)}
 
 
 def _group_by_plan(outcomes: Iterable[Outcome], plans: Sequence[ShardPlan]) -> Iterable[tuple[ShardPlan, list[Outcome]]]:

@@ -1,6 +1,6 @@
 """Derive Arrow schemas from the frozen record dataclasses, and convert records to rows.
 
-Type mapping: int -> int64, float -> float64, str -> string, bool -> bool,
+Type mapping: int -> int64, float -> float64, ``Float32`` -> float32, str -> string, bool -> bool,
 ``tuple[float, float, float]`` -> fixed_size_list<float64>[3], ``tuple[X, ...]`` -> list<X>,
 a nested dataclass -> struct, ``Optional[X]`` -> nullable X (every other field is non-null).
 """
@@ -8,12 +8,18 @@ a nested dataclass -> struct, ``Optional[X]`` -> nullable X (every other field i
 from __future__ import annotations
 
 import dataclasses
+import functools
 import types
 from typing import Any, Union, get_args, get_origin, get_type_hints
 
 import pyarrow as pa
 
-_SCALARS = {int: pa.int64(), float: pa.float64(), str: pa.string(), bool: pa.bool_()}
+
+class Float32(float):
+    """Annotation marker: a float stored as float32 (e.g. sentence embeddings); values are plain floats."""
+
+
+_SCALARS = {int: pa.int64(), float: pa.float64(), Float32: pa.float32(), str: pa.string(), bool: pa.bool_()}
 
 
 def _unwrap_optional(tp: Any) -> tuple[Any, bool]:
@@ -54,12 +60,23 @@ def schema_of(cls: type, metadata: dict[str, str] | None = None) -> pa.Schema:
     return pa.schema(schema_fields(cls), metadata=metadata)
 
 
+@functools.lru_cache(maxsize=None)
+def _field_names(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
+_PLAIN = (str, int, float, bool, type(None))
+
+
 def to_row(record: Any) -> Any:
     """A record as nested plain Python values (dicts, lists) for ``pa.Table.from_pylist``."""
-    if dataclasses.is_dataclass(record):
-        return {f.name: to_row(getattr(record, f.name)) for f in dataclasses.fields(record)}
+    if isinstance(record, _PLAIN):
+        return record
     if isinstance(record, (tuple, list)):
-        return [to_row(v) for v in record]
+        return [v if isinstance(v, _PLAIN) else to_row(v) for v in record]
+    cls = type(record)
+    if dataclasses.is_dataclass(cls):
+        return {name: to_row(getattr(record, name)) for name in _field_names(cls)}
     return record
 
 
@@ -107,4 +124,4 @@ def schema_to_json(schema: pa.Schema) -> dict:
     return {"fields": [describe(f) for f in schema]}
 
 
-__all__ = ["arrow_type", "schema_of", "to_row", "from_row", "schema_to_json"]
+__all__ = ["Float32", "arrow_type", "schema_of", "to_row", "from_row", "schema_to_json"]

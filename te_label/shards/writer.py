@@ -64,8 +64,15 @@ def write_table_atomic(path: Path, table: pa.Table) -> Path:
 
 def write_records(path: Path, records: Sequence[object], schema: pa.Schema, config_hash: str, shard_id: str,
                   extra_metadata: Mapping[str, object] | None = None, schema_version: str = SCHEMA_VERSION) -> Path:
-    meta = shard_metadata(config_hash, shard_id, extra_metadata, schema_version)
-    return write_table_atomic(path, records_table(records, schema, meta))
+    return write_rows(path, [to_row(r) for r in records], schema, config_hash, shard_id, extra_metadata, schema_version)
+
+
+def write_rows(path: Path, rows: Sequence[dict], schema: pa.Schema, config_hash: str, shard_id: str,
+               extra_metadata: Mapping[str, object] | None = None, schema_version: str = SCHEMA_VERSION) -> Path:
+    """Rows already converted with ``to_row`` (e.g. in a worker process), written atomically."""
+    table = pa.Table.from_pylist(list(rows), schema=schema).replace_schema_metadata(
+        shard_metadata(config_hash, shard_id, extra_metadata, schema_version))
+    return write_table_atomic(path, table)
 
 
 def write_shard(path: Path, records: Sequence[FrameRecord], config_hash: str, shard_id: str, extra_metadata: Mapping[str, object] | None = None) -> Path:
