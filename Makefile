@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.te-label-installed
 
-.PHONY: test demo env schemas clean
+.PHONY: test demo env schemas clean bench-lift
 
 $(STAMP): pyproject.toml constraints.txt scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV)
@@ -19,6 +19,10 @@ demo: $(STAMP)
 
 schemas: $(STAMP)
 	$(VENV)/bin/te-label schema schemas
+
+# lift throughput against a plain per-box reference (not part of `make test`); JSON in bench_out/
+bench-lift: $(STAMP)
+	$(PY) benchmarks/bench_lift.py --json bench_out/bench_lift.json
 
 clean:
 	rm -rf demo_out .pytest_cache

@@ -21,6 +21,19 @@ def _split(values: Optional[List[str]]) -> Optional[tuple[str, ...]]:
     return tuple(out)
 
 
+def _selection(scene: Optional[List[str]], log: Optional[List[str]], tokens: Optional[Path]) -> Optional[tuple[str, ...]]:
+    """``--scene``, ``--log`` and the ``--tokens`` file's tokens as one ``scenes`` selection (entries OR-ed).
+
+    The NAVSIM adapter matches each entry against log names, scene names/tokens and frame tokens.
+    """
+    entries = list(_split(scene) or ()) + list(_split(log) or ())
+    if tokens is not None:
+        from te_label.datasets.navsim import read_token_file
+
+        entries.extend(read_token_file(tokens))
+    return tuple(dict.fromkeys(entries)) or None
+
+
 def _label_command(command_stages: tuple[str, ...]) -> Callable:
     def command(
         out: Path = typer.Option(None, "--out", "-o", help="Output run folder (shards/, run.json)."),
@@ -32,8 +45,19 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
         boxes: Optional[Path] = typer.Option(None, "--boxes", help="Boxes file (.jsonl/.json/.parquet) to lift instead of OpenLane-V2."),
         camera: Optional[List[str]] = typer.Option(None, "--camera", help="Camera(s) to label; repeat or comma-separate (default CAM_FRONT)."),
         scene: Optional[List[str]] = typer.Option(None, "--scene", help="Only these scenes (names); repeat or comma-separate."),
+        log: Optional[List[str]] = typer.Option(None, "--log", help="NAVSIM: only these logs (pickle names); repeat or comma-separate."),
+        tokens: Optional[Path] = typer.Option(None, "--tokens", help="NAVSIM: only the frames of this token-list file (one token per line)."),
         limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N frames."),
-        depth_backend: Optional[str] = typer.Option(None, "--depth-backend", help="Monocular reference depth backend (size-prior)."),
+        depth_backend: Optional[str] = typer.Option(
+            None, "--depth-backend",
+            help="Monocular reference depth: size-prior, depth-anything, ultralytics-depth, unidepth, none (LiDAR only)."),
+        depth_model: Optional[str] = typer.Option(
+            None, "--depth-model", help="Depth network: a local folder / weights file, or a hub id you name."),
+        depth_device: Optional[str] = typer.Option(None, "--depth-device", help="Depth network device: cpu, cuda, cuda:N, auto."),
+        depth_cache: Optional[Path] = typer.Option(
+            None, "--depth-cache", help="Cache dense depth maps here (float16) so re-lifting skips the network."),
+        fusion: Optional[str] = typer.Option(
+            None, "--fusion", help="Fusion rule: reference (default), lidar-cluster, lidar-median, mono."),
         frames_per_shard: Optional[int] = typer.Option(None, "--frames-per-shard", help="Frames per Parquet shard (default 500)."),
         stages: Optional[str] = typer.Option(None, "--stages", help="Stages to chain, comma-separated (e.g. detect,lift,topo)."),
         workers: Optional[int] = typer.Option(None, "--workers", "-j", help="Worker processes for the CPU stages (Ray: actors)."),
@@ -60,9 +84,11 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "boxes": str(boxes) if boxes else None,
                 "box_source": "boxes" if boxes else ("openlanev2" if openlanev2 else None),
                 "cameras": _split(camera),
-                "scenes": _split(scene),
+                "scenes": _selection(scene, log, tokens),
                 "limit": limit,
-                "depth": {"backend": depth_backend},
+                "depth": {"backend": depth_backend, "model": depth_model, "device": depth_device,
+                          "cache_dir": str(depth_cache) if depth_cache else None},
+                "fusion": {"method": fusion},
                 "frames_per_shard": frames_per_shard,
                 "stages": _split([stages]) if stages else None,
                 "workers": workers,
@@ -76,6 +102,10 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "progress": None if progress else False,
             }
             cfg = load_config(pipeline, overrides)
+            if (log or tokens) and cfg.dataset != "navsim":
+                from te_label.errors import ConfigError
+
+                raise ConfigError(f"--log and --tokens select NAVSIM logs and frames; dataset {cfg.dataset} selects with --scene")
             if command_stages != ("run",):  # `te-label lift`: just that stage
                 cfg = dataclasses.replace(cfg, stages=command_stages)
             summary = run(cfg)

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Optional
+from typing import List, Optional
 
 import typer
 
 from te_label import __version__
-from te_label.cli import app, guard
+from te_label.cli import app, echo_err, guard
 
 
 @app.command("sample")
@@ -59,19 +59,43 @@ def inspect_cmd(
 
 @app.command("eval-3d")
 def eval3d_cmd(
-    run_dir: Path = typer.Argument(..., help="A run folder with shards."),
+    run_dirs: List[Path] = typer.Argument(..., help="Run folder(s) with shards; several are compared (labelled by fusion method)."),
     truth: Path = typer.Option(..., "--truth", help="Truth table (e.g. the sample's truth.parquet)."),
+    fusion: Optional[List[str]] = typer.Option(
+        None, "--fusion",
+        help="Compare fusion methods (comma-separated, e.g. reference,lidar-cluster,lidar-median,mono): the run is re-lifted "
+             "with each under RUN/fusion/<method>/ (resumable; with a depth cache the network does not run again)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON here."),
+    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a PNG plot of the error against range here."),
 ) -> None:
-    """3D center error of lifted elements against ground truth (median / p90, by source, kind, range)."""
+    """3D center error of lifted elements against ground truth (median / p90, by source, kind, range; per fusion method)."""
 
     def go() -> int:
-        from te_label.evaluation.lift3d import evaluate, format_report
+        from te_label.errors import ConfigError
+        from te_label.evaluation.lift3d import (
+            compare, comparison_json, evaluate, format_comparison, format_report, fusion_variants, labelled_runs,
+            plot_error_vs_range,
+        )
 
-        report = evaluate(run_dir, truth)
-        typer.echo(format_report(report))
+        methods = [m.strip() for v in (fusion or []) for m in v.split(",") if m.strip()]
+        if methods and len(run_dirs) != 1:
+            raise ConfigError("--fusion re-lifts one run with each method: give exactly one run folder")
+        if len(run_dirs) == 1 and not methods and not plot:
+            report = evaluate(run_dirs[0], truth)
+            typer.echo(format_report(report))
+            if json_out:
+                json_out.write_text(json.dumps(report, indent=2) + "\n")
+            return 0
+        runs = fusion_variants(run_dirs[0], methods, log=echo_err) if methods else labelled_runs(run_dirs)
+        result = compare(runs, truth)
+        if len(runs) == 1:
+            typer.echo(format_report(next(iter(result["runs"].values()))["report"]))
+        else:
+            typer.echo(format_comparison(result))
         if json_out:
-            json_out.write_text(json.dumps(report, indent=2) + "\n")
+            json_out.write_text(json.dumps(comparison_json(result), indent=2) + "\n")
+        if plot:
+            typer.echo(f"plot: {plot_error_vs_range(result, plot)}")
         return 0
 
     guard(go)

@@ -1,22 +1,34 @@
-"""3D center error of lifted traffic elements against a truth table.
+"""3D center error of lifted traffic elements against a truth table, and fusion-method comparisons.
 
 Truth: a Parquet table with ``frame_token``, ``te_id``, ``center_ego_m`` (ego frame at camera
-time) and ``depth_m`` (camera z), e.g. the built-in sample's ``truth.parquet``. Elements are
-matched by (frame_token, te_id).
+time) and ``depth_m`` (camera z), e.g. the built-in sample's ``truth.parquet``; optional columns
+``has_background_points`` (the box holds points of a surface behind the element) add a group.
+Elements are matched by (frame_token, te_id). Range is the truth center's distance from the ego
+origin. Groups: depth source, class kind, range bin (0-15, 15-30, 30-60, 60+ m).
+
+Comparisons (``compare``): several runs (each labelled by its fusion method, from the shard
+metadata) or one run re-lifted with each method of a list (``fusion_variants``: the run's own
+configuration with only ``fusion.method`` changed, written under ``RUN/fusion/<method>/``; with a
+dense depth backend and ``depth.cache_dir`` set the network does not run again). Output: a table,
+a JSON report, and a PNG plot of the error against range per method (``plot_error_vs_range``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Mapping, Optional, Sequence
 
 import numpy as np
 import pyarrow.parquet as pq
 
-from te_label.shards.reader import shard_files
+from te_label.errors import ConfigError, OutputError
+from te_label.shards.reader import read_shard_metadata, shard_files
 
 RANGE_BINS_M = ((0.0, 15.0), (15.0, 30.0), (30.0, 60.0), (60.0, float("inf")))
+FUSION_DIR = "fusion"
 
 
 @dataclass(frozen=True)
@@ -28,20 +40,43 @@ class Matched:
     error_m: float
     rel_depth_error: float
     range_m: float
+    has_background_points: Optional[bool] = None
+
+
+def range_bin_name(lo: float, hi: float) -> str:
+    return f"{lo:.0f}-{hi:.0f}m" if hi != float("inf") else f"{lo:.0f}m+"
 
 
 def match_truth(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple[list[Matched], int, int]:
     """Matched elements, the number of truth elements in labelled frames, and unmatched predictions."""
-    truth = pq.read_table(truth_path, columns=["frame_token", "te_id", "center_ego_m", "depth_m"]).to_pylist()
+    matched, n_truth, unmatched, _ = _match(shards, truth_path)
+    return matched, n_truth, unmatched
+
+
+def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple[list[Matched], int, int, int]:
+    truth_file = Path(truth_path)
+    if not truth_file.is_file():
+        raise ConfigError(f"truth table does not exist: {truth_file}")
+    names = set(pq.read_schema(truth_file).names)
+    missing = {"frame_token", "te_id", "center_ego_m", "depth_m"} - names
+    if missing:
+        raise ConfigError(f"truth table {truth_file} lacks column(s) {sorted(missing)}")
+    cols = ["frame_token", "te_id", "center_ego_m", "depth_m"] + (["has_background_points"] if "has_background_points" in names else [])
+    truth = pq.read_table(truth_file, columns=cols).to_pylist()
     by_key = {(t["frame_token"], str(t["te_id"])): t for t in truth}
+    files = shard_files(shards)
+    if not files:
+        raise OutputError(f"no shards in {shards}")
     matched: list[Matched] = []
     labelled_frames: set[str] = set()
-    unmatched = 0
-    for f in shard_files(shards):
-        for row in pq.read_table(f, columns=["frame_token", "status", "tes"]).to_pylist():
+    unmatched = unlifted = 0
+    for f in files:
+        shard_cols = ["frame_token", "status", "tes"] + (["unlifted"] if "unlifted" in pq.read_schema(f).names else [])
+        for row in pq.read_table(f, columns=shard_cols).to_pylist():
             if row["status"] != "ok":
                 continue
             labelled_frames.add(row["frame_token"])
+            unlifted += len(row.get("unlifted") or ())
             for te in row["tes"]:
                 t = by_key.get((row["frame_token"], te["te_id"]))
                 if t is None:
@@ -50,10 +85,11 @@ def match_truth(shards: str | Path | Sequence[Path], truth_path: str | Path) -> 
                 p, q = np.asarray(te["center_ego_m"]), np.asarray(t["center_ego_m"])
                 matched.append(
                     Matched(row["frame_token"], te["te_id"], te["kind"], te["depth_source"], float(np.linalg.norm(p - q)),
-                            abs(te["depth_m"] - t["depth_m"]) / t["depth_m"], float(np.linalg.norm(q)))
+                            abs(te["depth_m"] - t["depth_m"]) / t["depth_m"], float(np.linalg.norm(q)),
+                            t.get("has_background_points"))
                 )
     n_truth = sum(1 for t in truth if t["frame_token"] in labelled_frames)
-    return matched, n_truth, unmatched
+    return matched, n_truth, unmatched, unlifted
 
 
 def _stats(items: list[Matched]) -> dict:
@@ -70,36 +106,193 @@ def _stats(items: list[Matched]) -> dict:
     }
 
 
-def evaluate(shards: str | Path | Sequence[Path], truth_path: str | Path) -> dict:
-    matched, n_truth, unmatched = match_truth(shards, truth_path)
+def report_of(matched: list[Matched], n_truth: int, unmatched: int, unlifted: int = 0) -> dict:
     report = {
         "truth_elements": n_truth,
         "matched": len(matched),
         "unmatched_predictions": unmatched,
+        "unlifted": unlifted,
         "overall": _stats(matched),
         "by_depth_source": {s: _stats([m for m in matched if m.depth_source == s]) for s in sorted({m.depth_source for m in matched})},
         "by_kind": {k: _stats([m for m in matched if m.kind == k]) for k in sorted({m.kind for m in matched})},
         "by_range": {},
     }
     for lo, hi in RANGE_BINS_M:
-        name = f"{lo:.0f}-{hi:.0f}m" if hi != float("inf") else f"{lo:.0f}m+"
-        report["by_range"][name] = _stats([m for m in matched if lo <= m.range_m < hi])
+        report["by_range"][range_bin_name(lo, hi)] = _stats([m for m in matched if lo <= m.range_m < hi])
+    if any(m.has_background_points is not None for m in matched):
+        report["by_background_points"] = {
+            "with": _stats([m for m in matched if m.has_background_points]),
+            "without": _stats([m for m in matched if m.has_background_points is False]),
+        }
     return report
 
 
+def evaluate(shards: str | Path | Sequence[Path], truth_path: str | Path) -> dict:
+    matched, n_truth, unmatched, unlifted = _match(shards, truth_path)
+    return report_of(matched, n_truth, unmatched, unlifted)
+
+
+def _row(name: str, s: dict, width: int = 22) -> str:
+    if not s.get("n"):
+        return f"{name:<{width}}{0:>6}"
+    return (f"{name:<{width}}{s['n']:>6}{s['median_error_m']:>11.3f}{s['p90_error_m']:>9.3f}"
+            f"{100 * s['median_rel_depth_error']:>10.1f}%{100 * s['p90_rel_depth_error']:>10.1f}%")
+
+
 def format_report(report: dict) -> str:
-    lines = [f"matched {report['matched']} of {report['truth_elements']} truth elements ({report['unmatched_predictions']} predictions unmatched)"]
-    header = f"{'group':<22}{'n':>6}{'median m':>11}{'p90 m':>9}{'med rel z':>11}{'p90 rel z':>11}"
-    lines.append(header)
-
-    def row(name: str, s: dict) -> str:
-        if not s.get("n"):
-            return f"{name:<22}{0:>6}"
-        return (f"{name:<22}{s['n']:>6}{s['median_error_m']:>11.3f}{s['p90_error_m']:>9.3f}"
-                f"{100 * s['median_rel_depth_error']:>10.1f}%{100 * s['p90_rel_depth_error']:>10.1f}%")
-
-    lines.append(row("all", report["overall"]))
-    for group in ("by_depth_source", "by_kind", "by_range"):
-        for k, s in report[group].items():
-            lines.append(row(f"{group[3:]}={k}", s))
+    head = f"matched {report['matched']} of {report['truth_elements']} truth elements ({report['unmatched_predictions']} predictions unmatched"
+    head += f", {report['unlifted']} boxes unlifted)" if report.get("unlifted") else ")"
+    lines = [head, f"{'group':<22}{'n':>6}{'median m':>11}{'p90 m':>9}{'med rel z':>11}{'p90 rel z':>11}"]
+    lines.append(_row("all", report["overall"]))
+    for group in ("by_depth_source", "by_kind", "by_range", "by_background_points"):
+        for k, s in report.get(group, {}).items():
+            lines.append(_row(f"{group[3:]}={k}", s))
     return "\n".join(lines)
+
+
+# -- comparisons ---------------------------------------------------------------------------------
+
+def run_label(run_dir: Path) -> tuple[str, str]:
+    """(fusion method, depth backend) of a run, from its first shard's metadata."""
+    files = shard_files(run_dir)
+    if not files:
+        raise OutputError(f"no shards in {run_dir}")
+    meta = read_shard_metadata(files[0])
+    try:
+        cfg = json.loads(meta.get("config", "{}"))  # the run's hashed configuration
+    except ValueError:
+        cfg = {}
+    return cfg.get("fusion", {}).get("method", "?"), cfg.get("depth", {}).get("backend", "?")
+
+
+def fusion_variants(run_dir: str | Path, methods: Sequence[str], log: Callable[[str], None] = lambda m: None) -> dict[str, Path]:
+    """Method -> run folder: the run itself for its own method, else a re-lift under RUN/fusion/<method>/ (resumable)."""
+    from te_label.lift.fuse import FUSION_METHODS
+    from te_label.pipeline.config import RunConfig, load_config
+    from te_label.pipeline.runner import run
+
+    run_dir = Path(run_dir)
+    unknown = [m for m in methods if m not in FUSION_METHODS]
+    if unknown:
+        raise ConfigError(f"unknown fusion method(s) {unknown} (known: {sorted(FUSION_METHODS)})")
+    config_file = run_dir / "config.json"
+    if not config_file.is_file():
+        raise ConfigError(f"{run_dir} has no config.json, so it cannot be re-lifted with other fusion methods; "
+                          "give several run folders instead")
+    try:
+        values = json.loads(config_file.read_text())["config"]
+    except (ValueError, KeyError) as exc:
+        raise ConfigError(f"{config_file} cannot be read: {exc}") from None
+    base: RunConfig = load_config(None, values)
+    out: dict[str, Path] = {}
+    for m in methods:
+        if m == base.fusion.method:
+            out[m] = run_dir
+            continue
+        target = run_dir / FUSION_DIR / m
+        cfg = dataclasses.replace(base, out=str(target), fusion=dataclasses.replace(base.fusion, method=m), force=False,
+                                  progress=False).validate()
+        log(f"lifting {run_dir} with fusion method {m} into {target}")
+        run(cfg, log=log)
+        out[m] = target
+    return out
+
+
+def compare(runs: Mapping[str, str | Path], truth_path: str | Path) -> dict:
+    """One report per labelled run, plus the matched elements for plotting (not in the JSON)."""
+    result: dict = {"truth": str(truth_path), "runs": {}}
+    for label, path in runs.items():
+        matched, n_truth, unmatched, unlifted = _match(path, truth_path)
+        method, backend = run_label(Path(path))
+        result["runs"][label] = {"path": str(path), "fusion": method, "depth_backend": backend,
+                                 "report": report_of(matched, n_truth, unmatched, unlifted), "_matched": matched}
+    return result
+
+
+def labelled_runs(run_dirs: Sequence[str | Path]) -> dict[str, Path]:
+    """Label each run by its fusion method (and the folder name when two share one)."""
+    labels = [run_label(Path(p))[0] for p in run_dirs]
+    out = {}
+    for p, lab in zip(run_dirs, labels):
+        name = lab if labels.count(lab) == 1 else f"{lab} ({Path(p).name})"
+        out[name] = Path(p)
+    return out
+
+
+def comparison_json(result: dict) -> dict:
+    return {"truth": result["truth"], "runs": {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")}
+                                               for k, v in result["runs"].items()}}
+
+
+def format_comparison(result: dict) -> str:
+    bins = [range_bin_name(lo, hi) for lo, hi in RANGE_BINS_M]
+    width = max([len("method")] + [len(k) for k in result["runs"]]) + 2
+    head = f"{'method':<{width}}{'n':>5}{'lidar':>7}{'median m':>10}{'p90 m':>8}{'med rel z':>11}" + "".join(f"{'med ' + b:>13}" for b in bins)
+    has_bg = any("by_background_points" in r["report"] for r in result["runs"].values())
+    if has_bg:
+        head += f"{'med bg-pts':>12}"
+    lines = [f"3D center error against {result['truth']} (median error per range bin in m)", head]
+    for label, r in result["runs"].items():
+        rep = r["report"]
+        s = rep["overall"]
+        lidar = rep["by_depth_source"].get("lidar", {}).get("n", 0)
+        if not s.get("n"):
+            lines.append(f"{label:<{width}}{0:>5}")
+            continue
+        line = (f"{label:<{width}}{s['n']:>5}{lidar:>7}{s['median_error_m']:>10.3f}{s['p90_error_m']:>8.3f}"
+                f"{100 * s['median_rel_depth_error']:>10.1f}%")
+        for b in bins:
+            bs = rep["by_range"][b]
+            line += f"{bs['median_error_m']:>13.3f}" if bs.get("n") else f"{'-':>13}"
+        if has_bg:
+            bg = rep.get("by_background_points", {}).get("with", {})
+            line += f"{bg['median_error_m']:>12.3f}" if bg.get("n") else f"{'-':>12}"
+        lines.append(line)
+    for label, r in result["runs"].items():
+        rep = r["report"]
+        if rep["matched"] != rep["truth_elements"] or rep.get("unlifted"):
+            lines.append(f"{label}: matched {rep['matched']} of {rep['truth_elements']} truth elements, {rep.get('unlifted', 0)} unlifted")
+    return "\n".join(lines)
+
+
+def plot_error_vs_range(result: dict, path: str | Path) -> Path:
+    """PNG: per method, the elements' 3D error against range (points) and the median per range bin (line)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        raise ConfigError(f"the error-vs-range plot needs matplotlib (pip install matplotlib): {exc}") from None
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 5), dpi=100)
+    floor = 1e-3
+    edges = [lo for lo, _ in RANGE_BINS_M]
+    for i, (label, r) in enumerate(result["runs"].items()):
+        matched = r.get("_matched") or []
+        color = f"C{i % 10}"
+        if not matched:
+            continue
+        rng = np.array([m.range_m for m in matched])
+        err = np.maximum(np.array([m.error_m for m in matched]), floor)
+        ax.scatter(rng, err, s=10, alpha=0.35, color=color)
+        centers, medians = [], []
+        for lo, hi in RANGE_BINS_M:
+            sel = (rng >= lo) & (rng < hi)
+            if sel.any():
+                centers.append(float(np.median(rng[sel])))
+                medians.append(float(np.median(err[sel])))
+        ax.plot(centers, medians, "-o", color=color, label=f"{label} (median per bin)")
+    for e in edges[1:]:
+        ax.axvline(e, color="0.85", lw=0.8, zorder=0)
+    ax.set_yscale("log")
+    ax.set_xlabel("range of the true center from the ego (m)")
+    ax.set_ylabel(f"3D center error (m, floored at {floor:g})")
+    ax.set_title("Lifted TE center error against range")
+    ax.legend(fontsize=8)
+    ax.grid(True, which="major", axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    plt.close(fig)
+    return path

@@ -23,12 +23,17 @@ from te_label.shards.schema import SCHEMA_VERSION
 
 @dataclass(frozen=True)
 class DepthConfig:
-    backend: str = "size-prior"
+    backend: str = "size-prior"  # size-prior | depth-anything | ultralytics-depth | unidepth | none (LiDAR only)
     light_long_side_m: float = 0.90
     sign_long_side_m: float = 0.75
     model: Optional[str] = None  # network backends: a local folder / weights file, or a hub id the user names
-    device: str = "cpu"
+    device: str = "cpu"  # cpu | cuda | cuda:N | auto
     cache_dir: Optional[str] = None  # dense maps cached here (float16) so re-lifting skips the network
+    reference_sample: str = "center"  # dense maps: the reference is the box-center sample, or "box-median" (inner box)
+    inner_fraction: float = 0.5  # dense maps: the inner box is this fraction of the box's width and height
+    metric: Optional[bool] = None  # declare a network's output metric (True) / relative (False); None: the backend knows
+    imgsz: Optional[int] = None  # ultralytics-depth input size (default 640)
+    batch: int = 8  # dense networks on a GPU: cameras of a frame per forward pass (CPU: 1)
 
 
 @dataclass(frozen=True)
@@ -40,7 +45,9 @@ class DetectConfig:
     max_det: int = 100
     device: str = "cpu"  # cpu | cuda:N
     tta_scales: Optional[tuple[float, ...]] = None  # multi-scale TTA, e.g. [0.7, 1.0, 1.4]; None: one scale
-    batch: int = 1
+    tta_fusion: str = "wbf"  # how the scales' boxes are fused: wbf (weighted box fusion) | nms
+    tta_iou: float = 0.55  # IoU at which boxes of different scales fuse
+    batch: Optional[int] = None  # images per model call; None: 1 on CPU, 16 on CUDA
     decode_workers: int = 2
 
 
@@ -51,6 +58,8 @@ class FusionConfig:
     tolerance_abs_m: float = 1.0
     band_m: float = 0.5
     min_depth_m: float = 1.0
+    cluster_eps_m: float = 0.6  # lidar-cluster: DBSCAN radius
+    cluster_min_points: int = 2  # lidar-cluster: DBSCAN core-point neighbours (the point included)
 
 
 @dataclass(frozen=True)
@@ -130,6 +139,14 @@ class RunConfig:
 
         if self.fusion.method not in FUSION_METHODS:
             raise ConfigError(f"unknown fusion method {self.fusion.method!r} (known: {sorted(FUSION_METHODS)})")
+        from te_label.depth import BACKENDS
+        from te_label.lift.fuse import NEEDS_REFERENCE
+
+        if self.depth.backend not in BACKENDS:
+            raise ConfigError(f"unknown depth backend {self.depth.backend!r}; known: {sorted(BACKENDS)}")
+        if self.depth.backend == "none" and self.fusion.method in NEEDS_REFERENCE:
+            raise ConfigError(f"depth backend none gives no reference depth, which fusion method {self.fusion.method} needs; "
+                              "use --fusion lidar-median or lidar-cluster (boxes without LiDAR support are then reported as unlifted)")
         if not self.cameras:
             raise ConfigError("at least one camera is required")
         from te_label.pipeline.components import COMPONENTS
@@ -159,6 +176,8 @@ class RunConfig:
         for section in ("detect", "depth"):  # where a model runs does not change what it labels
             d[section].pop("device", None)
             d[section].pop("decode_workers", None)
+        d["depth"]["cache_dir"] = bool(d["depth"]["cache_dir"])  # where maps are cached does not change the labels
+        d["depth"].pop("batch", None)
         d["schema_version"] = SCHEMA_VERSION
         return d
 

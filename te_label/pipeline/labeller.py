@@ -21,6 +21,7 @@ from te_label.pipeline.config import RunConfig
 from te_label.pipeline.sources import open_sources
 from te_label.pipeline.timers import StageTimers
 from te_label.records.arrow import to_row
+from te_label.records.te3d import UnliftedTE
 from te_label.records import (
     STATUS_ERROR,
     STATUS_NO_ANNOTATION,
@@ -60,12 +61,14 @@ class FrameLabeller:
                     points = frame.lidar.load()
             with self.timers("lift"):
                 tes = lift_frame(frame, detections, self.depth, self.fusion, points)
-            return make_record(key, frame, STATUS_OK, None, tuple(tes)), frame
+            lifted = tuple(t for t in tes if not isinstance(t, UnliftedTE))
+            unlifted = tuple(t for t in tes if isinstance(t, UnliftedTE))
+            return make_record(key, frame, STATUS_OK, None, lifted, unlifted), frame
         except FrameError as exc:
             return make_record(key, frame, STATUS_ERROR, str(exc), ()), frame
 
 
-def make_record(key: FrameKey, frame: Optional[Frame], status: str, error: Optional[str], tes: tuple) -> FrameRecord:
+def make_record(key: FrameKey, frame: Optional[Frame], status: str, error: Optional[str], tes: tuple, unlifted: tuple = ()) -> FrameRecord:
     cameras: tuple[CameraRef, ...] = ()
     lidar_path = lidar_ts = pose = None
     if frame is not None:
@@ -78,7 +81,7 @@ def make_record(key: FrameKey, frame: Optional[Frame], status: str, error: Optio
         dataset=key.dataset, log=key.log, scene=key.scene, scene_token=key.scene_token,
         frame_token=key.frame_token, timestamp_us=key.timestamp_us, status=status, error=error,
         cameras=cameras, lidar_path=lidar_path, lidar_timestamp_us=lidar_ts, world_SE3_ego=pose,
-        num_tes=len(tes), tes=tes,
+        num_tes=len(tes), tes=tes, unlifted=unlifted,
     )
 
 

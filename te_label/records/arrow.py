@@ -85,6 +85,8 @@ def from_row(cls: type, row: dict) -> Any:
     hints = get_type_hints(cls)
     kwargs = {}
     for f in dataclasses.fields(cls):
+        if f.name not in row and (f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING):
+            continue  # a column added later, with a default: older shards read back
         kwargs[f.name] = _from_value(hints[f.name], row[f.name])
     return cls(**kwargs)
 

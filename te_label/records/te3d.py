@@ -40,6 +40,32 @@ class TrafficElement3D:
     center_cam_m: Vec3
     center_lidar_m: Optional[Vec3]
     center_ego_m: Vec3
+    # dense depth backends: both samples of the map (z-depth, metres); None for size-prior / none
+    reference_center_depth_m: Optional[float] = None  # bilinear at the box center
+    reference_box_depth_m: Optional[float] = None  # median over the inner box (half its width and height)
+
+
+UNLIFTED_NO_LIDAR = "no_lidar_support"
+
+
+@dataclass(frozen=True)
+class UnliftedTE:
+    """A box that was not lifted: no reference depth (depth backend ``none``) and no LiDAR support.
+
+    Reported in the frame's ``unlifted`` list instead of being guessed (``tes`` and ``num_tes``
+    count lifted elements only). ``lift_frame`` returns these in detection order among the
+    lifted elements; the labeller files them under ``unlifted``.
+    """
+
+    te_id: str
+    camera: str
+    class_id: int
+    class_name: str
+    kind: str
+    score: float
+    box: Box2D
+    num_lidar_points: int  # LiDAR points projecting inside the box (z > min depth)
+    reason: str  # no_lidar_support
 
 
 @dataclass(frozen=True)
@@ -67,3 +93,4 @@ class FrameRecord:
     world_SE3_ego: Optional[tuple[float, ...]]  # 4x4 row-major, ego pose at the first camera's time
     num_tes: int
     tes: tuple[TrafficElement3D, ...]
+    unlifted: tuple[UnliftedTE, ...] = ()  # boxes reported but not lifted (depth backend none, no LiDAR support)
