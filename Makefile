@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.te-label-installed
 
-.PHONY: test demo env schemas clean bench-lift
+.PHONY: test demo env schemas clean bench bench-run bench-lift bench-detect
 
 $(STAMP): pyproject.toml constraints.txt scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV)
@@ -24,5 +24,16 @@ schemas: $(STAMP)
 bench-lift: $(STAMP)
 	$(PY) benchmarks/bench_lift.py --json bench_out/bench_lift.json
 
+# detect throughput: pipelined stage vs a bare model.predict loop (not part of `make test`); JSON in bench_out/
+bench-detect: $(STAMP)
+	$(PY) benchmarks/bench_detect.py --json bench_out/bench_detect.json
+
 clean:
 	rm -rf demo_out .pytest_cache
+
+# end-to-end: `te-label lift` with 1 and 2 workers vs a plain sequential loop, peak RSS at 200 / 2,000 frames
+bench-run: $(STAMP)
+	$(PY) benchmarks/bench_run.py --frames 2000 --rss-frames 200,2000 --out bench_out/run
+
+# every benchmark (minutes; not part of `make test`)
+bench: bench-run bench-lift bench-detect

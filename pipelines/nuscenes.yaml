@@ -17,3 +17,11 @@ fusion:
   band_m: 0.5            # median of the points within band_m of the closest one
   min_depth_m: 1.0       # ignore LiDAR points closer than this to the camera
 frames_per_shard: 500
+# BEV heatmap targets read by te_label.planner (not part of the shards). Ego frame: x forward
+# (longitudinal), y left (lateral), metres; REFERENCE section 1's nuScenes grid, 0.5 m cells (60 x 60).
+bev:
+  lateral_range_m: [-15.0, 15.0]
+  longitudinal_range_m: [0.0, 30.0]
+  resolution_m: 0.5
+  radius_cells: 2        # CenterNet-style Gaussian, peak 1 at the center cell
+  channels: per-class    # or grouped: unknown/red/green/yellow lights + one sign channel; or kind

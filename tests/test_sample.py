@@ -275,7 +275,7 @@ def test_openlanev2_matches_truth(sample, tables, truth, index):
         np.testing.assert_allclose(d["pose"]["rotation"], pose.rotation, atol=1e-9)
         np.testing.assert_allclose(d["pose"]["translation"], pose.translation, atol=1e-9)
         ann = d["annotation"]
-        assert ann["lane_centerline"] == [] and ann["topology_lclc"] == [] and ann["topology_lcte"] == []
+        assert list(ann) == ["lane_centerline", "traffic_element", "topology_lclc", "topology_lcte"]
         tes = ann["traffic_element"]
         assert [t["id"] for t in tes] == [r["te_id"] for r in rows] == [str(i) for i in range(len(rows))]
         for t, r in zip(tes, rows):
@@ -288,3 +288,73 @@ def test_openlanev2_matches_truth(sample, tables, truth, index):
     assert any(rows_by_frame.get(s["token"]) for s in missing)  # a frame with TEs but no annotation
     for sc in tables["scene"]:
         assert any(s["scene_token"] == sc["token"] for s in with_json)
+
+
+def _ego_lane_index(lanes: list[dict]) -> int:
+    from te_label.topo.graph import Lane, find_ego_lane
+
+    found = find_ego_lane([Lane(str(l["id"]), np.array(l["points"])) for l in lanes])
+    return [str(l["id"]) for l in lanes].index(found[0])
+
+
+def test_openlanev2_lanes_and_topology_are_consistent(sample, tables):
+    """Centerlines (ego frame), LCLC and LCTE of the generated OpenLane-V2 files agree with the world."""
+    infos = [json.loads(p.read_text()) for p in sorted(sample.openlanev2_root.glob("train/*/info/*.json"))]
+    assert infos
+    two_successors = turns = governed = 0
+    lane_ids_per_segment: dict[str, dict] = {}
+    for d in infos:
+        ann = d["annotation"]
+        lanes, tes = ann["lane_centerline"], ann["traffic_element"]
+        m, n = len(lanes), len(tes)
+        assert m >= 2, "every frame sees its road's lanes"
+        lclc, lcte = np.array(ann["topology_lclc"]), np.array(ann["topology_lcte"]).reshape(m, n)
+        assert lclc.shape == (m, m) and set(np.unique(lclc)) <= {0, 1} and set(np.unique(lcte)) <= {0, 1}
+        assert np.all(np.diag(lclc) == 0)
+        for lane in lanes:
+            pts = np.array(lane["points"])
+            assert pts.shape == (11, 3) and isinstance(lane["id"], int) and isinstance(lane["is_intersection_or_connector"], bool)
+            # on the ground (ego pitch/roll of a few mrad tilt it in the ego frame)
+            assert np.all(np.abs(pts[:, 2]) < 0.05 + 0.008 * np.linalg.norm(pts[:, :2], axis=1))
+            # ids are stable within a segment: the same id always names the same road-frame polyline length
+            length = float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+            prev = lane_ids_per_segment.setdefault(d["segment_id"], {}).setdefault(lane["id"], length)
+            assert abs(prev - length) < 1e-2
+        for i, j in zip(*np.nonzero(lclc)):  # row = predecessor: its end is the successor's start
+            assert np.linalg.norm(np.array(lanes[i]["points"][-1]) - np.array(lanes[j]["points"][0])) < 1e-3
+        assert np.all(lcte.sum(axis=0) <= 1)  # a TE governs at most one lane
+        for i, k in zip(*np.nonzero(lcte)):
+            lane, te = lanes[i], tes[k]
+            assert not lane["is_intersection_or_connector"]
+            governed += 1
+        succ = lclc.sum(axis=1)
+        two_successors += int(np.any(succ >= 2))
+        for i in np.nonzero(succ >= 2)[0]:
+            ends = [np.array(lanes[j]["points"]) for j in np.nonzero(lclc[i])[0]]
+            headings = [np.degrees(np.arctan2(*(e[-1, :2] - e[-2, :2])[::-1])) for e in ends]
+            turns += int(max(headings) - min(headings) > 60)
+        from te_label.topo.graph import point_polyline_distance
+
+        ego = _ego_lane_index(lanes)
+        assert point_polyline_distance(np.zeros(2), np.array(lanes[ego]["points"])[:, :2])[0] < 0.5  # the ego drives on y = 0
+    assert governed > 0
+    assert two_successors > 0 and turns > 0, "some frames approach an intersection (a lane with several successors, turns)"
+
+
+def test_governing_tes_stand_ahead_of_their_lanes_end(sample, truth, tables):
+    """LCTE links a TE to the lane whose end (a stop position) lies at most 50 m before it, or 2 m after it
+    (ego frame, truth centres)."""
+    centers = {(r["frame_token"], r["te_id"]): np.array(r["center_ego_m"]) for r in truth}
+    frame_of_ts = {r["timestamp"]: r["sample_token"] for r in tables["sample_data"] if r["fileformat"] == "jpg"}
+    checked = 0
+    for p in sorted(sample.openlanev2_root.glob("train/*/info/*.json")):
+        d = json.loads(p.read_text())
+        frame = frame_of_ts[d["timestamp"]]
+        ann = d["annotation"]
+        lcte = np.array(ann["topology_lcte"]).reshape(len(ann["lane_centerline"]), len(ann["traffic_element"]))
+        for i, k in zip(*np.nonzero(lcte)):
+            end = np.array(ann["lane_centerline"][i]["points"][-1])
+            ahead = centers[(frame, ann["traffic_element"][k]["id"])][0] - end[0]
+            assert -2.5 <= ahead <= 55.0, (p.name, ahead)
+            checked += 1
+    assert checked > 0

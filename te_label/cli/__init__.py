@@ -35,7 +35,7 @@ def guard(fn: Callable[[], "int | None"]) -> None:
 
 
 # command groups (each registers on ``app`` when imported)
-from te_label.cli import depth, label, tools  # noqa: E402,F401
+from te_label.cli import aggregate, consume, depth, detect, label, tools, topo  # noqa: E402,F401
 
 
 def main() -> None:

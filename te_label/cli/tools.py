@@ -51,7 +51,14 @@ def inspect_cmd(
         if not files:
             raise OutputError(f"no shards in {run_dir}")
         s = summarize_shards(files)
-        typer.echo(json.dumps(s.as_dict(), indent=2) if as_json else f"{len(files)} shard(s)\n" + format_summary(s))
+        from te_label.topo.summary import format_topology, summarize_topology, topology_dir
+
+        topo = topology_dir(run_dir)
+        t = summarize_topology(sorted(topo.glob("*.parquet"))) if topo is not None else None
+        if as_json:
+            typer.echo(json.dumps({**s.as_dict(), **({"topology": t.as_dict()} if t is not None else {})}, indent=2))
+        else:
+            typer.echo(f"{len(files)} shard(s)\n" + format_summary(s) + ("\n" + format_topology(t) if t is not None else ""))
         return 0
 
     guard(go)
@@ -106,9 +113,10 @@ def schema_cmd(folder: Path = typer.Argument(Path("schemas"), help="Folder to wr
     """Write the shard schema derived from the records (checked in under schemas/)."""
 
     def go() -> int:
-        from te_label.shards.schema import write_schema_file
+        from te_label.shards.schema import write_schema_files
 
-        typer.echo(str(write_schema_file(folder)))
+        for path in write_schema_files(folder):
+            typer.echo(str(path))
         return 0
 
     guard(go)

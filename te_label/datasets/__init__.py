@@ -29,6 +29,9 @@ class DatasetAdapter(Protocol):
 # name -> "module:Class"; imported only when asked for.
 ADAPTERS: dict[str, str] = {
     "nuscenes": "te_label.datasets.nuscenes:NuScenesAdapter",
+    "navsim": "te_label.datasets.navsim:NavsimAdapter",
+    "openlanev2": "te_label.datasets.openlanev2:OpenLaneV2Adapter",
+    "bench2drive": "te_label.datasets.bench2drive:Bench2DriveAdapter",
 }
 
 

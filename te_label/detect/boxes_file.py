@@ -4,7 +4,11 @@ Formats: JSON lines (``.jsonl``), a JSON list (``.json``) or Parquet (``.parquet
 box with ``frame_token``, ``camera`` (default CAM_FRONT), ``x_min, y_min, x_max, y_max`` (pixels),
 ``class_id`` (0-12) or ``class_name``, optional ``score`` (default 1.0) and ``te_id``.
 A row whose box fields are null marks a frame that was looked at and has no TE. Frames with no
-row at all are "no annotation".
+row at all are "no annotation". A row with a non-empty ``error`` (``te-label detect`` writes one
+when a frame's image is missing or cannot be decoded) marks a frame that could not be looked at:
+lifting it gives that frame an ``error`` row naming the frame, the error and this file.
+
+``BoxesWriter`` writes this format incrementally (what ``te-label detect`` emits).
 """
 
 from __future__ import annotations
@@ -19,6 +23,8 @@ from te_label.errors import ConfigError, DatasetError, FrameError
 from te_label.records import Box2D, Detection2D, Frame, UnknownClassError, te_class, te_class_by_name
 
 BOX_FIELDS = ("x_min", "y_min", "x_max", "y_max")
+COLUMNS = ("frame_token", "camera", *BOX_FIELDS, "class_id", "class_name", "score", "te_id", "error")
+FORMATS = (".jsonl", ".ndjson", ".json", ".parquet")
 
 
 def read_rows(path: Path) -> list[dict]:
@@ -79,6 +85,10 @@ class BoxesFile:
         if rows is None:
             return None
         token = frame.key.frame_token
+        for row_no, row in rows:
+            error = row.get("error")
+            if error is not None and not (isinstance(error, float) and math.isnan(error)) and str(error).strip():
+                raise FrameError(token, f"row {row_no}: detection failed: {error}", self.path, "boxes")
         out, where = [], []
         for row_no, row in rows:
             vals = [row.get(k) for k in BOX_FIELDS]
@@ -111,3 +121,104 @@ class BoxesFile:
             )
             where.append(where_row)
         return validated(frame, out, self.path, where)
+
+
+def _parquet_schema():
+    import pyarrow as pa
+
+    return pa.schema([
+        ("frame_token", pa.string()), ("camera", pa.string()),
+        *[(k, pa.float64()) for k in BOX_FIELDS],
+        ("class_id", pa.int64()), ("class_name", pa.string()), ("score", pa.float64()), ("te_id", pa.string()), ("error", pa.string()),
+    ])
+
+
+def check_output(path: str | Path) -> Path:
+    """The resolved output path of a boxes file, or ConfigError for an unknown format or a folder."""
+    p = Path(path).expanduser().resolve()
+    if p.suffix.lower() not in FORMATS:
+        raise ConfigError(f"boxes output {p}: unknown format {p.suffix.lower()!r} (use .jsonl, .json or .parquet)")
+    if p.is_dir():
+        raise ConfigError(f"boxes output {p} is a folder; name a file (.jsonl, .json or .parquet)")
+    return p
+
+
+class BoxesWriter:
+    """Writes boxes rows (``COLUMNS``) as they come to ``FILE.partial``, renamed to ``FILE`` on close.
+
+    JSON lines are flushed per call; Parquet is written in row groups of ``row_group`` rows; a
+    JSON list is streamed between its brackets. Memory holds at most one row group. When the
+    writer is left by an exception the partial file stays (its name says so).
+    """
+
+    def __init__(self, path: str | Path, row_group: int = 4096) -> None:
+        self.path = check_output(path)
+        self.suffix = self.path.suffix.lower()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.partial = self.path.with_name(self.path.name + ".partial")
+        self.rows_written = 0
+        self._row_group = row_group
+        self._buffer: list[dict] = []
+        self._pq = None
+        self._fh = None
+        if self.suffix == ".parquet":
+            import pyarrow.parquet as pq
+
+            self._pq = pq.ParquetWriter(self.partial, _parquet_schema(), compression="zstd")
+        else:
+            self._fh = self.partial.open("w", encoding="utf-8")
+            if self.suffix == ".json":
+                self._fh.write("[\n")
+
+    def write(self, rows: list[dict]) -> None:
+        rows = [{k: r.get(k) for k in COLUMNS} for r in rows]
+        if self._pq is not None:
+            self._buffer.extend(rows)
+            if len(self._buffer) >= self._row_group:
+                self._flush_parquet()
+        else:
+            for r in rows:
+                if self.suffix == ".json" and self.rows_written:
+                    self._fh.write(",\n")
+                self._fh.write(json.dumps(r))
+                if self.suffix != ".json":
+                    self._fh.write("\n")
+                self.rows_written += 1
+            self._fh.flush()
+            return
+        self.rows_written += len(rows)
+
+    def _flush_parquet(self) -> None:
+        import pyarrow as pa
+
+        if self._buffer:
+            self._pq.write_table(pa.Table.from_pylist(self._buffer, schema=_parquet_schema()))
+            self._buffer = []
+
+    def close(self) -> Path:
+        if self._pq is not None:
+            self._flush_parquet()
+            self._pq.close()
+            self._pq = None
+        if self._fh is not None:
+            if self.suffix == ".json":
+                self._fh.write("\n]\n")
+            self._fh.close()
+            self._fh = None
+        import os
+
+        os.replace(self.partial, self.path)
+        return self.path
+
+    def __enter__(self) -> "BoxesWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            if self._pq is not None:
+                self._flush_parquet()
+                self._pq.close()
+            if self._fh is not None:
+                self._fh.close()

@@ -41,6 +41,10 @@ class OpenLaneV2Boxes:
 
     def read_info(self, frame: Frame) -> Optional[tuple[Path, dict]]:
         """The info JSON joined to a frame (by CAM_FRONT timestamp, checked against the scene token), or None."""
+        own = frame.metadata.get("openlanev2.info_path")  # frames of the OpenLane-V2 adapter name their file
+        if own:
+            path = Path(own)
+            return path, self._read(path, frame.key.frame_token)
         ts = frame.camera(self.camera).timestamp_us
         for path in self._index.get(ts, []):
             info = self._read(path, frame.key.frame_token)

@@ -28,7 +28,10 @@ class FrameComponent(Protocol):
 
 
 # stage name -> "module:Class" of its component; imported only when the stage is asked for.
-COMPONENTS: dict[str, str] = {}
+COMPONENTS: dict[str, str] = {
+    "navsim-meta": "te_label.datasets.navsim:NavsimMetaComponent",  # NAVSIM traffic_lights etc. -> OUT/navsim/
+    "topo": "te_label.topo.component:TopologyComponent",  # lane graph, ego-centric subgraph, sentence, embedding -> OUT/topology/
+}
 
 
 def open_component(stage: str, **options: Any) -> FrameComponent:

@@ -63,6 +63,18 @@ class FusionConfig:
 
 
 @dataclass(frozen=True)
+class TopoConfig:
+    """The ``topo`` stage (te_label.topo): ego-centric subgraph, sentence, optional embedding."""
+
+    encoder: Optional[str] = "all-MiniLM-L6-v2"  # or a local BERT folder; "none": no embedding
+    encoder_device: str = "cpu"
+    encoder_batch: int = 32
+    max_depth: int = 1  # LCLC hops followed from the ego lane
+    straight_threshold_deg: float = 30.0  # heading change up to this is "straight"
+    lcte: str = "auto"  # annotation | geometric | auto (annotation where present)
+
+
+@dataclass(frozen=True)
 class BevConfig:
     """The BEV target grid planners train on (read by ``te_label.planner``; not part of the shards).
 
@@ -82,7 +94,7 @@ class RunConfig:
     dataset: str = "nuscenes"
     dataroot: Optional[str] = None
     version: Optional[str] = None
-    cameras: tuple[str, ...] = ("CAM_FRONT",)
+    cameras: Optional[tuple[str, ...]] = None  # None: the dataset's front camera (CAM_FRONT, CAM_F0, ...)
     scenes: Optional[tuple[str, ...]] = None
     limit: Optional[int] = None  # only the first N frames (trials)
     box_source: str = "openlanev2"  # openlanev2 | boxes | detector (the detect stage)
@@ -92,6 +104,7 @@ class RunConfig:
     detect: DetectConfig = field(default_factory=DetectConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
+    topo: TopoConfig = field(default_factory=TopoConfig)
     bev: BevConfig = field(default_factory=BevConfig)
     frames_per_shard: int = 500
     # execution (none of it changes what is written)
@@ -101,13 +114,14 @@ class RunConfig:
     ray_address: Optional[str] = None
     shard: Optional[str] = None  # "i/N": only every N-th unit starting at i (Slurm/Kubernetes arrays)
     retries: int = 2  # a failed unit is retried this many times, then reported
+    aggregate: bool = True  # after labelling, place each static element once per scene (te-label aggregate)
     strict: bool = False
     force: bool = False
     progress: bool = True
 
     # fields that do not change what is written
     _NOT_HASHED = ("out", "dataroot", "openlanev2", "boxes", "limit", "strict", "force", "progress", "bev",
-                   "workers", "device", "executor", "ray_address", "shard", "retries")
+                   "workers", "device", "executor", "ray_address", "shard", "retries", "aggregate")
 
     def validate(self) -> "RunConfig":
         if not self.out:
@@ -147,7 +161,7 @@ class RunConfig:
         if self.depth.backend == "none" and self.fusion.method in NEEDS_REFERENCE:
             raise ConfigError(f"depth backend none gives no reference depth, which fusion method {self.fusion.method} needs; "
                               "use --fusion lidar-median or lidar-cluster (boxes without LiDAR support are then reported as unlifted)")
-        if not self.cameras:
+        if self.cameras is not None and not self.cameras:
             raise ConfigError("at least one camera is required")
         from te_label.pipeline.components import COMPONENTS
 
@@ -173,6 +187,8 @@ class RunConfig:
         d = dataclasses.asdict(self)
         for k in self._NOT_HASHED:
             d.pop(k, None)
+        d["topo"].pop("encoder_device", None)
+        d["topo"].pop("encoder_batch", None)
         for section in ("detect", "depth"):  # where a model runs does not change what it labels
             d[section].pop("device", None)
             d[section].pop("decode_workers", None)
@@ -189,7 +205,7 @@ class RunConfig:
         return json.loads(json.dumps(dataclasses.asdict(self), default=list))
 
 
-_SECTIONS = {"depth": DepthConfig, "fusion": FusionConfig, "detect": DetectConfig, "bev": BevConfig}
+_SECTIONS = {"depth": DepthConfig, "fusion": FusionConfig, "detect": DetectConfig, "bev": BevConfig, "topo": TopoConfig}
 _TUPLES = ("cameras", "scenes", "stages", "tta_scales", "lateral_range_m", "longitudinal_range_m")
 
 

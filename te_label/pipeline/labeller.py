@@ -106,7 +106,7 @@ def with_device(cfg: RunConfig, device: Optional[str]) -> RunConfig:
 
 
 def open_components(cfg: RunConfig) -> list[FrameComponent]:
-    return [open_component(stage) for stage in cfg.stages if stage in COMPONENTS]
+    return [open_component(stage, run_config=cfg) for stage in cfg.stages if stage in COMPONENTS]
 
 
 class Worker:

@@ -77,6 +77,7 @@ class RunSummary:
     timers: dict
     totals: ShardSummary = field(repr=False)
     failed_units: list = field(default_factory=list)
+    aggregate: Optional[dict] = None  # the aggregation summary, when it ran
 
     @property
     def num_errors(self) -> int:
@@ -96,6 +97,7 @@ class RunSummary:
             "frames_per_s": round(self.frames_labelled / self.elapsed_s, 3) if self.elapsed_s > 0 else None,
             "timers": self.timers,
             "totals": self.totals.as_dict(),
+            "aggregate": self.aggregate,
         }
 
 
@@ -237,8 +239,17 @@ def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys
     totals = summarize_shards(present)
     summary = RunSummary(out, config_hash, len(keys), sum(r["frames"] for r in written), len(written), skipped,
                          time.perf_counter() - t0, timers.as_dict(), totals, failed)
+    if cfg.aggregate and slice_n == 1 and not failed:
+        from te_label.aggregate import aggregate_run  # skips the files it already wrote
+
+        with timers("aggregate"):
+            summary.aggregate = aggregate_run(out, force=cfg.force, log=log)
+        summary.timers = timers.as_dict()
+        summary.elapsed_s = time.perf_counter() - t0
+    elif cfg.aggregate and slice_n > 1:
+        log(f"--shard {slice_i}/{slice_n}: aggregation waits for all slices; run `te-label aggregate {out}` when they are done")
     tmp = out / f".run.json.{socket.gethostname()}-{os.getpid()}{TMP_SUFFIX}"
-    tmp.write_text(json.dumps(summary.as_dict(), indent=2) + "\n")
+    tmp.write_text(json.dumps(summary.as_dict(), indent=2, default=str) + "\n")
     name = "run.json" if slice_n == 1 else f"run.{slice_i}-of-{slice_n}.json"
     os.replace(tmp, out / name)
     if failed:

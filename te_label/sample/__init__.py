@@ -5,12 +5,14 @@ scenes with traffic lights, road signs, buildings, trees and vans, renders CAM_F
 real nuScenes calibration, simulates LIDAR_TOP sweeps by ray casting, and writes
 
 - ``out_dir/nuscenes/`` (tables in ``v1.0-mini/``, files in ``samples/``),
-- ``out_dir/openlanev2/train/<segment_id>/...`` (per-frame info JSON and image copy),
+- ``out_dir/openlanev2/train/<segment_id>/...`` (per-frame info JSON with TE boxes, lane
+  centerlines, LCLC and LCTE, and an image copy),
 - ``out_dir/truth.parquet`` (one row per annotated TE per frame, ``TRUTH_SCHEMA``).
 
 Modules: ``sensors`` (calibration, beam pattern), ``world`` (primitives, layout, ego motion),
 ``raycast``, ``render`` (PIL painter's renderer), ``glyphs`` (sign faces), ``lidar``,
-``annotate`` (boxes and truth), ``writer`` (nuScenes / OpenLane-V2 / Parquet), ``generate``.
+``annotate`` (boxes and truth), ``lanes`` (centerlines, intersections, LCLC, LCTE), ``writer``
+(nuScenes / OpenLane-V2 / Parquet), ``generate``.
 """
 
 from te_label.sample.generate import SampleExistsError, SampleOptionError, SampleSummary, generate_sample

@@ -5,7 +5,8 @@ Output (``out_dir``):
 - ``nuscenes/``: a nuScenes v1.0 dataroot (tables in ``v1.0-mini/``, CAM_FRONT JPEGs and
   LIDAR_TOP ``.pcd.bin`` sweeps in ``samples/``), keyframes at 2 Hz;
 - ``openlanev2/train/<segment>/{info,image/CAM_FRONT}/<cam_ts>.{json,jpg}``: subset_B-style TE
-  annotations for most frames (about 10 % have none, never a whole scene);
+  annotations for most frames (about 10 % have none, never a whole scene), with lane centerlines,
+  LCLC and LCTE (``lanes``: a segmented ego lane, and turn connectors where a cross street fits);
 - ``truth.parquet``: one row per annotated TE per frame (``writer.TRUTH_SCHEMA``).
 
 Determinism: everything is drawn from ``numpy.random.default_rng([seed, ...])`` streams keyed by
@@ -32,6 +33,7 @@ import numpy as np
 from te_label.errors import ConfigError, OutputError
 from te_label.records.classes import LIGHT, SIGN, TE_CLASSES
 from te_label.sample.annotate import TETruth, annotate_frame
+from te_label.sample.lanes import build_lanes, find_intersection, frame_annotation
 from te_label.sample.lidar import simulate_sweep
 from te_label.sample.raycast import RayCaster
 from te_label.sample.render import JPEG_QUALITY, render_frame
@@ -62,8 +64,8 @@ LIGHT_CLASSES = tuple(c.class_id for c in TE_CLASSES if c.kind == LIGHT)
 SIGN_CLASSES = tuple(c.class_id for c in TE_CLASSES if c.kind == SIGN)
 _OUTPUTS = ("nuscenes", "openlanev2", "truth.parquet")
 
-# rng stream keys
-_RNG_LAYOUT, _RNG_SCENE, _RNG_RENDER, _RNG_LIDAR, _RNG_BOXES, _RNG_SELECT = range(6)
+# rng stream keys (new streams are appended, so the existing ones keep their draws)
+_RNG_LAYOUT, _RNG_SCENE, _RNG_RENDER, _RNG_LIDAR, _RNG_BOXES, _RNG_SELECT, _RNG_LANES = range(7)
 
 
 class SampleOptionError(ConfigError, ValueError):
@@ -184,6 +186,11 @@ def generate_sample(out_dir: Path, frames: int = 20, seed: int = 0, frames_per_s
         t_cam = [t - int(rng_s.integers(20_000, 45_001)) for t in t_lidar]
         wanted = carry + classes_per_scene[s]
         scene, unplaced = build_scene(s, rng_s, start_us, t_cam, wanted, empty_frame is not None and empty_frame[0] == s, element_base)
+        # lanes and topology: their own stream, laid around the finished layout (which they never change)
+        rng_lanes = _rng(seed, _RNG_LANES, s)
+        cam_x = np.array([scene.road_SE3_ego(t).compose(EGO_SE3_CAM_FRONT).translation[0] for t in t_cam])
+        scene = replace(scene, intersection=find_intersection(scene, cam_x, rng_lanes))
+        scene = replace(scene, lanes=build_lanes(scene, cam_x, rng_lanes, scene.intersection))
         element_base += 100 * (1 + len(wanted) // 100)
         carry = list(dict.fromkeys(unplaced))  # classes that found no place try the next scene
         caster = RayCaster(scene.prims)
@@ -259,4 +266,5 @@ def _make_frame(
         lidar_pose_token=_token(seed, "ego_pose", s, i, LIDAR_NAME), cam_pose_token=_token(seed, "ego_pose", s, i, CAM_NAME),
         t_lidar_us=t_lidar_us, t_cam_us=t_cam_us, world_SE3_ego_lidar=world_SE3_ego_lidar, world_SE3_ego_cam=world_SE3_ego_cam,
         cam_filename=cam_filename, lidar_filename=lidar_filename, truths=tuple(truths), in_openlanev2=True,
+        lane_annotation=frame_annotation(scene.lanes, scene.road_SE3_ego(t_cam_us), [t.te_index for t in truths]),
     )

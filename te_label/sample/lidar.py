@@ -37,10 +37,20 @@ def _ground_intensity(scene: SceneWorld, hits_world: np.ndarray) -> np.ndarray:
     road = scene.road_SE3_world.transform_points(hits_world)
     ay = np.abs(road[:, 1])
     base = np.full(len(road), INTENSITY["ground"])
-    base[(ay > ROAD_HALF_WIDTH_M) & (ay <= SIDEWALK_OUTER_M)] = INTENSITY["sidewalk"]
+    sidewalk = (ay > ROAD_HALF_WIDTH_M) & (ay <= SIDEWALK_OUTER_M)
     edge = np.abs(ay - (ROAD_HALF_WIDTH_M - 0.2)) < 0.08
     dash = (np.abs(ay - LANE_LINE_Y_M) < 0.07) & (np.mod(road[:, 0], 9.0) < 3.0)
-    base[edge | dash] = INTENSITY["marking"]
+    stop = np.zeros(len(road), dtype=bool)
+    inter = scene.intersection
+    if inter is not None:  # the cross street is asphalt; markings stop across it (as rendered)
+        across = inter.contains_x(road[:, 0])
+        sidewalk &= ~(across & inter.open_side(road[:, 1]))
+        edge &= ~(across & inter.open_side(road[:, 1]))
+        dash_x = np.floor(road[:, 0] / 9.0) * 9.0
+        dash &= (dash_x + 3.0 <= inter.stop_x_m) | (dash_x >= inter.stop_x_m + inter.width_m)
+        stop = (road[:, 0] >= inter.stop_x_m - 0.5) & (road[:, 0] <= inter.stop_x_m) & (ay <= LANE_LINE_Y_M)
+    base[sidewalk] = INTENSITY["sidewalk"]
+    base[edge | dash | stop] = INTENSITY["marking"]
     return base
 
 

@@ -1,6 +1,7 @@
 """Render CAM_FRONT images of a sample scene with PIL (painter's algorithm, 2x supersampling).
 
-Order: sky gradient, ground (grass, sidewalks, road, lane markings), then the paint groups of the
+Order: sky gradient, ground (grass, sidewalks, road, a cross street where the scene has one, lane
+markings, which stop across the intersection, and its stop line), then the paint groups of the
 scene (buildings, trees, vans, TEs with their poles) far to near. Polygons are clipped against
 the camera's near plane (z >= ``Z_NEAR_M`` in the camera frame) before projection, so primitives
 partly behind the camera are drawn correctly and those fully behind it are skipped.
@@ -136,12 +137,25 @@ class _Canvas:
         quad(cx - 5.0, far, ROAD_HALF_WIDTH_M, SIDEWALK_OUTER_M, SIDEWALK_RGB)
         quad(cx - 5.0, far, -SIDEWALK_OUTER_M, -ROAD_HALF_WIDTH_M, SIDEWALK_RGB)
         quad(cx - 5.0, far, -ROAD_HALF_WIDTH_M, ROAD_HALF_WIDTH_M, ROAD_RGB)
+        inter = self.scene.intersection
+        gap = None  # markings stop across the intersection
+        if inter is not None and inter.stop_x_m + inter.width_m > cx - 5.0:
+            x0, x1 = inter.stop_x_m, inter.stop_x_m + inter.width_m
+            gap = (x0, x1)
+            for side, is_open in ((1.0, inter.left), (-1.0, inter.right)):
+                if is_open:
+                    quad(max(x0, cx - 5.0), x1, side * ROAD_HALF_WIDTH_M, side * 400.0, ROAD_RGB)
+            if x0 - 0.5 > cx - 5.0:
+                quad(x0 - 0.5, x0, -LANE_LINE_Y_M, LANE_LINE_Y_M, MARKING_RGB)  # stop line
         for side in (-1.0, 1.0):
             y = side * (ROAD_HALF_WIDTH_M - 0.2)
-            quad(cx - 5.0, cx + 600.0, y - 0.08, y + 0.08, MARKING_RGB)
+            open_here = gap is not None and (inter.left if side > 0 else inter.right)
+            for a, b in _pieces(cx - 5.0, cx + 600.0, gap if open_here else None):
+                quad(a, b, y - 0.08, y + 0.08, MARKING_RGB)
             x = np.floor((cx - 5.0) / 9.0) * 9.0
             while x < cx + 150.0:
-                quad(x, x + 3.0, side * LANE_LINE_Y_M - 0.07, side * LANE_LINE_Y_M + 0.07, MARKING_RGB)
+                if gap is None or x + 3.0 <= gap[0] or x >= gap[1]:
+                    quad(x, x + 3.0, side * LANE_LINE_Y_M - 0.07, side * LANE_LINE_Y_M + 0.07, MARKING_RGB)
                 x += 9.0
 
     # -- primitives -------------------------------------------------------------------------
@@ -230,6 +244,18 @@ class _Canvas:
         for poly, color in face.polygons:
             pts = c + rad * (poly[:, :1] * r_axis + poly[:, 1:] * u_axis)
             self.polygon(pts, self.shade(color, n, c, ambient=0.92))
+
+
+def _pieces(x0: float, x1: float, gap: tuple[float, float] | None) -> list[tuple[float, float]]:
+    """[x0, x1] without the gap (the parts that remain, in order)."""
+    if gap is None or gap[1] <= x0 or gap[0] >= x1:
+        return [(x0, x1)]
+    out = []
+    if gap[0] > x0:
+        out.append((x0, gap[0]))
+    if gap[1] < x1:
+        out.append((gap[1], x1))
+    return out
 
 
 def _clip_near(p: np.ndarray) -> np.ndarray | None:

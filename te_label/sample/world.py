@@ -157,6 +157,24 @@ class EgoMotion:
         return SE3(rotation_from_rpy(roll, pitch, yaw), np.array([x, y, 0.0]))
 
 
+@dataclass(frozen=True)
+class Intersection:
+    """A cross street (road frame): asphalt over ``stop_x_m <= x <= stop_x_m + width_m`` on the open
+    side(s), ``left`` (+y) and/or ``right`` (-y); the ego lane's stop line is at ``stop_x_m``."""
+
+    stop_x_m: float
+    width_m: float
+    left: bool
+    right: bool
+
+    def contains_x(self, x: np.ndarray) -> np.ndarray:
+        return (x >= self.stop_x_m) & (x <= self.stop_x_m + self.width_m)
+
+    def open_side(self, y: np.ndarray) -> np.ndarray:
+        """Whether a lateral position lies on an open side of the cross street."""
+        return ((y > 0) & self.left) | ((y < 0) & self.right)
+
+
 @dataclass(frozen=True, eq=False)
 class SceneWorld:
     scene_index: int
@@ -167,6 +185,8 @@ class SceneWorld:
     tes: tuple[TrafficElementSpec, ...]
     window_rgb: RGB = (62, 72, 88)
     ground_rgb: RGB = (118, 122, 98)
+    intersection: Optional[Intersection] = None  # set by ``lanes.add_lanes`` where a cross street fits
+    lanes: Optional[object] = None  # ``lanes.LaneNetwork`` of the scene
 
     def road_SE3_ego(self, t_us: int) -> SE3:
         return self.motion.road_SE3_ego(t_us)

@@ -12,7 +12,7 @@ import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Optional, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -93,6 +93,7 @@ class FrameOut:
     lidar_filename: str
     truths: tuple[TETruth, ...]
     in_openlanev2: bool
+    lane_annotation: Optional[dict] = None  # lane_centerline, topology_lclc, topology_lcte (``lanes.frame_annotation``)
 
 
 def _dump_json(path: Path, obj: Any) -> None:
@@ -166,9 +167,10 @@ def write_nuscenes_tables(root: Path, scenes: Sequence[SceneOut], frames: Sequen
 
 
 def openlanev2_info(scene: SceneOut, frame: FrameOut) -> dict:
-    """The OpenLane-V2 subset_B info dict of one frame (TEs in CAM_FRONT, no lanes/topology)."""
+    """The OpenLane-V2 subset_B info dict of one frame (TEs in CAM_FRONT, lanes in the ego frame, LCLC, LCTE)."""
     cal = scene.calib_cam.ego_SE3_sensor
     seg = scene.segment_id
+    lanes = frame.lane_annotation or {"lane_centerline": [], "topology_lclc": [], "topology_lcte": []}
     tes = [
         {"id": str(i), "category": te_class(t.class_id).category, "attribute": t.class_id,
          "points": [[t.box_px[0], t.box_px[1]], [t.box_px[2], t.box_px[3]]]}
@@ -187,7 +189,10 @@ def openlanev2_info(scene: SceneOut, frame: FrameOut) -> dict:
             }
         },
         "pose": {"rotation": _floats(frame.world_SE3_ego_cam.rotation), "translation": _floats(frame.world_SE3_ego_cam.translation)},
-        "annotation": {"lane_centerline": [], "traffic_element": tes, "topology_lclc": [], "topology_lcte": []},
+        "annotation": {
+            "lane_centerline": lanes["lane_centerline"], "traffic_element": tes,
+            "topology_lclc": lanes["topology_lclc"], "topology_lcte": lanes["topology_lcte"],
+        },
     }
 
 

@@ -1,0 +1,27 @@
+# A dataset without TE boxes: a YOLO detector labels the front camera, then depth + LiDAR lift
+# the boxes (REFERENCE section 3). Set detect.model to your weights (te-label train-detector
+# writes OUT/model.pt). The same `detect:` section drives `te-label detect --pipeline`.
+#   te-label detect --pipeline pipelines/detect.yaml --dataroot DATA/nuscenes --model model.pt --out boxes.jsonl
+#   te-label lift --dataroot DATA/nuscenes --boxes boxes.jsonl --out runs/det
+dataset: nuscenes
+version: null
+cameras: [CAM_FRONT]
+box_source: detector
+stages: [detect, lift]
+detect:
+  model: null            # Ultralytics weights (.pt) on disk; nothing is downloaded
+  imgsz: 1280            # tiny, distant lights want a large input
+  conf: 0.25
+  iou: 0.6
+  max_det: 100
+  device: cpu            # cpu | cuda | cuda:N | auto
+  tta_scales: null       # e.g. [0.7, 1.0, 1.4]: the method's multi-scale TTA (no flip), fused below
+  tta_fusion: wbf        # wbf (weighted box fusion) | nms
+  tta_iou: 0.55
+  batch: null            # images per model call; null: 1 on CPU, 16 on CUDA
+  decode_workers: 2      # threads decoding images ahead of the model (te-label detect)
+depth:
+  backend: size-prior
+fusion:
+  method: reference
+frames_per_shard: 500

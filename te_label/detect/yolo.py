@@ -1,0 +1,395 @@
+"""An Ultralytics YOLO detector as a box source, with the method's multi-scale TTA.
+
+Ultralytics objects stay inside this module: its results are converted at the border into
+``Detection2D`` (TE class ids 0-12, boxes in image pixels). The model's class names map to the
+13 TE classes by name (case, spaces and hyphens aside); a model with a name that does not map
+is refused before any image is read, naming every such class.
+
+Models: a weights file on disk (``.pt`` and the other formats Ultralytics loads) or a model yaml
+(random weights: tests, benchmarks). A yaml may carry ``names:``, which te-label applies to the
+built model (Ultralytics itself gives yaml models placeholder names "0", "1", ...);
+:func:`te_model_yaml` writes such a yaml from an Ultralytics one (``yolo26n.yaml``). A name that
+is neither a file on disk nor an Ultralytics model yaml is refused: nothing is downloaded.
+
+TTA (REFERENCE section 3): the image is run at each scale of ``tta_scales`` (e.g. 0.7 ... 1.4)
+by scaling the network input size (``imgsz * s``, a multiple of 32), without flips, and the
+boxes of all scales are fused per class: weighted box fusion (ensemble-boxes; coordinates
+score-weighted, score the cluster's maximum, so a TE found at one scale only keeps its score)
+or NMS. This is not Ultralytics' ``augment=True`` (which only shrinks, and flips).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Sequence
+
+import numpy as np
+
+from te_label.errors import ConfigError, FrameError
+from te_label.records import Box2D, Detection2D, Frame
+from te_label.records.classes import NUM_CLASSES, TE_CLASSES
+
+TE_NAMES = tuple(c.name for c in TE_CLASSES)
+_BY_NORMALIZED = {c.name: c.class_id for c in TE_CLASSES}
+TTA_FUSIONS = ("wbf", "nms")
+CUDA_DEFAULT_BATCH = 16
+
+
+def _normalize(name: object) -> str:
+    return re.sub(r"[\s\-]+", "_", str(name).strip().lower())
+
+
+def class_map(names: dict, model_ref: object) -> dict[int, int]:
+    """Model class index -> TE class id, by name; ConfigError naming every unmapped class."""
+    mapping, unmapped = {}, []
+    for idx, name in sorted((int(k), v) for k, v in dict(names).items()):
+        te = _BY_NORMALIZED.get(_normalize(name))
+        if te is None:
+            unmapped.append(f"{idx}: {name!r}")
+        else:
+            mapping[idx] = te
+    if unmapped or not mapping:
+        hint = ""
+        if names and all(str(v) == str(k) for k, v in dict(names).items()):
+            hint = (" (placeholder names of a model built from a yaml: add `names:` with the TE names to the yaml, "
+                    "e.g. te_label.detect.yolo.te_model_yaml, or train one with te-label train-detector)")
+        shown = ", ".join(unmapped[:20]) + (f", ... ({len(unmapped)} in all)" if len(unmapped) > 20 else "")
+        raise ConfigError(f"model {model_ref}: class names that are not TE classes: {shown or 'none at all'}; "
+                          f"the TE classes are {list(TE_NAMES)}{hint}")
+    return mapping
+
+
+def _ultralytics_cfg_yaml(name: str) -> Optional[Path]:
+    from te_label.detect.offline import ultralytics_module
+
+    root = Path(ultralytics_module().__file__).parent / "cfg" / "models"
+    unified = re.sub(r"(\d+)([nslmx])(.+)?$", r"\1\3", name)
+    for candidate in (name, unified):
+        found = sorted(root.rglob(candidate))
+        if found:
+            return found[0]
+    return None
+
+
+def resolve_model(ref: str | Path) -> str:
+    """A model reference Ultralytics can load without a download, or ConfigError."""
+    if ref is None or str(ref).strip() == "":
+        raise ConfigError("no detector model given (--model weights.pt or a model yaml)")
+    s = str(ref)
+    if re.match(r"^[a-z]+://", s, re.I):
+        raise ConfigError(f"model {s}: te-label does not download models; give a file on disk")
+    p = Path(s).expanduser()
+    if p.exists():
+        return str(p.resolve())
+    if p.suffix.lower() in (".yaml", ".yml") and len(p.parts) == 1 and _ultralytics_cfg_yaml(p.name) is not None:
+        return p.name  # an Ultralytics model yaml (random weights)
+    raise ConfigError(f"model {s} does not exist on disk (te-label never downloads weights; give a weights file, "
+                      "an Ultralytics model yaml such as yolo26n.yaml, or train one with te-label train-detector)")
+
+
+def te_model_yaml(base: str, out: str | Path) -> Path:
+    """Write an Ultralytics model yaml for the 13 TE classes (``nc: 13`` and ``names:``).
+
+    ``base`` is an Ultralytics model yaml (``yolo26n.yaml``, ``yolo11s.yaml``, ``yolov8n.yaml``)
+    or a yaml file; the scale letter of its name is kept in the written name, where Ultralytics
+    reads it: ``out`` is a folder, or a file whose stem carries the scale (``te-yolo26n.yaml``).
+    """
+    import yaml
+
+    resolved = resolve_model(base)
+    src = Path(resolved) if Path(resolved).is_file() else _ultralytics_cfg_yaml(resolved)
+    assert src is not None
+    d = yaml.safe_load(src.read_text())
+    stem = Path(base).stem
+    m = re.search(r"yolo(e-)?[v]?\d+([nslmxe])", stem)
+    out = Path(out)
+    if out.suffix.lower() not in (".yaml", ".yml"):
+        out.mkdir(parents=True, exist_ok=True)
+        out = out / f"te-{stem}.yaml"
+    if m and "scales" in d:
+        d["scale"] = m.group(2)
+    d["nc"] = NUM_CLASSES
+    d["names"] = list(TE_NAMES)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(f"# te-label: {stem} for the 13 TE classes\n" + yaml.safe_dump(d, sort_keys=False))
+    return out
+
+
+def load_yolo(ref: str | Path):
+    """An Ultralytics ``YOLO`` detection model (offline), with yaml ``names`` applied."""
+    from te_label.detect.offline import ultralytics_module
+
+    ultralytics_module()
+    from ultralytics import YOLO
+
+    resolved = resolve_model(ref)
+    try:
+        model = YOLO(resolved, task="detect")
+    except Exception as exc:  # noqa: BLE001 - Ultralytics raises many kinds; the user needs the file and reason
+        raise ConfigError(f"model {ref} cannot be loaded: {type(exc).__name__}: {exc}") from None
+    if model.task != "detect":
+        raise ConfigError(f"model {ref} is a {model.task!r} model; te-label needs a detection model")
+    if resolved.lower().endswith((".yaml", ".yml")):
+        import yaml
+
+        path = Path(resolved) if Path(resolved).is_file() else _ultralytics_cfg_yaml(resolved)
+        names = (yaml.safe_load(path.read_text()) or {}).get("names") if path else None
+        if names is not None:
+            names = dict(enumerate(names)) if isinstance(names, list) else {int(k): v for k, v in names.items()}
+            nc = model.model.yaml.get("nc")
+            if len(names) != nc:
+                raise ConfigError(f"model yaml {ref}: {len(names)} names for nc={nc} classes")
+            model.model.names = names
+    return model
+
+
+def scaled_imgsz(imgsz: int, scale: float, stride: int = 32) -> int:
+    return max(stride, int(round(imgsz * scale / stride)) * stride)
+
+
+@dataclass(frozen=True)
+class RawBoxes:
+    """Boxes of one image in its pixels: ``xyxy`` (N, 4), ``scores`` (N,), TE ``class_ids`` (N,)."""
+
+    xyxy: np.ndarray
+    scores: np.ndarray
+    class_ids: np.ndarray
+
+    @staticmethod
+    def empty() -> "RawBoxes":
+        return RawBoxes(np.zeros((0, 4)), np.zeros((0,)), np.zeros((0,), dtype=np.int64))
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+
+def fuse_boxes(per_scale: Sequence[RawBoxes], width: int, height: int, method: str = "wbf", iou_thr: float = 0.55,
+               conf: float = 0.0, max_det: int = 100) -> RawBoxes:
+    """Fuse the boxes of several scales of one image, per class (``wbf`` or ``nms``)."""
+    per_scale = [b for b in per_scale if len(b)]
+    if not per_scale:
+        return RawBoxes.empty()
+    if method == "wbf":
+        from ensemble_boxes import weighted_boxes_fusion
+
+        norm = np.array([width, height, width, height], dtype=np.float64)
+        boxes = [np.clip(b.xyxy / norm, 0.0, 1.0) for b in per_scale]
+        xyxy, scores, labels = weighted_boxes_fusion(
+            boxes, [b.scores for b in per_scale], [b.class_ids for b in per_scale],
+            iou_thr=iou_thr, skip_box_thr=conf, conf_type="max",
+        )
+        xyxy = np.asarray(xyxy, dtype=np.float64) * norm
+        out = RawBoxes(xyxy, np.asarray(scores, dtype=np.float64), np.asarray(labels).astype(np.int64))
+    elif method == "nms":
+        import torch
+        import torchvision
+
+        xyxy = np.concatenate([b.xyxy for b in per_scale])
+        scores = np.concatenate([b.scores for b in per_scale])
+        labels = np.concatenate([b.class_ids for b in per_scale])
+        keep = torchvision.ops.batched_nms(torch.as_tensor(xyxy, dtype=torch.float32), torch.as_tensor(scores, dtype=torch.float32),
+                                           torch.as_tensor(labels), iou_thr).numpy()
+        out = RawBoxes(xyxy[keep], scores[keep], labels[keep])
+    else:
+        raise ConfigError(f"unknown TTA fusion {method!r} (known: {list(TTA_FUSIONS)})")
+    order = np.argsort(-out.scores, kind="stable")[:max_det]
+    sel = order[out.scores[order] >= conf]
+    return RawBoxes(out.xyxy[sel], out.scores[sel], out.class_ids[sel])
+
+
+def sanitize(raw: RawBoxes, width: int, height: int, min_side_px: float = 1.0) -> RawBoxes:
+    """Boxes clipped to the image; boxes thinner than ``min_side_px`` dropped (never a frame error)."""
+    if not len(raw):
+        return raw
+    xyxy = raw.xyxy.copy()
+    xyxy[:, [0, 2]] = np.clip(xyxy[:, [0, 2]], 0, width)
+    xyxy[:, [1, 3]] = np.clip(xyxy[:, [1, 3]], 0, height)
+    ok = np.isfinite(xyxy).all(1) & (xyxy[:, 2] - xyxy[:, 0] >= min_side_px) & (xyxy[:, 3] - xyxy[:, 1] >= min_side_px)
+    return RawBoxes(xyxy[ok], raw.scores[ok], raw.class_ids[ok])
+
+
+_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+
+
+def _decode(data: bytes) -> Optional[np.ndarray]:
+    """BGR uint8 pixels of an encoded image, or None; a JPEG without its end marker is truncated."""
+    import cv2
+
+    if data[:2] == _JPEG_SOI and _JPEG_EOI not in data[-64:]:
+        raise ValueError("JPEG is truncated (no end-of-image marker)")
+    return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+
+
+def decode_image_file(path: str | Path) -> np.ndarray:
+    """An image file as a BGR uint8 array; OSError/ValueError when it is missing or bad."""
+    img = _decode(Path(path).read_bytes())
+    if img is None:
+        raise ValueError(f"{path} is not an image OpenCV can decode")
+    return img
+
+
+def decode_bgr(view, frame_token: str) -> np.ndarray:
+    """The camera image as a BGR uint8 array; FrameError naming the frame and file when it is bad.
+
+    One read and one OpenCV decode (which releases the GIL, so decode threads overlap the
+    model); a JPEG must end with its end-of-image marker, which catches truncated files, and
+    the decoded size must be the calibrated one.
+    """
+    path = view.image_path
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise FrameError(frame_token, f"{view.name} image is missing", path, "image") from None
+    except OSError as exc:
+        raise FrameError(frame_token, f"{view.name} image cannot be read: {exc}", path, "image") from None
+    try:
+        img = _decode(data)
+    except ValueError as exc:
+        raise FrameError(frame_token, f"{view.name} image cannot be decoded: {exc}", path, "image") from None
+    if img is None:
+        raise FrameError(frame_token, f"{view.name} image cannot be decoded: not an image OpenCV can read", path, "image")
+    cam = view.camera
+    h, w = img.shape[:2]
+    if (w, h) != (cam.width_px, cam.height_px):
+        raise FrameError(frame_token, f"{view.name} image is {w}x{h} but the calibration says {cam.width_px}x{cam.height_px}", path, "image")
+    return img
+
+
+class YoloDetector:
+    """Box source backed by an Ultralytics YOLO model (``open_box_source("detector", model, ...)``)."""
+
+    name = "detector"
+
+    def __init__(
+        self,
+        model: str,
+        cameras: Sequence[str] = ("CAM_FRONT",),
+        imgsz: int = 1280,
+        conf: float = 0.25,
+        iou: float = 0.6,
+        max_det: int = 100,
+        device: str = "cpu",
+        tta_scales: Optional[Sequence[float]] = None,
+        tta_fusion: str = "wbf",
+        tta_iou: float = 0.55,
+        batch: Optional[int] = None,
+        decode_workers: int = 2,
+        **_: object,
+    ) -> None:
+        if int(imgsz) < 32:
+            raise ConfigError(f"detect imgsz must be >= 32, got {imgsz}")
+        if not 0.0 <= float(conf) < 1.0 or not 0.0 < float(iou) <= 1.0 or not 0.0 < float(tta_iou) <= 1.0:
+            raise ConfigError(f"detect conf must lie in [0, 1) and iou, tta_iou in (0, 1]; got {conf}, {iou}, {tta_iou}")
+        if int(max_det) < 1:
+            raise ConfigError(f"detect max_det must be >= 1, got {max_det}")
+        scales = tuple(float(s) for s in tta_scales) if tta_scales else None
+        if scales is not None and any(not (0.1 <= s <= 4.0) or not math.isfinite(s) for s in scales):
+            raise ConfigError(f"tta_scales must lie in [0.1, 4], got {list(scales)}")
+        if tta_fusion not in TTA_FUSIONS:
+            raise ConfigError(f"unknown TTA fusion {tta_fusion!r} (known: {list(TTA_FUSIONS)})")
+        if int(decode_workers) < 1:
+            raise ConfigError(f"decode_workers must be >= 1, got {decode_workers}")
+        from te_label.detect.offline import ultralytics_module
+
+        ultralytics_module()  # offline settings before anything imports torch or Ultralytics
+        self.device = self._device(str(device))
+        self.model_ref = str(model)
+        self.model = load_yolo(model)
+        self.class_ids = class_map(self.model.names, model)  # before any image is read
+        self._lut = np.full(max(self.class_ids) + 1, -1, dtype=np.int64)
+        for idx, te in self.class_ids.items():
+            self._lut[idx] = te
+        self.cameras = tuple(cameras)
+        self.imgsz, self.conf, self.iou, self.max_det = int(imgsz), float(conf), float(iou), int(max_det)
+        self.tta_scales, self.tta_fusion, self.tta_iou = scales, tta_fusion, float(tta_iou)
+        self.batch = int(batch) if batch else (CUDA_DEFAULT_BATCH if self.device.startswith("cuda") else 1)
+        if self.batch < 1:
+            raise ConfigError(f"detect batch must be >= 1, got {batch}")
+        self.decode_workers = int(decode_workers)
+        self.half = self.device.startswith("cuda")
+
+    @staticmethod
+    def _device(device: str) -> str:
+        import torch
+
+        d = device.strip().lower()
+        if d == "auto":
+            return "cuda:0" if torch.cuda.is_available() else "cpu"
+        if d == "cpu":
+            return d
+        m = re.fullmatch(r"cuda(?::(\d+))?|(\d+)", d)
+        if not m:
+            raise ConfigError(f"unknown device {device!r} (use cpu, cuda, cuda:N or auto)")
+        index = int(m.group(1) or m.group(2) or 0)
+        if not torch.cuda.is_available() or index >= torch.cuda.device_count():
+            raise ConfigError(f"device {device!r} is not available (CUDA devices: {torch.cuda.device_count() if torch.cuda.is_available() else 0})")
+        return f"cuda:{index}"
+
+    def settings(self) -> dict:
+        return {"model": self.model_ref, "imgsz": self.imgsz, "conf": self.conf, "iou": self.iou, "max_det": self.max_det,
+                "device": self.device, "half": self.half, "batch": self.batch, "tta_scales": list(self.tta_scales) if self.tta_scales else None,
+                "tta_fusion": self.tta_fusion if self.tta_scales else None, "tta_iou": self.tta_iou if self.tta_scales else None,
+                "classes": {int(k): str(v) for k, v in self.model.names.items()}}
+
+    # -- inference ------------------------------------------------------------------------
+
+    def _predict(self, images: Sequence[np.ndarray], imgsz: int) -> list[RawBoxes]:
+        extra = {"quantize": 16} if self.half else {}
+        results = self.model.predict(list(images), imgsz=imgsz, conf=self.conf, iou=self.iou, max_det=self.max_det,
+                                     device=self.device, verbose=False, save=False, **extra)
+        out = []
+        for r in results:
+            b = r.boxes
+            if b is None or len(b) == 0:
+                out.append(RawBoxes.empty())
+                continue
+            cls = b.cls.cpu().numpy().astype(np.int64)
+            te = self._lut[np.clip(cls, 0, len(self._lut) - 1)]
+            keep = (cls < len(self._lut)) & (te >= 0)
+            out.append(RawBoxes(b.xyxy.cpu().numpy().astype(np.float64)[keep], b.conf.cpu().numpy().astype(np.float64)[keep], te[keep]))
+        return out
+
+    def predict_scales(self, images: Sequence[np.ndarray], scales: Sequence[float]) -> list[list[RawBoxes]]:
+        """Per image, the boxes at each scale (no fusion): ``out[i][k]`` for image i, scale k."""
+        per_scale = [self._predict(images, scaled_imgsz(self.imgsz, s)) for s in scales]
+        return [[per_scale[k][i] for k in range(len(scales))] for i in range(len(images))]
+
+    def detect_images(self, images: Sequence[np.ndarray]) -> list[RawBoxes]:
+        """Boxes per BGR image (TE class ids, image pixels), TTA-fused when ``tta_scales`` is set."""
+        if not images:
+            return []
+        out = []
+        for start in range(0, len(images), self.batch):
+            chunk = images[start : start + self.batch]
+            if not self.tta_scales:
+                raw = self._predict(chunk, self.imgsz)
+            else:
+                raw = [fuse_boxes(scales, im.shape[1], im.shape[0], self.tta_fusion, self.tta_iou, self.conf, self.max_det)
+                       for im, scales in zip(chunk, self.predict_scales(chunk, self.tta_scales))]
+            out.extend(sanitize(r, im.shape[1], im.shape[0]) for r, im in zip(raw, chunk))
+        return out
+
+    @staticmethod
+    def detections(camera: str, raw: RawBoxes) -> list[Detection2D]:
+        return [
+            Detection2D(camera, Box2D(*(float(v) for v in raw.xyxy[i])), int(raw.class_ids[i]), float(raw.scores[i]), f"{camera}:{i}")
+            for i in range(len(raw))
+        ]
+
+    def boxes_for(self, frame: Frame) -> list[Detection2D]:
+        """The frame's detections in the detector's cameras (decoded and run now, one frame)."""
+        token = frame.key.frame_token
+        views = []
+        for cam in self.cameras:
+            try:
+                views.append(frame.camera(cam))
+            except KeyError as exc:
+                raise FrameError(token, str(exc.args[0]), None, "detect") from None
+        images = [decode_bgr(v, token) for v in views]
+        out: list[Detection2D] = []
+        for view, raw in zip(views, self.detect_images(images)):
+            out.extend(self.detections(view.name, raw))
+        return out

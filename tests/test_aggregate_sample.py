@@ -1,0 +1,65 @@
+"""`te-label aggregate` as a subprocess on the generated sample: tables, resume, --force, association."""
+
+import json
+
+import pyarrow.parquet as pq
+import pytest
+
+from conftest import run_cli
+from te_label.aggregate.evaluate import evaluate_aggregate
+from te_label.shards.reader import shard_files
+
+
+@pytest.fixture(scope="module")
+def sample_run(sample20, tmp_path_factory):
+    out = tmp_path_factory.mktemp("agg") / "run"
+    run_cli("run", "--pipeline", "pipelines/nuscenes.yaml", "--dataroot", sample20 / "nuscenes",
+            "--openlanev2", sample20 / "openlanev2", "--out", out, "--frames-per-shard", "8", "--no-progress", "--no-aggregate", check=True)
+    proc = run_cli("aggregate", out, check=True)
+    return out, proc
+
+
+def test_the_command_writes_one_table_per_frames_shard(sample_run):
+    out, proc = sample_run
+    shards = shard_files(out)
+    tables = sorted((out / "aggregate").glob("*.parquet"))
+    assert [t.name for t in tables] == [s.name for s in shards] and len(tables) == 3
+    assert f"aggregate: {len(shards)} file(s) written, 0 already present" in proc.stdout
+    for s, t in zip(shards, tables):
+        frames = pq.read_table(s, columns=["frame_token", "num_tes"]).to_pylist()
+        agg = pq.read_table(t, columns=["frame_token", "num_tes"]).to_pylist()
+        assert agg == frames
+    summary = json.loads((out / "aggregate.json").read_text())
+    assert summary["calibration"] == {"adapter": summary["calibration"]["adapter"]} and summary["tracks"] > 10
+
+
+def test_track_ids_agree_with_the_generator_element_ids(sample_run, sample20):
+    out, _ = sample_run
+    report = evaluate_aggregate(out, sample20 / "truth.parquet")
+    ident = report["identity"]
+    assert report["unmatched_aggregate_elements"] == 0
+    assert ident["observations"] >= 100
+    assert ident["agreement"] >= 0.98, ident
+    far = report["by_range"]["60m+"]
+    assert far["aggregated_median_m"] * 5 <= far["single_median_m"], far
+
+
+def test_rerun_skips_and_force_redoes(sample_run):
+    out, _ = sample_run
+    tables = sorted((out / "aggregate").glob("*.parquet"))
+    mtimes = [t.stat().st_mtime_ns for t in tables]
+    again = run_cli("aggregate", out, check=True)
+    assert "aggregate: 0 file(s) written, 3 already present" in again.stdout
+    assert [t.stat().st_mtime_ns for t in tables] == mtimes
+    forced = run_cli("aggregate", out, "--force", "--json", check=True)
+    summary = json.loads(forced.stdout)
+    assert summary["files_written"] == 3 and summary["files_skipped"] == 0
+    assert all(t.stat().st_mtime_ns != m for t, m in zip(tables, mtimes))
+
+
+def test_the_command_compares_against_truth_and_refuses_an_empty_folder(sample_run, sample20, tmp_path):
+    out, _ = sample_run
+    proc = run_cli("aggregate", out, "--truth", sample20 / "truth.parquet", check=True)
+    assert "60m+" in proc.stdout and "identity:" in proc.stdout
+    empty = run_cli("aggregate", tmp_path)
+    assert empty.returncode == 6 and "no frames shards" in empty.stderr
