@@ -190,7 +190,7 @@ def main() -> None:
     for workers in (1, 2):
         run_dir = a.out / f"te_label_w{workers}"
         wall, rss = time_cli(["lift", "--dataroot", str(root), "--boxes", str(boxes), "--out", str(run_dir), "--force",
-                              "--no-progress", "--frames-per-shard", "100", "--workers", str(workers)])
+                              "--no-progress", "--no-aggregate", "--frames-per-shard", "100", "--workers", str(workers)])
         report[f"te_label_workers{workers}"] = {"seconds": round(wall, 3), "frames_per_s": round(a.frames / wall, 2),
                                                "ratio_vs_plain": round(plain_s / wall, 3), "peak_rss_mib": round(rss / 1024, 1)}
         print(f"te-label lift --workers {workers}: {wall:.2f} s = {a.frames / wall:.1f} frames/s, "
@@ -199,7 +199,7 @@ def main() -> None:
     for n_frames in (int(x) for x in a.rss_frames.split(",")):
         root_n, boxes_n = tile_dataset(base, a.out / f"tiled{n_frames}", n_frames)
         wall, rss = time_cli(["lift", "--dataroot", str(root_n), "--boxes", str(boxes_n), "--out", str(a.out / f"rss{n_frames}"),
-                              "--force", "--no-progress", "--frames-per-shard", "100"])
+                              "--force", "--no-progress", "--no-aggregate", "--frames-per-shard", "100"])
         rss_report[n_frames] = {"peak_rss_mib": round(rss / 1024, 1), "seconds": round(wall, 2)}
         print(f"peak RSS at {n_frames} frames: {rss / 1024:.0f} MiB ({wall:.1f} s)")
     sizes = sorted(rss_report)
