@@ -53,7 +53,10 @@ class UltralyticsDepth(DenseDepthBackend):
             raise ConfigError(f"depth backend {self.name}: model must be a .pt weights file or a *-depth.yaml, got {model!r}")
         try:
             import torch  # noqa: F401
-            from ultralytics import YOLO
+
+            from te_label.detect.offline import ultralytics_module
+
+            YOLO = ultralytics_module().YOLO  # offline settings before Ultralytics' first import
         except ImportError as exc:
             raise ConfigError(f"depth backend {self.name} needs ultralytics and torch (pip install 'te-label[models]'): {exc}") from None
         self.device = torch_device(device, self.name)
