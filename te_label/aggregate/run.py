@@ -36,11 +36,10 @@ from te_label.aggregate.records import AGGREGATE_DIR, AGGREGATE_SCHEMA, AGGREGAT
 from te_label.aggregate.scene import AggregateStats, aggregate_scene
 from te_label.errors import OutputError, TELabelError
 from te_label.shards.reader import SHARD_DIR, read_shard_metadata, shard_files
-from te_label.shards.writer import TMP_SUFFIX, write_records
+from te_label.shards.writer import TMP_SUFFIX, tmp_is_stale, write_records
 
 _KEY_COLUMNS = ["dataset", "log", "scene", "scene_token"]
 _SHARD_NAME = re.compile(r"^(?P<dataset>.+)-(?P<index>\d{5,})-(?P<digest>[0-9a-f]+)$")
-_TMP_NAME = re.compile(r"^\.(?P<name>.+\.parquet)\.(?P<host>.+)-(?P<pid>\d+)" + re.escape(TMP_SUFFIX) + "$")
 SUMMARY_FILE = "aggregate.json"
 
 
@@ -71,22 +70,6 @@ def _read_json(path: Path) -> dict:
         return json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise OutputError(f"{path} cannot be read: {exc}") from None
-
-
-def _tmp_is_stale(path: Path) -> bool:
-    m = _TMP_NAME.match(path.name)
-    if m is None or m["host"] != socket.gethostname():
-        return m is None
-    pid = int(m["pid"])
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    except PermissionError:
-        return False
-    return False
 
 
 def _output_is_current(path: Path, src: _File, agg_hash: str) -> bool:
@@ -187,7 +170,7 @@ def aggregate_run(run_dir: Path, *, force: bool = False, log: Callable[[str], No
     out_dir = run_dir / AGGREGATE_DIR
     out_dir.mkdir(parents=True, exist_ok=True)
     for tmp in out_dir.glob(f".*{TMP_SUFFIX}"):
-        if _tmp_is_stale(tmp):
+        if tmp_is_stale(tmp):
             tmp.unlink(missing_ok=True)
     names = {p.name for p in paths}
     removed = 0

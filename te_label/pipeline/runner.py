@@ -14,7 +14,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import re
 import socket
 import sys
 import time
@@ -36,7 +35,7 @@ from te_label.records import STATUS_ERROR, FrameKey
 from te_label.records.arrow import schema_of
 from te_label.shards.reader import SHARD_DIR, read_shard_metadata
 from te_label.shards.schema import FRAME_SCHEMA
-from te_label.shards.writer import TMP_SUFFIX, write_rows
+from te_label.shards.writer import TMP_SUFFIX, tmp_is_stale, write_rows
 
 
 class UnitsFailedError(TELabelError):
@@ -101,33 +100,13 @@ class RunSummary:
         }
 
 
-_TMP_NAME = re.compile(r"^\.(?P<name>.+\.(?:parquet|json))\.(?P<host>.+)-(?P<pid>\d+)" + re.escape(TMP_SUFFIX) + "$")
-
-
-def _tmp_is_stale(path: Path) -> bool:
-    """A temporary file left by a dead process on this host (others may be live writers)."""
-    m = _TMP_NAME.match(path.name)
-    if m is None:
-        return True
-    if m["host"] != socket.gethostname():
-        return False
-    pid = int(m["pid"])
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return True
-    except PermissionError:
-        return False
-    return False
 
 
 def _prepare_out(shard_dir: Path, config_hash: str, force: bool, planned: set[str], component_dirs: Sequence[Path] = ()) -> None:
     shard_dir.mkdir(parents=True, exist_ok=True)
     for folder in (shard_dir, *component_dirs):
         for tmp in folder.glob(f".*{TMP_SUFFIX}"):
-            if _tmp_is_stale(tmp):
+            if tmp_is_stale(tmp):
                 tmp.unlink(missing_ok=True)  # left by a killed run; never a complete shard
     existing = [p for p in shard_dir.glob("*.parquet")]
     if force:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import socket
 from pathlib import Path
 from typing import Mapping, Sequence
@@ -78,3 +79,28 @@ def write_rows(path: Path, rows: Sequence[dict], schema: pa.Schema, config_hash:
 def write_shard(path: Path, records: Sequence[FrameRecord], config_hash: str, shard_id: str, extra_metadata: Mapping[str, object] | None = None) -> Path:
     """Write frame records to ``path`` atomically; a reader never sees a partial file."""
     return write_records(path, records, FRAME_SCHEMA, config_hash, shard_id, extra_metadata)
+
+
+_TMP_NAME = re.compile(r"^\.(?P<name>.+\.(?:parquet|json))\.(?P<host>.+)-(?P<pid>\d+)" + re.escape(TMP_SUFFIX) + "$")
+
+
+def tmp_is_stale(path: Path) -> bool:
+    """A temporary file (``.<name>.<host>-<pid>.tmp``) left by a dead process on this host.
+
+    Files of other hosts, or of live processes, may belong to live writers and are kept.
+    """
+    m = _TMP_NAME.match(Path(path).name)
+    if m is None:
+        return True
+    if m["host"] != socket.gethostname():
+        return False
+    pid = int(m["pid"])
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
