@@ -63,3 +63,20 @@ def run_cli(*args: str, timeout: float = 300, check: bool = False) -> subprocess
     if check and proc.returncode != 0:
         raise AssertionError(f"te-label {' '.join(map(str, args))} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
     return proc
+
+
+def sample_config(sample: Path, out: Path, frames_per_shard: int, **over):
+    """The RunConfig that labels a generated sample (its nuscenes/ and openlanev2/) into ``out``, no progress bar."""
+    from te_label.pipeline import load_config
+
+    return load_config(None, {"out": str(out), "dataroot": str(sample / "nuscenes"), "openlanev2": str(sample / "openlanev2"),
+                              "frames_per_shard": frames_per_shard, "progress": False, **over})
+
+
+def shard_tables(out: Path) -> dict:
+    """The shards of a run folder as Arrow tables, by file name."""
+    import pyarrow.parquet as pq
+
+    from te_label.shards.reader import shard_files
+
+    return {f.name: pq.read_table(f) for f in shard_files(out)}

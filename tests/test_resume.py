@@ -8,31 +8,26 @@ import time
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import TE_LABEL, run_cli
+from conftest import TE_LABEL, run_cli, sample_config, shard_tables
 from te_label.errors import OutputError
-from te_label.pipeline import load_config, run
+from te_label.pipeline import run
 from te_label.pipeline import runner as runner_mod
 from te_label.shards.reader import shard_files
 
 
 def _cfg(sample, out, **over):
-    return load_config(None, {"out": str(out), "dataroot": str(sample / "nuscenes"), "openlanev2": str(sample / "openlanev2"),
-                              "frames_per_shard": 3, "progress": False, **over})
-
-
-def _tables(out):
-    return {f.name: pq.read_table(f) for f in shard_files(out)}
+    return sample_config(sample, out, frames_per_shard=3, **over)
 
 
 @pytest.fixture(scope="module")
 def reference(sample20, tmp_path_factory):
     out = tmp_path_factory.mktemp("ref") / "run"
     run(_cfg(sample20, out), log=lambda m: None)
-    return _tables(out)
+    return shard_tables(out)
 
 
 def _assert_same(out, reference):
-    got = _tables(out)
+    got = shard_tables(out)
     assert sorted(got) == sorted(reference)
     for name, table in got.items():
         assert table.equals(reference[name]), name

@@ -2,23 +2,17 @@
 
 import os
 
-import pyarrow.parquet as pq
 import pytest
 
-from conftest import run_cli
-from te_label.pipeline import load_config, run
+from conftest import run_cli, sample_config, shard_tables
+from te_label.pipeline import run
 from te_label.pipeline import labeller as labeller_mod
 from te_label.pipeline.runner import UnitsFailedError
-from te_label.shards.reader import read_table, shard_files
+from te_label.shards.reader import read_table
 
 
 def _cfg(sample, out, **over):
-    return load_config(None, {"out": str(out), "dataroot": str(sample / "nuscenes"), "openlanev2": str(sample / "openlanev2"),
-                              "frames_per_shard": 4, "progress": False, **over})
-
-
-def _contents(out):
-    return {f.name: pq.read_table(f) for f in shard_files(out)}
+    return sample_config(sample, out, frames_per_shard=4, **over)
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +27,7 @@ def test_two_workers_write_identical_shards(sample20, tmp_path, local1):
     proc = run_cli("run", "--dataroot", sample20 / "nuscenes", "--openlanev2", sample20 / "openlanev2", "--out", out,
                    "--frames-per-shard", "4", "--workers", "2", "--no-progress", check=True)
     assert "labelled 20 frame(s)" in proc.stdout
-    a, b = _contents(local1), _contents(out)
+    a, b = shard_tables(local1), shard_tables(out)
     assert sorted(a) == sorted(b)
     for name in a:
         assert a[name].equals(b[name]) and a[name].schema.metadata == b[name].schema.metadata
@@ -48,7 +42,7 @@ def test_shard_slices_cover_every_frame_once(sample20, tmp_path, local1):
     tokens = read_table(out).column("frame_token").to_pylist()
     ref = read_table(local1).column("frame_token").to_pylist()
     assert sorted(tokens) == sorted(ref) and len(tokens) == len(set(tokens)) == 20
-    assert sorted(_contents(out)) == sorted(_contents(local1))
+    assert sorted(shard_tables(out)) == sorted(shard_tables(local1))
 
 
 def test_bad_shard_option(sample20, tmp_path):
@@ -76,9 +70,9 @@ def test_failed_unit_is_retried_then_reported(sample20, tmp_path, monkeypatch, l
     with pytest.raises(UnitsFailedError, match="1 unit\\(s\\) failed.*always fails"):
         run(_cfg(sample20, out, retries=1), log=logs.append)
     assert any("retrying 2 failed unit(s)" in m for m in logs)
-    written = _contents(out)
+    written = shard_tables(out)
     assert len(written) == 4  # every unit but the broken one, the flaky one included
-    ref = _contents(local1)
+    ref = shard_tables(local1)
     for name, table in written.items():
         assert table.equals(ref[name])
     import json
@@ -95,7 +89,7 @@ def test_ray_executor_matches_local_run(sample20, tmp_path, local1):
         out = tmp_path / "run"
         s = run(_cfg(sample20, out, executor="ray", workers=2), log=lambda m: None)
         assert s.shards_written == 5 and s.frames_labelled == 20
-        a, b = _contents(local1), _contents(out)
+        a, b = shard_tables(local1), shard_tables(out)
         assert sorted(a) == sorted(b)
         for name in a:
             assert a[name].equals(b[name])
