@@ -36,7 +36,6 @@ the ``topo`` stage), ``openlanev2.segment_id``, ``openlanev2.source``, ``openlan
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Sequence
 
@@ -46,7 +45,7 @@ from PIL import Image, UnidentifiedImageError
 from te_label.errors import DatasetError, FrameError
 from te_label.geometry import SE3, GeometryError, PinholeCamera
 from te_label.records import CameraView, Frame, FrameKey
-from te_label.topo.sources import META_OLV2_ANNOTATION, META_OLV2_INFO_PATH
+from te_label.topo.sources import META_OLV2_ANNOTATION, META_OLV2_INFO_PATH, read_info
 
 FRONT_ALIAS = "CAM_FRONT"
 FRONT_CAMERAS = ("CAM_FRONT", "ring_front_center")  # subset_B, subset_A
@@ -102,7 +101,7 @@ class OpenLaneV2Adapter:
         keys = []
         for (split, segment), items in by_segment.items():
             items.sort()
-            first = self._read(items[0][1], f"{split}/{segment}/{items[0][0]}")
+            first = read_info(items[0][1], f"{split}/{segment}/{items[0][0]}", "load")
             source_id = str((first.get("meta_data") or {}).get("source_id") or segment)
             for ts, path in items:
                 token = f"{split}/{segment}/{ts}"
@@ -113,17 +112,6 @@ class OpenLaneV2Adapter:
 
     def frame_keys(self) -> list[FrameKey]:
         return list(self._keys)
-
-    @staticmethod
-    def _read(path: Path, frame_token: str) -> dict:
-        try:
-            with path.open("rb") as fh:
-                info = json.load(fh)
-        except (OSError, ValueError) as exc:
-            raise FrameError(frame_token, f"OpenLane-V2 info file cannot be read: {exc}", path, "load") from None
-        if not isinstance(info, dict):
-            raise FrameError(frame_token, "OpenLane-V2 info file is not a JSON object", path, "load")
-        return info
 
     def _camera_key(self, sensors: dict, name: str) -> str:
         if name in sensors:
@@ -140,7 +128,7 @@ class OpenLaneV2Adapter:
             path, root = self._paths[token]
         except KeyError:
             raise FrameError(token, "not a frame of this OpenLane-V2 dataroot", self.dataroot, "load") from None
-        info = self._read(path, token)
+        info = read_info(path, token, "load")
         sensors = info.get("sensor")
         if not isinstance(sensors, dict):
             raise FrameError(token, "OpenLane-V2 info has no sensor object", path, "load")

@@ -8,13 +8,13 @@ checked against ``meta_data.source_id`` (the nuScenes scene token). ``points`` a
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Optional
 
 from te_label.detect import validated
 from te_label.errors import DatasetError, FrameError
 from te_label.records import Box2D, Detection2D, Frame, te_class, UnknownClassError
+from te_label.topo.sources import read_info as read_info_json
 
 
 class OpenLaneV2Boxes:
@@ -44,24 +44,14 @@ class OpenLaneV2Boxes:
         own = frame.metadata.get("openlanev2.info_path")  # frames of the OpenLane-V2 adapter name their file
         if own:
             path = Path(own)
-            return path, self._read(path, frame.key.frame_token)
+            return path, read_info_json(path, frame.key.frame_token, "boxes")
         ts = frame.camera(self.camera).timestamp_us
         for path in self._index.get(ts, []):
-            info = self._read(path, frame.key.frame_token)
+            info = read_info_json(path, frame.key.frame_token, "boxes")
             source_id = str(info.get("meta_data", {}).get("source_id", ""))
             if not source_id or source_id == frame.key.scene_token:
                 return path, info
         return None
-
-    def _read(self, path: Path, frame_token: str) -> dict:
-        try:
-            with path.open("rb") as fh:
-                info = json.load(fh)
-        except (OSError, ValueError) as exc:
-            raise FrameError(frame_token, f"OpenLane-V2 info file cannot be read: {exc}", path, "boxes") from None
-        if not isinstance(info, dict):
-            raise FrameError(frame_token, "OpenLane-V2 info file is not a JSON object", path, "boxes")
-        return info
 
     def boxes_for(self, frame: Frame) -> Optional[list[Detection2D]]:
         found = self.read_info(frame)

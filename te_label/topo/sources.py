@@ -113,14 +113,15 @@ def graph_from_bench2drive(metadata: Mapping[str, Any]) -> LaneGraph:
     return LaneGraph((), (), infos, edges, lane_graph_known=False, ego_lane_hint=None if ego_lane is None else str(ego_lane))
 
 
-def read_info(path: Path, frame_token: str) -> dict:
+def read_info(path: Path, frame_token: str, stage: str = "topo") -> dict:
+    """An OpenLane-V2 per-frame info JSON object; FrameError (of ``stage``) when unreadable or not an object."""
     try:
         with Path(path).open("rb") as fh:
             info = json.load(fh)
     except (OSError, ValueError) as exc:
-        raise FrameError(frame_token, f"OpenLane-V2 info file cannot be read: {exc}", path, "topo") from None
+        raise FrameError(frame_token, f"OpenLane-V2 info file cannot be read: {exc}", path, stage) from None
     if not isinstance(info, dict):
-        raise FrameError(frame_token, "OpenLane-V2 info file is not a JSON object", path, "topo")
+        raise FrameError(frame_token, "OpenLane-V2 info file is not a JSON object", path, stage)
     return info
 
 
