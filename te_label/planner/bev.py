@@ -39,7 +39,6 @@ from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence, Union
 
 import numpy as np
-import yaml
 
 from te_label.errors import ConfigError
 from te_label.records import LIGHT, NUM_CLASSES, TE_CLASSES, te_class, te_class_by_name
@@ -251,13 +250,8 @@ def bev_grid(source: Union[None, str, Path, Mapping[str, Any], BevGrid] = None, 
             raise ConfigError(f"{cfg_path} is not valid JSON: {exc}") from None
         return bev_from_section(cfg.get("bev"), dataset or cfg.get("dataset"), str(cfg_path))
     if p.suffix.lower() in (".yaml", ".yml"):
-        try:
-            data = yaml.safe_load(p.read_text()) or {}
-        except FileNotFoundError:
-            raise ConfigError(f"pipeline file does not exist: {p}") from None
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"pipeline file {p} is not valid YAML: {exc}") from None
-        if not isinstance(data, Mapping):
-            raise ConfigError(f"pipeline file {p} must hold a mapping of options")
+        from te_label.pipeline.config import read_pipeline_yaml  # here: importing the planner does not load the runner
+
+        data = read_pipeline_yaml(p)
         return bev_from_section(data.get("bev"), dataset or data.get("dataset"), str(p))
     raise ConfigError(f"BEV grid source {source} is neither a run folder nor a pipeline YAML")
