@@ -35,7 +35,7 @@ from te_label.aggregate.config import AggregateConfig
 from te_label.aggregate.records import AGGREGATE_DIR, AGGREGATE_SCHEMA, AGGREGATE_SCHEMA_VERSION, AggregateFrame
 from te_label.aggregate.scene import AggregateStats, aggregate_scene
 from te_label.errors import OutputError, TELabelError
-from te_label.shards.reader import SHARD_DIR, read_shard_metadata, shard_files
+from te_label.shards.reader import read_shard_metadata, run_folder_shards
 from te_label.shards.writer import TMP_SUFFIX, tmp_is_stale, write_records
 
 _KEY_COLUMNS = ["dataset", "log", "scene", "scene_token"]
@@ -161,12 +161,7 @@ def aggregate_run(run_dir: Path, *, force: bool = False, log: Callable[[str], No
     t0 = time.perf_counter()
     cfg = config or AggregateConfig()
     agg_hash = cfg.config_hash()
-    run_dir = Path(run_dir)
-    if run_dir.name == SHARD_DIR:
-        run_dir = run_dir.parent
-    paths = shard_files(run_dir / SHARD_DIR) if (run_dir / SHARD_DIR).is_dir() else []
-    if not paths:
-        raise OutputError(f"no frames shards in {run_dir / SHARD_DIR} (label the dataset first: te-label run)")
+    run_dir, paths = run_folder_shards(run_dir)
     out_dir = run_dir / AGGREGATE_DIR
     out_dir.mkdir(parents=True, exist_ok=True)
     for tmp in out_dir.glob(f".*{TMP_SUFFIX}"):

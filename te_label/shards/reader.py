@@ -8,6 +8,7 @@ from typing import Iterable, Iterator, Sequence
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from te_label.errors import OutputError
 from te_label.records import FrameRecord
 from te_label.records.arrow import from_row
 from te_label.shards.writer import META_PREFIX
@@ -27,6 +28,20 @@ def shard_files(paths: str | Path | Sequence[str | Path]) -> list[Path]:
         else:
             out.append(p)
     return out
+
+
+def run_folder_shards(run_dir: str | Path) -> tuple[Path, list[Path]]:
+    """A labelled run folder (given as itself or its shards/ folder) and its shard files, sorted.
+
+    OutputError when it has no frames shards (the post-hoc stages need a labelled run).
+    """
+    run_dir = Path(run_dir)
+    if run_dir.name == SHARD_DIR:
+        run_dir = run_dir.parent
+    files = shard_files(run_dir / SHARD_DIR) if (run_dir / SHARD_DIR).is_dir() else []
+    if not files:
+        raise OutputError(f"no frames shards in {run_dir / SHARD_DIR} (label the dataset first: te-label run)")
+    return run_dir, files
 
 
 def read_shard_metadata(path: Path) -> dict[str, str]:

@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 from te_label.errors import ConfigError, FrameError, OutputError, TELabelError
 from te_label.records import FrameKey, FrameRecord
 from te_label.records.arrow import from_row, schema_of, to_row
-from te_label.shards.reader import SHARD_DIR, read_shard_metadata, shard_files
+from te_label.shards.reader import read_shard_metadata, run_folder_shards
 from te_label.shards.writer import TMP_SUFFIX, write_rows
 from te_label.topo.component import TopologyComponent
 from te_label.topo.records import TOPO_OK
@@ -57,12 +57,7 @@ def _open_adapter(cfg: Mapping[str, Any], log: Callable[[str], None]):
 def run_topology(run_dir: str | Path, openlanev2: Optional[str] = None, options: Optional[Mapping[str, Any]] = None,
                  force: bool = False, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr)) -> dict:
     """Write the topology table of a labelled run folder; returns counts and the table's summary."""
-    run_dir = Path(run_dir)
-    if run_dir.name == SHARD_DIR:
-        run_dir = run_dir.parent
-    files = shard_files(run_dir / SHARD_DIR) if (run_dir / SHARD_DIR).is_dir() else []
-    if not files:
-        raise OutputError(f"no frames shards in {run_dir / SHARD_DIR} (label the dataset first: te-label run)")
+    run_dir, files = run_folder_shards(run_dir)
     cfg = _run_config(run_dir)
     values = dict(options or {})
     olv2 = openlanev2 or cfg.get("openlanev2")
