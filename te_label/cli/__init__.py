@@ -7,8 +7,10 @@ codes (see ``te_label.errors``): 2 config, 3 dataset, 4 frame, 5 strict-mode fai
 
 from __future__ import annotations
 
+import json
 import sys
-from typing import Callable
+from pathlib import Path
+from typing import Any, Callable, List, Optional
 
 import typer
 
@@ -32,6 +34,18 @@ def guard(fn: Callable[[], "int | None"]) -> None:
         echo_err("interrupted: written shards are kept; rerun the same command to resume")
         raise typer.Exit(130)
     raise typer.Exit(code)
+
+
+def split_values(values: Optional[List[str]]) -> Optional[tuple[str, ...]]:
+    """A repeatable, comma-separable option (``--camera A,B --camera C``) as one tuple; None when not given."""
+    if not values:
+        return None
+    return tuple(x.strip() for v in values for x in v.split(",") if x.strip())
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Write a report or summary as indented JSON (``--json-out``, ``--summary-json``)."""
+    path.write_text(json.dumps(data, indent=2) + "\n")
 
 
 # command groups (each registers on ``app`` when imported)

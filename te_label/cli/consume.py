@@ -12,7 +12,7 @@ from typing import List, Optional
 
 import typer
 
-from te_label.cli import app, guard
+from te_label.cli import app, guard, write_json
 
 
 @app.command("stats")
@@ -34,7 +34,7 @@ def stats_cmd(
         d = s.as_dict()
         typer.echo(json.dumps(d, indent=2) if as_json else format_stats(s))
         if json_out:
-            json_out.write_text(json.dumps(d, indent=2) + "\n")
+            write_json(json_out, d)
         return 0
 
     guard(go)

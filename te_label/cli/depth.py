@@ -2,19 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
-from te_label.cli import app, echo_err, guard
-
-
-def _split(values: Optional[List[str]]) -> Optional[tuple[str, ...]]:
-    if not values:
-        return None
-    return tuple(x.strip() for v in values for x in v.split(",") if x.strip())
+from te_label.cli import app, echo_err, guard, split_values, write_json
 
 
 @app.command("eval-depth")
@@ -58,17 +51,17 @@ def eval_depth_cmd(
             raise ConfigError(f"depth options: {exc}") from None
         if depth_cfg.backend in ("size-prior", "none"):
             raise ConfigError("eval-depth needs a dense depth network: --depth-backend depth-anything, ultralytics-depth or unidepth")
-        cams = _split(camera) or tuple(values.get("cameras") or ("CAM_FRONT",))
+        cams = split_values(camera) or tuple(values.get("cameras") or ("CAM_FRONT",))
         options = {k: v for k, v in dataclasses.asdict(depth_cfg).items() if k != "backend"}
         report = evaluate_depth(
             dataroot, depth_cfg.backend, options, dataset=dataset or values.get("dataset") or "nuscenes",
-            version=version or values.get("version"), cameras=cams, scenes=_split(scene) or values.get("scenes"),
+            version=version or values.get("version"), cameras=cams, scenes=split_values(scene) or values.get("scenes"),
             limit=limit, split_by=split_by, min_depth_m=min_depth, max_depth_m=max_depth, align=align,
             progress=lambda i, n: echo_err(f"eval-depth: frame {i} of {n}") if n and i % 100 == 0 and i < n else None,
         )
         typer.echo(format_depth_report(report, per_frame=per_frame))
         if json_out:
-            json_out.write_text(json.dumps(report, indent=2) + "\n")
+            write_json(json_out, report)
         return 0
 
     guard(go)

@@ -3,23 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
-from te_label.cli import app, guard
-
-
-def _split(values: Optional[List[str]]) -> Optional[tuple[str, ...]]:
-    if not values:
-        return None
-    out = []
-    for v in values:
-        out.extend(x.strip() for x in v.split(",") if x.strip())
-    return tuple(out)
+from te_label.cli import app, guard, split_values as _split, write_json
 
 
 def _scales(value: Optional[str]) -> Optional[tuple[float, ...]]:
@@ -130,7 +120,7 @@ def detect_cmd(
         if summary.per_class:
             typer.echo("  " + ", ".join(f"{k} {v}" for k, v in sorted(summary.per_class.items())))
         if summary_json:
-            summary_json.write_text(json.dumps(d, indent=2) + "\n")
+            write_json(summary_json, d)
         return 0
 
     guard(go)

@@ -3,22 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Callable, List, Optional
 
 import typer
 
-from te_label.cli import app, guard
-
-
-def _split(values: Optional[List[str]]) -> Optional[tuple[str, ...]]:
-    if not values:
-        return None
-    out = []
-    for v in values:
-        out.extend(x.strip() for x in v.split(",") if x.strip())
-    return tuple(out)
+from te_label.cli import app, guard, split_values, write_json
 
 
 def _selection(scene: Optional[List[str]], log: Optional[List[str]], tokens: Optional[Path]) -> Optional[tuple[str, ...]]:
@@ -26,7 +16,7 @@ def _selection(scene: Optional[List[str]], log: Optional[List[str]], tokens: Opt
 
     The NAVSIM adapter matches each entry against log names, scene names/tokens and frame tokens.
     """
-    entries = list(_split(scene) or ()) + list(_split(log) or ())
+    entries = list(split_values(scene) or ()) + list(split_values(log) or ())
     if tokens is not None:
         from te_label.datasets.navsim import read_token_file
 
@@ -87,7 +77,7 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "openlanev2": str(openlanev2) if openlanev2 else None,
                 "boxes": str(boxes) if boxes else None,
                 "box_source": "boxes" if boxes else ("openlanev2" if openlanev2 else None),
-                "cameras": _split(camera),
+                "cameras": split_values(camera),
                 "scenes": _selection(scene, log, tokens),
                 "limit": limit,
                 "depth": {"backend": depth_backend, "model": depth_model, "device": depth_device,
@@ -96,7 +86,7 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "topo": {"encoder": encoder},
                 "detect": {"model": detect_model},
                 "frames_per_shard": frames_per_shard,
-                "stages": _split([stages]) if stages else None,
+                "stages": split_values([stages]) if stages else None,
                 "workers": workers,
                 "device": device,
                 "executor": executor,
@@ -122,7 +112,7 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 f"{summary.shards_skipped} already present; {summary.out / 'shards'}"
             )
             if summary_json:
-                summary_json.write_text(json.dumps(summary.as_dict(), indent=2) + "\n")
+                write_json(summary_json, summary.as_dict())
             return 0
 
         guard(go)

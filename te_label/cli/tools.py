@@ -9,7 +9,7 @@ from typing import List, Optional
 import typer
 
 from te_label import __version__
-from te_label.cli import app, echo_err, guard
+from te_label.cli import app, echo_err, guard, write_json
 
 
 @app.command("sample")
@@ -91,7 +91,7 @@ def eval3d_cmd(
             report = evaluate(run_dirs[0], truth)
             typer.echo(format_report(report))
             if json_out:
-                json_out.write_text(json.dumps(report, indent=2) + "\n")
+                write_json(json_out, report)
             return 0
         runs = fusion_variants(run_dirs[0], methods, log=echo_err) if methods else labelled_runs(run_dirs)
         result = compare(runs, truth)
@@ -100,7 +100,7 @@ def eval3d_cmd(
         else:
             typer.echo(format_comparison(result))
         if json_out:
-            json_out.write_text(json.dumps(comparison_json(result), indent=2) + "\n")
+            write_json(json_out, comparison_json(result))
         if plot:
             typer.echo(f"plot: {plot_error_vs_range(result, plot)}")
         return 0
