@@ -1,19 +1,23 @@
 """Detect throughput: the pipelined `te-label detect` stage against a bare `model.predict` loop.
 
-    .venv/bin/python benchmarks/bench_detect.py [--frames 24] [--imgsz 640] [--model M] [--device cpu]
-                                                [--repeats 2] [--json bench_out/bench_detect.json]
+    .venv/bin/python benchmarks/bench_detect.py [--frames 16] [--imgsz 1280] [--model M] [--device cpu]
+                                                [--decode-workers default,2] [--repeats 5]
+                                                [--json bench_out/bench_detect.json]
 
 Both sides see the same frames of a generated sample (1600x900 CAM_FRONT JPEGs) in the same run,
 with the same Ultralytics model and settings; decoding is counted for both:
 
 - bare loop: per frame, decode the JPEG (the same decoder), then ``model.predict(image)``;
 - pipelined: ``te_label.detect.stream.detect_frames`` (decode workers ahead of the model, rows
-  written to a JSON-lines file as they come).
+  written to a JSON-lines file as they come), once per ``--decode-workers`` value ("default" is
+  the stage's own choice: 1 on CPU, 4 on CUDA);
+- for reference, the parts: the model alone over images decoded beforehand, and decoding alone.
+  ``(decode + model) / model`` bounds what overlapping them can gain.
 
 The model defaults to yolo26n built from its yaml with the 13 TE names (random weights: the
-cost of a forward pass does not depend on the weights). Each side runs ``--repeats`` times after
-a warm-up; the best time of each is used. Prints and saves images/s of both and the ratio
-pipelined / bare.
+cost of a forward pass does not depend on the weights). After a warm-up, the variants run
+interleaved ``--repeats`` times (so drift in the machine's load hits all of them); the ratio
+uses each side's best time, and the ratio of the medians is printed beside it.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import argparse
 import json
 import os
 import platform
+import statistics
 import sys
 import tempfile
 import time
@@ -33,13 +38,13 @@ sys.path.insert(0, str(REPO))
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=int, default=24)
-    ap.add_argument("--imgsz", type=int, default=640)
+    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--imgsz", type=int, default=1280)
     ap.add_argument("--model", default=None, help="weights or model yaml (default: yolo26n yaml with TE names)")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--batch", type=int, default=None)
-    ap.add_argument("--decode-workers", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--decode-workers", default="default,2", help="comma-separated: decode threads per pipelined variant")
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--work", type=Path, default=None, help="folder for the sample (default: a temporary one)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
@@ -55,7 +60,9 @@ def main() -> int:
     if not (sample / "nuscenes").is_dir():
         generate_sample(sample, frames=a.frames, seed=0, frames_per_scene=a.frames)
     model = a.model or str(te_model_yaml("yolo26n.yaml", work))
-    det = YoloDetector(model, imgsz=a.imgsz, conf=0.25, device=a.device, batch=a.batch, decode_workers=a.decode_workers)
+    workers = [None if w.strip() == "default" else int(w) for w in a.decode_workers.split(",")]
+    detectors = {w: YoloDetector(model, imgsz=a.imgsz, conf=0.25, device=a.device, batch=a.batch, decode_workers=w) for w in workers}
+    det = next(iter(detectors.values()))
     adapter = NuScenesAdapter(sample / "nuscenes")
     keys = adapter.frame_keys()[: a.frames]
     views = [adapter.load_frame(k).camera("CAM_FRONT") for k in keys]
@@ -64,40 +71,63 @@ def main() -> int:
     if det.half:
         predict_kw["quantize"] = 16
     yolo.predict(decode_bgr(views[0], keys[0].frame_token), **predict_kw)  # warm-up: fuse, first-call costs
+    decoded = [decode_bgr(v, k.frame_token) for k, v in zip(keys, views)]
 
     def bare() -> float:
         t = time.perf_counter()
-        n = 0
         for key, view in zip(keys, views):
             image = decode_bgr(view, key.frame_token)
-            result = yolo.predict(image, **predict_kw)[0]
-            n += len(result.boxes)
+            yolo.predict(image, **predict_kw)
         return time.perf_counter() - t
 
-    def pipelined() -> float:
+    def model_only() -> float:
+        t = time.perf_counter()
+        for image in decoded:
+            yolo.predict(image, **predict_kw)
+        return time.perf_counter() - t
+
+    def decode_only() -> float:
+        t = time.perf_counter()
+        for key, view in zip(keys, views):
+            decode_bgr(view, key.frame_token)
+        return time.perf_counter() - t
+
+    def pipelined(d) -> float:
         out = work / "boxes.jsonl"
         t = time.perf_counter()
         with BoxesWriter(out) as w:
-            detect_frames(adapter, keys, det, w.write, log=lambda m: None)
+            detect_frames(adapter, keys, d, w.write, log=lambda m: None)
         return time.perf_counter() - t
 
-    bare_s, pipe_s = [], []
-    for _ in range(max(1, a.repeats)):  # interleaved, so drift in machine load hits both
-        bare_s.append(bare())
-        pipe_s.append(pipelined())
+    variants = {"bare": bare, "model_only": model_only, "decode_only": decode_only}
+    for w, d in detectors.items():
+        variants[f"pipelined_decode_workers_{d.decode_workers}" + ("_default" if w is None else "")] = (lambda d=d: pipelined(d))
+    times: dict[str, list[float]] = {k: [] for k in variants}
+    for _ in range(max(1, a.repeats)):  # interleaved, so drift in machine load hits every variant
+        for name, fn in variants.items():
+            times[name].append(fn())
     n = len(keys)
     import torch
 
+    best = {k: min(v) for k, v in times.items()}
+    median = {k: statistics.median(v) for k, v in times.items()}
     result = {
-        "frames": n, "imgsz": a.imgsz, "device": det.device, "batch": det.batch, "decode_workers": det.decode_workers,
-        "model": model, "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "machine": platform.machine(),
-        "bare_loop_s": [round(x, 3) for x in bare_s], "pipelined_s": [round(x, 3) for x in pipe_s],
-        "bare_images_per_s": round(n / min(bare_s), 3), "pipelined_images_per_s": round(n / min(pipe_s), 3),
-        "ratio_pipelined_over_bare": round(min(bare_s) / min(pipe_s), 3),
+        "frames": n, "imgsz": a.imgsz, "device": det.device, "batch": det.batch, "model": model,
+        "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "machine": platform.machine(), "repeats": a.repeats,
+        "seconds": {k: [round(x, 3) for x in v] for k, v in times.items()},
+        "images_per_s_best": {k: round(n / v, 3) for k, v in best.items()},
+        "ms_per_image_best": {k: round(1e3 * v / n, 1) for k, v in best.items()},
+        "overlap_bound": round((best["decode_only"] + best["model_only"]) / best["model_only"], 3),
+        "ratio_pipelined_over_bare": {k: round(best["bare"] / v, 3) for k, v in best.items() if k.startswith("pipelined")},
+        "ratio_pipelined_over_bare_median": {k: round(median["bare"] / v, 3) for k, v in median.items() if k.startswith("pipelined")},
     }
     print(json.dumps(result, indent=2))
-    print(f"detect: pipelined {result['pipelined_images_per_s']} img/s vs bare predict loop {result['bare_images_per_s']} img/s "
-          f"(decode counted for both): ratio {result['ratio_pipelined_over_bare']}")
+    ms = result["ms_per_image_best"]
+    print(f"detect at {a.imgsz} px, {n} frames, best of {a.repeats}: bare loop {ms['bare']} ms/image "
+          f"(model alone {ms['model_only']}, decode alone {ms['decode_only']}; overlap could gain at most "
+          f"{result['overlap_bound']}x)")
+    for k, r in result["ratio_pipelined_over_bare"].items():
+        print(f"  {k}: {ms[k]} ms/image, ratio pipelined / bare {r} (medians: {result['ratio_pipelined_over_bare_median'][k]})")
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(result, indent=2) + "\n")

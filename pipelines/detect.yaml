@@ -1,6 +1,7 @@
 # A dataset without TE boxes: a YOLO detector labels the front camera, then depth + LiDAR lift
 # the boxes (REFERENCE section 3). Set detect.model to your weights (te-label train-detector
-# writes OUT/model.pt). The same `detect:` section drives `te-label detect --pipeline`.
+# writes OUT/model.pt); left null it is the built-in te-label-sample, which only knows te-label's
+# generated sample. The same `detect:` section drives `te-label detect --pipeline`.
 #   te-label detect --pipeline pipelines/detect.yaml --dataroot DATA/nuscenes --model model.pt --out boxes.jsonl
 #   te-label lift --dataroot DATA/nuscenes --boxes boxes.jsonl --out runs/det
 dataset: nuscenes
@@ -9,8 +10,8 @@ cameras: [CAM_FRONT]
 box_source: detector
 stages: [detect, lift]
 detect:
-  model: null            # Ultralytics weights (.pt) on disk; nothing is downloaded
-  imgsz: 1280            # tiny, distant lights want a large input
+  model: null            # Ultralytics weights (.pt) on disk (nothing is downloaded); null: te-label-sample
+  imgsz: null            # null: the model card's size (beside the weights), else 1280 (tiny lights want a large input)
   conf: 0.25
   iou: 0.6
   max_det: 100
@@ -19,7 +20,7 @@ detect:
   tta_fusion: wbf        # wbf (weighted box fusion) | nms
   tta_iou: 0.55
   batch: null            # images per model call; null: 1 on CPU, 16 on CUDA
-  decode_workers: 2      # threads decoding images ahead of the model (te-label detect)
+  decode_workers: null   # threads decoding images ahead of the model (te-label detect); null: 1 on CPU, 4 on CUDA
 depth:
   backend: size-prior
 fusion:

@@ -63,3 +63,14 @@ def test_the_command_compares_against_truth_and_refuses_an_empty_folder(sample_r
     assert "60m+" in proc.stdout and "identity:" in proc.stdout
     empty = run_cli("aggregate", tmp_path)
     assert empty.returncode == 6 and "no frames shards" in empty.stderr
+
+
+def test_eval_3d_shows_the_aggregated_errors_beside_the_single_frame_ones(sample_run, sample20, tmp_path):
+    out, _ = sample_run
+    proc = run_cli("eval-3d", out, "--truth", sample20 / "truth.parquet", "--json", tmp_path / "e.json", check=True)
+    assert "depth_source=lidar" in proc.stdout  # the single-frame report
+    assert "multi-frame aggregation" in proc.stdout and "60m+" in proc.stdout
+    report = json.loads((tmp_path / "e.json").read_text())
+    from te_label.aggregate.evaluate import evaluate_aggregate
+
+    assert report["matched"] > 0 and report["aggregated"] == json.loads(json.dumps(evaluate_aggregate(out, sample20 / "truth.parquet")))

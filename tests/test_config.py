@@ -49,3 +49,13 @@ def test_shipped_pipeline_loads():
 def test_all_none_section_from_the_command_line_keeps_defaults():
     cfg = load_config(None, {"out": "/x", "dataroot": "/d", "openlanev2": "/o", "depth": {"backend": None}, "fusion": {}})
     assert cfg.depth.backend == "size-prior" and cfg.fusion.method == "reference"
+
+
+def test_hash_ignores_how_a_model_runs_but_not_what_it_is():
+    base = {"out": "/x", "dataroot": "/d", "box_source": "detector", "stages": ["detect", "lift"]}
+    a = load_config(None, base)
+    same = [load_config(None, {**base, "detect": d}) for d in ({"batch": 8}, {"decode_workers": 4}, {"device": "auto"})]
+    other = [load_config(None, {**base, "detect": d}) for d in ({"model": "m.pt"}, {"imgsz": 640}, {"conf": 0.5})]
+    assert all(s.config_hash() == a.config_hash() for s in same)
+    assert len({a.config_hash(), *(o.config_hash() for o in other)}) == 4
+    assert a.detect.model is None  # the built-in detector, chosen when the detector opens

@@ -45,6 +45,9 @@ def test_no_socket_during_train_detect_and_eval(sample6, tmp_path):
         ["detect", "--dataroot", str(sample6 / "nuscenes"), "--model", str(train_out / "model.pt"), "--out", str(boxes),
          "--imgsz", "320", "--limit", "2", "--tta-scales", "0.7,1.0,1.4", "--no-progress"],
         ["eval-detect", str(boxes), "--truth", str(sample6 / "truth.parquet"), "--json", str(report)],
+        # the built-in detector (the default when no model is named)
+        ["detect", "--dataroot", str(sample6 / "nuscenes"), "--out", str(tmp_path / "builtin.jsonl"), "--imgsz", "320",
+         "--limit", "1", "--no-progress"],
     ]
     env = {k: v for k, v in os.environ.items() if not k.startswith("YOLO_")}  # te-label must set them itself
     env["XDG_CACHE_HOME"] = str(tmp_path / "cache")
@@ -55,8 +58,8 @@ def test_no_socket_during_train_detect_and_eval(sample6, tmp_path):
     assert lines, proc.stdout[-3000:] + proc.stderr[-3000:]
     result = json.loads(lines[-1][len("RESULT "):])
     assert result["events"] == [], result["events"]
-    assert result["codes"] == [0, 0, 0], proc.stderr[-3000:]
-    assert (train_out / "model.pt").is_file() and boxes.is_file() and report.is_file()
+    assert result["codes"] == [0, 0, 0, 0], proc.stderr[-3000:]
+    assert (train_out / "model.pt").is_file() and boxes.is_file() and report.is_file() and (tmp_path / "builtin.jsonl").is_file()
     rounds = json.loads((train_out / "train_report.json").read_text())["rounds"]
     assert [r["name"] for r in rounds] == ["round1", "round2"]  # the pseudo-label round ran
     # the offline setup: config dir under the cache, with a local font, and no settings in the home folder

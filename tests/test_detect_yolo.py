@@ -24,6 +24,8 @@ import pytest
 import yaml
 
 from conftest import REPO, run_cli
+from detect_common import boxes_rows as _rows
+from detect_common import recall as _recall
 from te_label.shards.reader import read_table
 
 RECALL_BOUND = 0.3  # class-agnostic, IoU >= 0.5, conf 0.25, on sample6 (measured 0.42)
@@ -58,43 +60,10 @@ def detected(trained, sample6, tmp_path_factory):
     out_dir, _ = trained
     out = tmp_path_factory.mktemp("detect") / "boxes.jsonl"
     summary = out.with_name("summary.json")
+    # no --imgsz: the model card train-detector wrote beside the weights gives 1600 (native scale)
     proc = run_cli("detect", "--dataroot", sample6 / "nuscenes", "--model", out_dir / "model.pt", "--out", out,
-                   "--imgsz", "1600", "--conf", "0.25", "--no-progress", "--summary-json", summary, check=True)
+                   "--conf", "0.25", "--no-progress", "--summary-json", summary, check=True)
     return out, json.loads(summary.read_text()), proc
-
-
-def _rows(path):
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
-def _iou(a, b):
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
-
-
-def _recall(truth, preds, class_aware):
-    """One-to-one greedy matching by score at IoU >= 0.5; preds are (frame, class, xyxy, score)."""
-    hit = 0
-    by_frame = {}
-    for p in sorted(preds, key=lambda p: -p[3]):
-        by_frame.setdefault(p[0], []).append(p)
-    for frame, ps in by_frame.items():
-        gts = [t for t in truth if t["frame_token"] == frame]
-        used = set()
-        for _, cls, box, _ in ps:
-            best, j = 0.5, None
-            for i, t in enumerate(gts):
-                if i in used or (class_aware and t["class_id"] != cls):
-                    continue
-                v = _iou(box, (t["x_min_px"], t["y_min_px"], t["x_max_px"], t["y_max_px"]))
-                if v >= best:
-                    best, j = v, i
-            if j is not None:
-                used.add(j)
-                hit += 1
-    return hit / len(truth)
 
 
 def test_training_follows_the_recipe(trained, sample20, held_out):
@@ -125,6 +94,10 @@ def test_training_follows_the_recipe(trained, sample20, held_out):
     assert train_images and {name.split("_c")[0] for name in train_images} <= train_frames
     assert not train_frames & frames
     assert (out / "model.pt").is_file() and report["weights"] == str(out / "model.pt")
+    # the model card: 128 px windows at 128 px saw TEs at 1x, so 1600 px frames are detected at 1600
+    card = json.loads((out / "model.json").read_text())
+    assert card["te_label_model_card"] == 1 and card["detect_imgsz"] == 1600 and card["te_scale"] == 1.0
+    assert card["train_image_width_px"] == 1600 and card["recipe"] == recipe
 
 
 def test_detect_finds_the_held_out_tes(detected, held_out, capsys):

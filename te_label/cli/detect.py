@@ -27,7 +27,6 @@ def _scales(value: Optional[str]) -> Optional[tuple[float, ...]]:
 
 def detect_config(pipeline: Optional[Path], overrides: dict) -> tuple[dict, "object"]:
     """(dataset selection, DetectConfig) from the pipeline YAML's keys, the command line winning."""
-    from te_label.errors import ConfigError
     from te_label.pipeline.config import DetectConfig, _build, read_pipeline_yaml
 
     values = read_pipeline_yaml(pipeline) if pipeline else {}
@@ -42,8 +41,6 @@ def detect_config(pipeline: Optional[Path], overrides: dict) -> tuple[dict, "obj
     if detect_values.get("tta_scales") == ():
         detect_values["tta_scales"] = None
     cfg = _build(DetectConfig, detect_values, f"{pipeline or 'config'}.detect")
-    if not cfg.model:
-        raise ConfigError("the detector needs a model (--model weights.pt or a model yaml)")
     selection["dataset"] = selection.get("dataset") or "nuscenes"
     cams = selection.get("cameras") or ("CAM_FRONT",)
     selection["cameras"] = tuple([cams] if isinstance(cams, str) else cams)
@@ -56,14 +53,14 @@ def detect_config(pipeline: Optional[Path], overrides: dict) -> tuple[dict, "obj
 def detect_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="Boxes file to write (.jsonl, .json or .parquet), the format `te-label lift --boxes` reads."),
     dataroot: Path = typer.Option(..., "--dataroot", help="Dataset root (the nuScenes dataroot)."),
-    model: Optional[str] = typer.Option(None, "--model", "-m", help="Ultralytics weights (.pt) or a model yaml with TE names."),
+    model: Optional[str] = typer.Option(None, "--model", "-m", help="Ultralytics weights (.pt), a model yaml with TE names, or te-label-sample (built in, the default: it only knows the generated sample)."),
     pipeline: Optional[Path] = typer.Option(None, "--pipeline", "-p", help="Pipeline YAML: its dataset keys and `detect:` section."),
     dataset: Optional[str] = typer.Option(None, "--dataset", help="Dataset adapter name (default nuscenes)."),
     version: Optional[str] = typer.Option(None, "--dataset-version", help="nuScenes version folder (default: the only v1.0-* present)."),
     camera: Optional[List[str]] = typer.Option(None, "--camera", help="Camera(s) to detect in; repeat or comma-separate (default CAM_FRONT)."),
     scene: Optional[List[str]] = typer.Option(None, "--scene", help="Only these scenes (names); repeat or comma-separate."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N frames."),
-    imgsz: Optional[int] = typer.Option(None, "--imgsz", help="Network input size in px (default 1280: tiny lights want a large input)."),
+    imgsz: Optional[int] = typer.Option(None, "--imgsz", help="Network input size in px (default: the model card's, else 1280: tiny lights want a large input)."),
     conf: Optional[float] = typer.Option(None, "--conf", help="Confidence threshold (default 0.25)."),
     iou: Optional[float] = typer.Option(None, "--iou", help="NMS IoU threshold (default 0.6)."),
     max_det: Optional[int] = typer.Option(None, "--max-det", help="Detections per image at most (default 100)."),
@@ -72,7 +69,7 @@ def detect_cmd(
     tta_fusion: Optional[str] = typer.Option(None, "--tta-fusion", help="How TTA boxes are fused: wbf (default) or nms."),
     tta_iou: Optional[float] = typer.Option(None, "--tta-iou", help="IoU at which TTA boxes fuse (default 0.55)."),
     batch: Optional[int] = typer.Option(None, "--batch", help="Images per model call (default 1 on CPU, 16 on CUDA)."),
-    decode_workers: Optional[int] = typer.Option(None, "--decode-workers", help="Threads decoding images ahead of the model (default 2)."),
+    decode_workers: Optional[int] = typer.Option(None, "--decode-workers", help="Threads decoding images ahead of the model (default 1 on CPU, where the model already uses every core; 4 on CUDA)."),
     queue_size: Optional[int] = typer.Option(None, "--queue-size", help="Frames decoded ahead at most (default max(2*batch, 2*workers))."),
     strict: bool = typer.Option(False, "--strict", help="Fail (exit 5) at the first frame error."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),

@@ -56,7 +56,7 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
         ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (default: start Ray locally)."),
         shard: Optional[str] = typer.Option(None, "--shard", help="Run only units i, i+N, ... of the work list: i/N (job arrays)."),
         retries: Optional[int] = typer.Option(None, "--retries", help="Retries of a failed unit before it is reported (default 2)."),
-        detect_model: Optional[str] = typer.Option(None, "--model", help="detect stage: Ultralytics weights (.pt) or model yaml."),
+        detect_model: Optional[str] = typer.Option(None, "--model", help="detect stage: Ultralytics weights (.pt), model yaml, or te-label-sample (built in, the default)."),
         encoder: Optional[str] = typer.Option(None, "--encoder", help="topo stage: sentence encoder (all-MiniLM-L6-v2, a local BERT folder, or none)."),
         aggregate: bool = typer.Option(True, "--aggregate/--no-aggregate",
                                        help="After labelling, place each static element once per scene (multi-frame)."),

@@ -90,6 +90,13 @@ def eval3d_cmd(
         if len(run_dirs) == 1 and not methods and not plot:
             report = evaluate(run_dirs[0], truth)
             typer.echo(format_report(report))
+            aggregated = _aggregated_errors(run_dirs[0], truth)
+            if aggregated is not None:
+                from te_label.aggregate.evaluate import format_report as format_aggregated
+
+                report = {**report, "aggregated": aggregated}
+                typer.echo("\nmulti-frame aggregation (RUN/aggregate), single-frame vs aggregated error:")
+                typer.echo(format_aggregated(aggregated))
             if json_out:
                 write_json(json_out, report)
             return 0
@@ -106,6 +113,17 @@ def eval3d_cmd(
         return 0
 
     guard(go)
+
+
+def _aggregated_errors(run_dir: Path, truth: Path) -> Optional[dict]:
+    """Single-frame vs aggregated errors when the run has aggregate tables, else None."""
+    from te_label.aggregate.records import AGGREGATE_DIR
+
+    if not any((Path(run_dir) / AGGREGATE_DIR).glob("*.parquet")):
+        return None
+    from te_label.aggregate.evaluate import evaluate_aggregate
+
+    return evaluate_aggregate(run_dir, truth)
 
 
 @app.command("schema")

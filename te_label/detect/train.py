@@ -10,7 +10,9 @@
 3. Optionally a pseudo-label round: the intermediate model labels the training images; its
    boxes above a high confidence that overlap no label (TEs the annotators missed) are merged
    into the labels, and training continues from the intermediate weights.
-4. Write the weights and ``train_report.json`` (every setting used, the factors, the counts).
+4. Write the weights, their model card ``model.json`` (the input size to detect at, what the model
+   was trained on: read by ``te-label detect``) and ``train_report.json`` (every setting used, the
+   factors, the counts).
 
 The model is a yaml (random weights: ``yolo26n.yaml``, ``yolo11s.yaml``, ``yolov8n.yaml``) or a
 weights file on disk; nothing is downloaded.
@@ -181,6 +183,41 @@ def pseudo_label(weights: Path, base: list[tuple[Path, Path, list[Path]]], s: Tr
     return dict(added)
 
 
+def detect_imgsz(imgsz: int, crop: Optional[int], image_width_px: Optional[int]) -> int:
+    """The input size at which a model sees TEs as in training (a multiple of 32).
+
+    Trained on whole images, that is the training size; trained on ``crop`` px windows scaled
+    to ``imgsz``, TEs were seen at ``imgsz / crop`` of their pixel size, so whole images of width
+    ``W`` are detected at ``W * imgsz / crop``.
+    """
+    from te_label.detect.yolo import scaled_imgsz
+
+    if crop is None or not image_width_px:
+        return scaled_imgsz(imgsz, 1.0)
+    return scaled_imgsz(image_width_px, imgsz / crop)
+
+
+def model_card(report: dict, image_width_px: Optional[int], name: str) -> dict:
+    """The card ``te-label detect`` reads beside the weights (from a ``train_report.json``)."""
+    from te_label.detect.yolo import CARD_KEY
+
+    st = report["settings"]
+    return {
+        CARD_KEY: 1, "name": name, "detect_imgsz": detect_imgsz(st["imgsz"], st["crop"], image_width_px),
+        "train_image_width_px": image_width_px, "te_scale": round(st["imgsz"] / st["crop"], 4) if st["crop"] else None,
+        "trained_on": report["source"], "model": st["model"], "epochs": st["epochs"] + st["pseudo_epochs"],
+        "recipe": report["recipe"], "te_label_version": report["te_label_version"],
+        "ultralytics_version": report["ultralytics_version"],
+    }
+
+
+def image_width(path: str | Path) -> int:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return int(im.size[0])
+
+
 def train_detector(
     out_dir: str | Path,
     settings: TrainSettings,
@@ -192,7 +229,7 @@ def train_detector(
     """Convert, train (and pseudo-label), write ``out_dir/model.pt`` and ``out_dir/train_report.json``."""
     from te_label import __version__
     from te_label.detect.offline import ultralytics_module
-    from te_label.detect.yolo import load_yolo, resolve_model, te_model_yaml
+    from te_label.detect.yolo import card_path, load_yolo, resolve_model, te_model_yaml
 
     s = settings.validate()
     if (openlanev2 is None) == (sample is None):
@@ -256,5 +293,7 @@ def train_detector(
         "elapsed_s": round(time.perf_counter() - t0, 2),
     }
     (out / "train_report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
-    log(f"weights: {weights}; report: {out / 'train_report.json'}")
+    card = model_card(report, image_width(train[0].image_path) if train else None, name=out.name)
+    card_path(weights).write_text(json.dumps(card, indent=2) + "\n")
+    log(f"weights: {weights}; card: {card_path(weights)} (detect at imgsz {card['detect_imgsz']}); report: {out / 'train_report.json'}")
     return report

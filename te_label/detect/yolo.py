@@ -33,9 +33,25 @@ from te_label.records import Box2D, Detection2D, Frame
 from te_label.records.classes import NUM_CLASSES, TE_CLASSES
 
 TE_NAMES = tuple(c.name for c in TE_CLASSES)
+# Detectors shipped inside the package, by the name users give as --model.
+BUILTIN_MODELS = {"te-label-sample": "te-yolo26n-sample.pt"}
+BUILTIN_DEFAULT = "te-label-sample"
+DEFAULT_IMGSZ = 1280  # for weights without a model card: tiny, distant lights want a large input
+CARD_KEY = "te_label_model_card"
 _BY_NORMALIZED = {c.name: c.class_id for c in TE_CLASSES}
 TTA_FUSIONS = ("wbf", "nms")
 CUDA_DEFAULT_BATCH = 16
+# Decode threads ahead of the model. On the CPU the model's own threads already use every core and
+# a second decoder only competes with them (make bench-detect at 1280 px on 2 cores: 0.87-0.97x the
+# bare loop with 2, 1.04-1.08x with 1); a GPU leaves the cores to the decoders.
+CPU_DEFAULT_DECODE_WORKERS = 1
+CUDA_DEFAULT_DECODE_WORKERS = 4
+
+
+def warn(message: str) -> None:
+    import sys
+
+    print(f"warning: {message}", file=sys.stderr)
 
 
 def _normalize(name: object) -> str:
@@ -74,11 +90,24 @@ def _ultralytics_cfg_yaml(name: str) -> Optional[Path]:
     return None
 
 
+def builtin_model_path(name: str) -> Path:
+    """The weights file of a detector shipped with te-label (``BUILTIN_MODELS``)."""
+    return Path(__file__).parent / "weights" / BUILTIN_MODELS[name]
+
+
 def resolve_model(ref: str | Path) -> str:
-    """A model reference Ultralytics can load without a download, or ConfigError."""
+    """A model reference Ultralytics can load without a download, or ConfigError.
+
+    A built-in name (``te-label-sample``) resolves to the weights shipped in the package.
+    """
     if ref is None or str(ref).strip() == "":
-        raise ConfigError("no detector model given (--model weights.pt or a model yaml)")
+        raise ConfigError("no detector model given (--model weights.pt, a model yaml, or te-label-sample)")
     s = str(ref)
+    if s in BUILTIN_MODELS:
+        path = builtin_model_path(s)
+        if not path.is_file():
+            raise ConfigError(f"built-in model {s}: its weights {path} are missing from this installation")
+        return str(path)
     if re.match(r"^[a-z]+://", s, re.I):
         raise ConfigError(f"model {s}: te-label does not download models; give a file on disk")
     p = Path(s).expanduser()
@@ -87,7 +116,38 @@ def resolve_model(ref: str | Path) -> str:
     if p.suffix.lower() in (".yaml", ".yml") and len(p.parts) == 1 and _ultralytics_cfg_yaml(p.name) is not None:
         return p.name  # an Ultralytics model yaml (random weights)
     raise ConfigError(f"model {s} does not exist on disk (te-label never downloads weights; give a weights file, "
-                      "an Ultralytics model yaml such as yolo26n.yaml, or train one with te-label train-detector)")
+                      f"an Ultralytics model yaml such as yolo26n.yaml, a built-in model ({', '.join(BUILTIN_MODELS)}), "
+                      "or train one with te-label train-detector)")
+
+
+def card_path(weights: str | Path) -> Path:
+    """Where the model card of a weights file lies: beside it, same stem, ``.json``."""
+    return Path(weights).with_suffix(".json")
+
+
+def read_model_card(resolved: str | Path) -> dict:
+    """The te-label model card beside a weights file (written by ``train-detector``), or ``{}``.
+
+    The card says at which input size the model detects best (``detect_imgsz``: a model trained
+    on windows sees TEs at ``imgsz / crop`` of their size) and what it was trained on. A JSON
+    beside the weights that is not a te-label card is ignored; a card that cannot be read is an
+    error naming it.
+    """
+    path = card_path(resolved)
+    if not str(resolved).lower().endswith(".pt") or not path.is_file():
+        return {}
+    import json
+
+    try:
+        card = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"model card {path} cannot be read: {exc}") from None
+    if not isinstance(card, dict) or CARD_KEY not in card:
+        return {}
+    imgsz = card.get("detect_imgsz")
+    if imgsz is not None and (not isinstance(imgsz, int) or imgsz < 32):
+        raise ConfigError(f"model card {path}: detect_imgsz must be an integer >= 32, got {imgsz!r}")
+    return card
 
 
 def te_model_yaml(base: str, out: str | Path) -> Path:
@@ -265,9 +325,9 @@ class YoloDetector:
 
     def __init__(
         self,
-        model: str,
+        model: Optional[str] = None,
         cameras: Sequence[str] = ("CAM_FRONT",),
-        imgsz: int = 1280,
+        imgsz: Optional[int] = None,
         conf: float = 0.25,
         iou: float = 0.6,
         max_det: int = 100,
@@ -276,10 +336,10 @@ class YoloDetector:
         tta_fusion: str = "wbf",
         tta_iou: float = 0.55,
         batch: Optional[int] = None,
-        decode_workers: int = 2,
+        decode_workers: Optional[int] = None,
         **_: object,
     ) -> None:
-        if int(imgsz) < 32:
+        if imgsz is not None and int(imgsz) < 32:
             raise ConfigError(f"detect imgsz must be >= 32, got {imgsz}")
         if not 0.0 <= float(conf) < 1.0 or not 0.0 < float(iou) <= 1.0 or not 0.0 < float(tta_iou) <= 1.0:
             raise ConfigError(f"detect conf must lie in [0, 1) and iou, tta_iou in (0, 1]; got {conf}, {iou}, {tta_iou}")
@@ -290,15 +350,21 @@ class YoloDetector:
             raise ConfigError(f"tta_scales must lie in [0.1, 4], got {list(scales)}")
         if tta_fusion not in TTA_FUSIONS:
             raise ConfigError(f"unknown TTA fusion {tta_fusion!r} (known: {list(TTA_FUSIONS)})")
-        if int(decode_workers) < 1:
+        if decode_workers is not None and int(decode_workers) < 1:
             raise ConfigError(f"decode_workers must be >= 1, got {decode_workers}")
         from te_label.detect.offline import ultralytics_module
 
         ultralytics_module()  # offline settings before anything imports torch or Ultralytics
         self.device = self._device(str(device))
+        if model is None:
+            model = BUILTIN_DEFAULT
+            warn(f"detector: no model given, using the built-in {BUILTIN_DEFAULT}, which only knows te-label's generated "
+                 "sample; real data needs weights trained on OpenLane-V2 with te-label train-detector (--model)")
         self.model_ref = str(model)
         self.model = load_yolo(model)
         self.class_ids = class_map(self.model.names, model)  # before any image is read
+        self.card = read_model_card(resolve_model(model))
+        imgsz = imgsz or self.card.get("detect_imgsz") or DEFAULT_IMGSZ
         self._lut = np.full(max(self.class_ids) + 1, -1, dtype=np.int64)
         for idx, te in self.class_ids.items():
             self._lut[idx] = te
@@ -308,7 +374,7 @@ class YoloDetector:
         self.batch = int(batch) if batch else (CUDA_DEFAULT_BATCH if self.device.startswith("cuda") else 1)
         if self.batch < 1:
             raise ConfigError(f"detect batch must be >= 1, got {batch}")
-        self.decode_workers = int(decode_workers)
+        self.decode_workers = int(decode_workers or (CUDA_DEFAULT_DECODE_WORKERS if self.device.startswith("cuda") else CPU_DEFAULT_DECODE_WORKERS))
         self.half = self.device.startswith("cuda")
 
     @staticmethod
@@ -329,8 +395,8 @@ class YoloDetector:
         return f"cuda:{index}"
 
     def settings(self) -> dict:
-        return {"model": self.model_ref, "imgsz": self.imgsz, "conf": self.conf, "iou": self.iou, "max_det": self.max_det,
-                "device": self.device, "half": self.half, "batch": self.batch, "tta_scales": list(self.tta_scales) if self.tta_scales else None,
+        return {"model": self.model_ref, "model_card": self.card.get("name"), "imgsz": self.imgsz, "conf": self.conf, "iou": self.iou, "max_det": self.max_det,
+                "device": self.device, "half": self.half, "batch": self.batch, "decode_workers": self.decode_workers, "tta_scales": list(self.tta_scales) if self.tta_scales else None,
                 "tta_fusion": self.tta_fusion if self.tta_scales else None, "tta_iou": self.tta_iou if self.tta_scales else None,
                 "classes": {int(k): str(v) for k, v in self.model.names.items()}}
 

@@ -38,8 +38,9 @@ class DepthConfig:
 
 @dataclass(frozen=True)
 class DetectConfig:
-    model: Optional[str] = None  # Ultralytics weights (.pt) or model yaml (random weights, for tests)
-    imgsz: int = 1280  # tiny, distant lights want a large input
+    model: Optional[str] = None  # Ultralytics weights (.pt), a model yaml (random weights, for tests), or a built-in
+    # name; None: the built-in te-label-sample (it only knows the generated sample; a warning says so)
+    imgsz: Optional[int] = None  # None: the model card's detect_imgsz, else 1280 (tiny, distant lights want a large input)
     conf: float = 0.25
     iou: float = 0.6
     max_det: int = 100
@@ -48,7 +49,7 @@ class DetectConfig:
     tta_fusion: str = "wbf"  # how the scales' boxes are fused: wbf (weighted box fusion) | nms
     tta_iou: float = 0.55  # IoU at which boxes of different scales fuse
     batch: Optional[int] = None  # images per model call; None: 1 on CPU, 16 on CUDA
-    decode_workers: int = 2
+    decode_workers: Optional[int] = None  # threads decoding ahead of the model; None: 1 on CPU, 4 on CUDA
 
 
 @dataclass(frozen=True)
@@ -132,8 +133,6 @@ class RunConfig:
             raise ConfigError(f"box_source must be openlanev2, boxes or detector, got {self.box_source!r}")
         if ("detect" in self.stages) != (self.box_source == "detector"):
             raise ConfigError("the detect stage and box_source: detector go together (boxes come from the detector)")
-        if self.box_source == "detector" and not self.detect.model:
-            raise ConfigError("the detect stage needs a model (--model weights.pt or a model yaml)")
         if self.box_source == "openlanev2" and not self.openlanev2:
             raise ConfigError("box_source is openlanev2 but no OpenLane-V2 folder was given (--openlanev2), or give --boxes FILE")
         if self.box_source == "boxes" and not self.boxes:
@@ -193,7 +192,8 @@ class RunConfig:
             d[section].pop("device", None)
             d[section].pop("decode_workers", None)
         d["depth"]["cache_dir"] = bool(d["depth"]["cache_dir"])  # where maps are cached does not change the labels
-        d["depth"].pop("batch", None)
+        d["depth"].pop("batch", None)  # images per model call: how fast, not what is labelled
+        d["detect"].pop("batch", None)
         d["schema_version"] = SCHEMA_VERSION
         return d
 
