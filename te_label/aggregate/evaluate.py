@@ -2,7 +2,8 @@
 
 Truth: ``frame_token``, ``te_id``, ``center_ego_m`` (ego at camera time), optionally ``element_id``
 (stable per physical element within a scene, e.g. the built-in sample's truth.parquet). Elements are
-joined on (frame_token, te_id). Range is the truth center's distance from the ego origin, binned like
+joined on (frame_token, te_id), or by 2D box where the ids are a detector's, as ``te-label eval-3d``
+does (``te_label.evaluation.lift3d.assign_truth``). Range is the truth center's distance from the ego origin, binned like
 ``te-label eval-3d`` (0-15, 15-30, 30-60, 60+ m).
 
 Identity agreement: per scene, tracks and elements are matched one to one (Hungarian on the number
@@ -20,7 +21,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from te_label.aggregate.records import AGGREGATE_DIR
-from te_label.errors import ConfigError, OutputError
+from te_label.errors import OutputError
 
 RANGE_BINS_M = ((0.0, 15.0), (15.0, 30.0), (30.0, 60.0), (60.0, float("inf")))
 
@@ -38,19 +39,15 @@ def _stats(single: list[float], agg: list[float]) -> dict:
 
 def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
     """Errors by range bin and method, and identity agreement (when the truth has ``element_id``)."""
+    from te_label.evaluation.lift3d import assign_truth, read_truth
+    from te_label.shards.reader import run_folder_shards
+
     run_dir = Path(run_dir)
-    truth_file = Path(truth_path)
-    if not truth_file.is_file():
-        raise ConfigError(f"truth table does not exist: {truth_file}")
-    names = set(pq.read_schema(truth_file).names)
-    missing = {"frame_token", "te_id", "center_ego_m"} - names
-    if missing:
-        raise ConfigError(f"truth table {truth_file} lacks column(s) {sorted(missing)}")
-    cols = ["frame_token", "te_id", "center_ego_m"] + (["element_id"] if "element_id" in names else [])
-    truth = {(t["frame_token"], str(t["te_id"])): t for t in pq.read_table(truth_file, columns=cols).to_pylist()}
+    rows = read_truth(truth_path, ("frame_token", "te_id", "center_ego_m"), ("element_id",))
     files = sorted((run_dir / AGGREGATE_DIR).glob("*.parquet"))
     if not files:
         raise OutputError(f"no aggregate tables in {run_dir / AGGREGATE_DIR} (run te-label aggregate first)")
+    truth, _ = assign_truth(run_folder_shards(run_dir)[1], rows)
     bins: dict[str, tuple[list, list]] = {_bin_name(lo, hi): ([], []) for lo, hi in RANGE_BINS_M}
     methods: dict[str, tuple[list, list]] = defaultdict(lambda: ([], []))
     contingency: dict[str, dict[tuple, int]] = defaultdict(lambda: defaultdict(int))

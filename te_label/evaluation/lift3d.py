@@ -3,8 +3,12 @@
 Truth: a Parquet table with ``frame_token``, ``te_id``, ``center_ego_m`` (ego frame at camera
 time) and ``depth_m`` (camera z), e.g. the built-in sample's ``truth.parquet``; optional columns
 ``has_background_points`` (the box holds points of a surface behind the element) add a group.
-Elements are matched by (frame_token, te_id). Range is the truth center's distance from the ego
-origin. Groups: depth source, class kind, range bin (0-15, 15-30, 30-60, 60+ m).
+Elements are matched by (frame_token, te_id); a prediction whose te_id the truth does not know
+(a detector's ``CAM_FRONT:3``) is matched by its 2D box instead, when the truth has boxes
+(``camera``, ``x_min_px`` ... ``y_max_px``): one-to-one within the frame and camera, in score
+order, to the unmatched truth box of highest IoU >= ``BOX_MATCH_IOU`` (any class: this measures
+the 3D error, the detector's classes are eval-detect's business). Range is the truth center's
+distance from the ego origin. Groups: depth source, class kind, range bin (0-15, 15-30, 30-60, 60+ m).
 
 Comparisons (``compare``): several runs (each labelled by its fusion method, from the shard
 metadata) or one run re-lifted with each method of a list (``fusion_variants``: the run's own
@@ -28,6 +32,8 @@ from te_label.errors import ConfigError, OutputError
 from te_label.shards.reader import read_shard_metadata, shard_files
 
 RANGE_BINS_M = ((0.0, 15.0), (15.0, 30.0), (30.0, 60.0), (60.0, float("inf")))
+BOX_MATCH_IOU = 0.5
+_TRUTH_BOX = ("camera", "x_min_px", "y_min_px", "x_max_px", "y_max_px")
 FUSION_DIR = "fusion"
 
 
@@ -53,32 +59,58 @@ def match_truth(shards: str | Path | Sequence[Path], truth_path: str | Path) -> 
     return matched, n_truth, unmatched
 
 
-def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple[list[Matched], int, int, int]:
+def read_truth(truth_path: str | Path, required: Sequence[str], optional: Sequence[str] = ()) -> list[dict]:
     truth_file = Path(truth_path)
     if not truth_file.is_file():
         raise ConfigError(f"truth table does not exist: {truth_file}")
     names = set(pq.read_schema(truth_file).names)
-    missing = {"frame_token", "te_id", "center_ego_m", "depth_m"} - names
+    missing = set(required) - names
     if missing:
         raise ConfigError(f"truth table {truth_file} lacks column(s) {sorted(missing)}")
-    cols = ["frame_token", "te_id", "center_ego_m", "depth_m"] + (["has_background_points"] if "has_background_points" in names else [])
-    truth = pq.read_table(truth_file, columns=cols).to_pylist()
+    cols = list(required) + [c for c in optional if c in names] + (list(_TRUTH_BOX) if set(_TRUTH_BOX) <= names else [])
+    return pq.read_table(truth_file, columns=list(dict.fromkeys(cols))).to_pylist()
+
+
+def assign_truth(shards: str | Path | Sequence[Path], truth: list[dict]) -> tuple[dict[tuple[str, str], dict], set[str]]:
+    """(frame_token, te_id) of each lifted element -> its truth row, and the frames labelled ok.
+
+    By te_id first; the rest by 2D box (see the module text) when the truth has boxes.
+    """
     by_key = {(t["frame_token"], str(t["te_id"])): t for t in truth}
+    has_boxes = bool(truth) and all(c in truth[0] for c in _TRUTH_BOX)
+    by_frame: dict[str, list[dict]] = {}
+    for t in truth:
+        by_frame.setdefault(t["frame_token"], []).append(t)
     files = shard_files(shards)
     if not files:
         raise OutputError(f"no shards in {shards}")
-    matched: list[Matched] = []
-    labelled_frames: set[str] = set()
-    unmatched = unlifted = 0
+    assigned: dict[tuple[str, str], dict] = {}
+    labelled: set[str] = set()
     for f in files:
+        for row in pq.read_table(f, columns=["frame_token", "status", "tes"]).to_pylist():
+            if row["status"] != "ok":
+                continue
+            labelled.add(row["frame_token"])
+            pairs = [(te, by_key.get((row["frame_token"], te["te_id"]))) for te in row["tes"]]
+            if has_boxes and any(t is None for _, t in pairs):
+                pairs = _match_boxes(pairs, by_frame.get(row["frame_token"], []))
+            assigned.update({(row["frame_token"], te["te_id"]): t for te, t in pairs if t is not None})
+    return assigned, labelled
+
+
+def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple[list[Matched], int, int, int]:
+    truth = read_truth(truth_path, ("frame_token", "te_id", "center_ego_m", "depth_m"), ("has_background_points",))
+    assigned, labelled_frames = assign_truth(shards, truth)
+    matched: list[Matched] = []
+    unmatched = unlifted = 0
+    for f in shard_files(shards):
         shard_cols = ["frame_token", "status", "tes"] + (["unlifted"] if "unlifted" in pq.read_schema(f).names else [])
         for row in pq.read_table(f, columns=shard_cols).to_pylist():
             if row["status"] != "ok":
                 continue
-            labelled_frames.add(row["frame_token"])
             unlifted += len(row.get("unlifted") or ())
             for te in row["tes"]:
-                t = by_key.get((row["frame_token"], te["te_id"]))
+                t = assigned.get((row["frame_token"], te["te_id"]))
                 if t is None:
                     unmatched += 1
                     continue
@@ -90,6 +122,36 @@ def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple
                 )
     n_truth = sum(1 for t in truth if t["frame_token"] in labelled_frames)
     return matched, n_truth, unmatched, unlifted
+
+
+def _box_iou(a: dict, t: dict) -> float:
+    ix = min(a["x_max_px"], t["x_max_px"]) - max(a["x_min_px"], t["x_min_px"])
+    iy = min(a["y_max_px"], t["y_max_px"]) - max(a["y_min_px"], t["y_min_px"])
+    if ix <= 0 or iy <= 0:
+        return 0.0
+    inter = ix * iy
+    area = lambda b: (b["x_max_px"] - b["x_min_px"]) * (b["y_max_px"] - b["y_min_px"])  # noqa: E731
+    return inter / (area(a) + area(t) - inter)
+
+
+def _match_boxes(pairs: list[tuple[dict, Optional[dict]]], frame_truth: list[dict]) -> list[tuple[dict, Optional[dict]]]:
+    """Predictions without a te_id match get the free truth element of their camera with the best box IoU."""
+    taken = {id(t) for _, t in pairs if t is not None}
+    out = list(pairs)
+    order = sorted((i for i, (_, t) in enumerate(pairs) if t is None), key=lambda i: -(pairs[i][0].get("score") or 0.0))
+    for i in order:
+        te = pairs[i][0]
+        best, choice = BOX_MATCH_IOU, None
+        for t in frame_truth:
+            if id(t) in taken or t["camera"] != te["camera"]:
+                continue
+            v = _box_iou(te["box"], t)
+            if v >= best:
+                best, choice = v, t
+        if choice is not None:
+            taken.add(id(choice))
+            out[i] = (te, choice)
+    return out
 
 
 def _stats(items: list[Matched]) -> dict:
