@@ -8,9 +8,9 @@
 #       --stages lift,navsim-meta --out runs/mine              # lift your own boxes (camera: CAM_F0 in each row)
 #
 # The dataroot holds navsim_logs/<split>/*.pkl and sensor_blobs/<split>/. Pickles are loaded only
-# from there (they execute code when loaded). Select logs with --log NAME (repeatable) or frames
-# with --tokens FILE (one token per line); both go to the `scenes` selection, which the NAVSIM
-# adapter matches against log names, scene names/tokens and frame tokens.
+# from there (they execute code when loaded). Select logs with --log NAME (repeatable; key `logs`)
+# and frames with --tokens FILE (one token per line; key `tokens`: a list or the file's path); the
+# selections AND. `scenes` entries match log names, scene names/tokens and frame tokens.
 dataset: navsim
 version: null            # the split folder under navsim_logs/ (mini, trainval, test, ...); null: the only one present
 cameras: [CAM_F0]        # any of CAM_F0 CAM_L0 CAM_L1 CAM_L2 CAM_R0 CAM_R1 CAM_R2 CAM_B0

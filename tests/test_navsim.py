@@ -255,6 +255,18 @@ def test_end_to_end_with_a_boxes_file(fixture, tmp_path):
     run_cli("run", "--pipeline", REPO / "pipelines" / "navsim.yaml", "--dataroot", fixture.root, "--boxes", boxes,
             "--stages", "lift", "--log", LOG_B, "--out", out3, "--no-progress", check=True)
     assert set(read_table(out3).column("log").to_pylist()) == {LOG_B}
+    out4 = tmp_path / "run4"  # --log and --tokens together AND: the listed frames, each of which must lie in the logs
+    toks_b = tmp_path / "tb.txt"
+    toks_b.write_text(f"{fixture.frames[4].token}\n{fixture.frames[3].token}\n")
+    run_cli("run", "--pipeline", REPO / "pipelines" / "navsim.yaml", "--dataroot", fixture.root, "--boxes", boxes,
+            "--stages", "lift", "--log", LOG_B, "--tokens", toks_b, "--out", out4, "--no-progress", check=True)
+    assert read_table(out4).column("frame_token").to_pylist() == [fixture.frames[3].token, fixture.frames[4].token]
+    config = json.loads((out4 / "config.json").read_text())["config"]
+    assert config["logs"] == [LOG_B] and config["tokens"] == [fixture.frames[4].token, fixture.frames[3].token]
+    assert config["scenes"] is None
+    outside = run_cli("run", "--pipeline", REPO / "pipelines" / "navsim.yaml", "--dataroot", fixture.root, "--boxes", boxes,
+                      "--stages", "lift", "--log", LOG_B, "--tokens", toks, "--out", tmp_path / "run5", "--no-progress")
+    assert outside.returncode == 3 and fixture.frames[0].token in outside.stderr  # listed, but not in LOG_B
     bad = run_cli("run", "--dataroot", fixture.root, "--boxes", boxes, "--log", LOG_B, "--out", tmp_path / "x")
     assert bad.returncode == 2 and "--log and --tokens select NAVSIM" in bad.stderr
     # without --camera or the pipeline file, the dataset's own front camera is used

@@ -11,19 +11,6 @@ import typer
 from te_label.cli import app, guard, split_values, write_json
 
 
-def _selection(scene: Optional[List[str]], log: Optional[List[str]], tokens: Optional[Path]) -> Optional[tuple[str, ...]]:
-    """``--scene``, ``--log`` and the ``--tokens`` file's tokens as one ``scenes`` selection (entries OR-ed).
-
-    The NAVSIM adapter matches each entry against log names, scene names/tokens and frame tokens.
-    """
-    entries = list(split_values(scene) or ()) + list(split_values(log) or ())
-    if tokens is not None:
-        from te_label.datasets.navsim import read_token_file
-
-        entries.extend(read_token_file(tokens))
-    return tuple(dict.fromkeys(entries)) or None
-
-
 def _label_command(command_stages: tuple[str, ...]) -> Callable:
     def command(
         out: Path = typer.Option(None, "--out", "-o", help="Output run folder (shards/, run.json)."),
@@ -78,7 +65,9 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "boxes": str(boxes) if boxes else None,
                 "box_source": "boxes" if boxes else ("openlanev2" if openlanev2 else None),
                 "cameras": split_values(camera),
-                "scenes": _selection(scene, log, tokens),
+                "scenes": split_values(scene),
+                "logs": split_values(log),
+                "tokens": str(tokens) if tokens is not None else None,  # a token-list file
                 "limit": limit,
                 "depth": {"backend": depth_backend, "model": depth_model, "device": depth_device,
                           "cache_dir": str(depth_cache) if depth_cache else None},
@@ -99,10 +88,6 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "progress": None if progress else False,
             }
             cfg = load_config(pipeline, overrides)
-            if (log or tokens) and cfg.dataset != "navsim":
-                from te_label.errors import ConfigError
-
-                raise ConfigError(f"--log and --tokens select NAVSIM logs and frames; dataset {cfg.dataset} selects with --scene")
             if command_stages != ("run",):  # `te-label lift`: just that stage
                 cfg = dataclasses.replace(cfg, stages=command_stages)
             summary = run(cfg)

@@ -97,6 +97,10 @@ class RunConfig:
     version: Optional[str] = None
     cameras: Optional[tuple[str, ...]] = None  # None: the dataset's front camera (CAM_FRONT, CAM_F0, ...)
     scenes: Optional[tuple[str, ...]] = None
+    # NAVSIM only: log names (pickle stems) and frame tokens; they AND with scenes (pipeline YAML:
+    # a list, or for tokens the path of a token-list file: one token per line)
+    logs: Optional[tuple[str, ...]] = None
+    tokens: Optional[tuple[str, ...]] = None
     limit: Optional[int] = None  # only the first N frames (trials)
     box_source: str = "openlanev2"  # openlanev2 | boxes | detector (the detect stage)
     openlanev2: Optional[str] = None
@@ -137,6 +141,8 @@ class RunConfig:
             raise ConfigError("box_source is openlanev2 but no OpenLane-V2 folder was given (--openlanev2), or give --boxes FILE")
         if self.box_source == "boxes" and not self.boxes:
             raise ConfigError("box_source is boxes but no boxes file was given (--boxes)")
+        if (self.logs or self.tokens) and self.dataset != "navsim":
+            raise ConfigError(f"--log and --tokens select NAVSIM logs and frames (pipeline keys logs, tokens); dataset {self.dataset} selects with --scene")
         if self.workers < 1:
             raise ConfigError(f"workers must be >= 1, got {self.workers}")
         if self.executor not in ("local", "ray"):
@@ -206,7 +212,7 @@ class RunConfig:
 
 
 _SECTIONS = {"depth": DepthConfig, "fusion": FusionConfig, "detect": DetectConfig, "bev": BevConfig, "topo": TopoConfig}
-_TUPLES = ("cameras", "scenes", "stages", "tta_scales", "lateral_range_m", "longitudinal_range_m")
+_TUPLES = ("cameras", "scenes", "logs", "tokens", "stages", "tta_scales", "lateral_range_m", "longitudinal_range_m")
 
 
 def _build(cls: type, values: Mapping[str, Any], where: str) -> Any:
@@ -261,6 +267,10 @@ def load_config(pipeline: str | Path | None = None, overrides: Mapping[str, Any]
     if "box_source" not in values and values.get("boxes"):
         values["box_source"] = "boxes"
     where = str(pipeline) if pipeline else "config"
+    if isinstance(values.get("tokens"), (str, Path)):  # a token-list file
+        from te_label.datasets.navsim import read_token_file
+
+        values["tokens"] = read_token_file(values["tokens"])
     if "out" not in values:
         raise ConfigError("an output folder is required (--out)")
     return _build(RunConfig, values, where).validate()

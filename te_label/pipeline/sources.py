@@ -11,6 +11,7 @@ from te_label.pipeline.config import RunConfig
 
 def open_sources(cfg: RunConfig) -> tuple[DatasetAdapter, BoxSource, DepthBackend]:
     selection = {"cameras": cfg.cameras} if cfg.cameras is not None else {}  # else the adapter's front camera
+    selection.update({k: v for k, v in (("logs", cfg.logs), ("tokens", cfg.tokens)) if v})  # NAVSIM only (validated)
     adapter = open_adapter(cfg.dataset, cfg.dataroot, version=cfg.version, scenes=cfg.scenes, **selection)
     cameras = tuple(adapter.cameras)
     if cfg.box_source == "detector":
