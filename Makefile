@@ -26,7 +26,7 @@ bench-lift: $(STAMP)
 
 # detect throughput: pipelined stage vs a bare model.predict loop (not part of `make test`); JSON in bench_out/
 bench-detect: $(STAMP)
-	$(PY) benchmarks/bench_detect.py --json bench_out/bench_detect.json
+	$(PY) benchmarks/bench_detect.py --letterbox-ab --json bench_out/bench_detect.json
 
 clean:
 	rm -rf demo_out .pytest_cache

@@ -1,7 +1,7 @@
 """Detect throughput: the pipelined `te-label detect` stage against a bare `model.predict` loop.
 
     .venv/bin/python benchmarks/bench_detect.py [--frames 16] [--imgsz 1280] [--model M] [--device cpu]
-                                                [--decode-workers default,2] [--repeats 5]
+                                                [--decode-workers default,2] [--repeats 5] [--letterbox-ab]
                                                 [--json bench_out/bench_detect.json]
 
 Both sides see the same frames of a generated sample (1600x900 CAM_FRONT JPEGs) in the same run,
@@ -45,6 +45,7 @@ def main() -> int:
     ap.add_argument("--batch", type=int, default=None)
     ap.add_argument("--decode-workers", default="default,2", help="comma-separated: decode threads per pipelined variant")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--letterbox-ab", action="store_true", help="also run the default detector with the letterbox on the other side")
     ap.add_argument("--work", type=Path, default=None, help="folder for the sample (default: a temporary one)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
@@ -102,6 +103,13 @@ def main() -> int:
     variants = {"bare": bare, "model_only": model_only, "decode_only": decode_only}
     for w, d in detectors.items():
         variants[f"pipelined_decode_workers_{d.decode_workers}" + ("_default" if w is None else "")] = (lambda d=d: pipelined(d))
+    if a.letterbox_ab:  # the default detector with the letterbox moved back into the model's thread
+        import copy
+
+        d_main = copy.copy(det)
+        d_main.letterbox_in_workers = not det.letterbox_in_workers
+        where = "main_thread" if det.letterbox_in_workers else "workers"
+        variants[f"pipelined_decode_workers_{det.decode_workers}_letterbox_in_{where}"] = lambda: pipelined(d_main)
     times: dict[str, list[float]] = {k: [] for k in variants}
     for _ in range(max(1, a.repeats)):  # interleaved, so drift in machine load hits every variant
         for name, fn in variants.items():

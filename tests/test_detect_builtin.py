@@ -110,3 +110,54 @@ def test_a_bad_model_card_is_an_error_naming_it(weights_copy, text):
             YoloDetector(str(weights_copy))
     finally:
         card.unlink()
+
+
+@pytest.mark.parametrize("imgsz", [1600, 1000, 640])
+def test_letterboxing_in_the_decode_workers_gives_ultralytics_own_boxes(sample6, imgsz):
+    """The stage letterboxes where it decodes; its boxes equal ``model.predict`` on the raw image."""
+    import numpy as np
+
+    from te_label.datasets.nuscenes import NuScenesAdapter
+    from te_label.detect.yolo import YoloDetector, decode_bgr
+
+    adapter = NuScenesAdapter(sample6 / "nuscenes")
+    key = adapter.frame_keys()[0]
+    image = decode_bgr(adapter.load_frame(key).camera("CAM_FRONT"), key.frame_token)
+    images = [image, np.ascontiguousarray(image[:, 500:1100])]  # landscape and portrait
+    det = YoloDetector("te-label-sample", imgsz=imgsz, conf=0.1)
+    assert det.imgsz % det.stride == 0 and det.imgsz >= imgsz  # rounded up as Ultralytics does
+    prepared = [det.prepare(im) for im in images]
+    for p in prepared:
+        assert p[0].pixels.shape[0] % det.stride == 0 and p[0].pixels.shape[1] % det.stride == 0
+        assert max(p[0].pixels.shape[:2]) == det.imgsz
+    mine = det.detect_prepared(prepared)
+    # one image per call, as the stage on the CPU (batch 1); a call with images of two shapes pads both square
+    theirs = [det.model.predict(im, imgsz=det.imgsz, conf=0.1, iou=det.iou, max_det=det.max_det, verbose=False)[0] for im in images]
+    # landscape: the same boxes; portrait: within half a pixel (te-label maps back with the exact
+    # rounded resize and the padding it applied; Ultralytics recomputes them from the sizes)
+    for m, r, tolerance_px in zip(mine, theirs, (0.01, 0.5)):
+        ref = r.boxes.xyxy.cpu().numpy()
+        assert len(m) == len(ref) > 0
+        a, b = m.xyxy[np.lexsort(m.xyxy.T[::-1])], ref[np.lexsort(ref.T[::-1])]
+        assert np.abs(a - b).max() < tolerance_px
+
+
+@pytest.mark.parametrize("shape,imgsz", [((900, 1600), 1280), ((1080, 1920), 640), ((900, 600), 640), ((360, 640), 1280)])
+def test_letterbox_geometry_round_trips(shape, imgsz):
+    """A rectangle drawn in the image is found in the letterboxed pixels and maps back onto itself."""
+    import numpy as np
+
+    from te_label.detect.yolo import letterbox
+
+    h, w = shape
+    image = np.zeros((h, w, 3), dtype=np.uint8)
+    x0, y0, x1, y1 = int(w * 0.3), int(h * 0.2), int(w * 0.7), int(h * 0.9)
+    image[y0:y1, x0:x1] = 255
+    lb = letterbox(image, imgsz)
+    H, W = lb.pixels.shape[:2]
+    assert max(H, W) == imgsz and H % 32 == 0 and W % 32 == 0
+    assert (lb.pixels[: lb.top_px] == 114).all() and (lb.pixels[:, : lb.left_px] == 114).all()  # grey padding
+    ys, xs = np.nonzero(lb.pixels[..., 0] > 200)
+    found = np.array([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]], dtype=float)
+    back = lb.to_image(found)[0]
+    assert np.abs(back - [x0, y0, x1, y1]).max() <= 1.0 / min(lb.ratio_x, lb.ratio_y) + 0.5  # a network pixel

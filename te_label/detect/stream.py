@@ -1,9 +1,11 @@
 """``te-label detect``: a dataset's camera images through the detector, streamed to a boxes file.
 
 Pipeline: the main thread walks the frames in their stable order and keeps a bounded window of
-frames whose images are being decoded by a worker pool (threads: OpenCV's decoder releases
-the GIL) while it runs the model on the images already decoded, ``batch`` at a time (one call
-per batch, so a GPU sees real batches). Frames are written in order as soon as they are done,
+frames whose images are being decoded by a worker pool (threads: OpenCV's decoder and resize
+release the GIL) while it runs the model on the images already decoded, ``batch`` at a time (one
+call per batch, so a GPU sees real batches). On CUDA the workers also letterbox each image to the
+network's input size, so the thread feeding the GPU does no image work; on the CPU the letterbox
+stays in the model's thread (``detector.letterbox_in_workers``). Frames are written in order as soon as they are done,
 so memory is bounded by the window (``queue_size`` frames) and one batch, whatever the dataset
 size. A frame whose image is missing or undecodable gets an error row naming the frame and the
 file; the other frames are detected.
@@ -18,7 +20,6 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
 
-import numpy as np
 
 from te_label.errors import FrameError, StrictModeError
 from te_label.records import FrameKey
@@ -106,9 +107,15 @@ def detect_frames(
     summary = DetectSummary()
     t0 = time.perf_counter()
     inflight: deque[_Pending] = deque()  # submitted, in order
-    ready: list[tuple[_Pending, str, np.ndarray]] = []  # decoded images awaiting the model
+    ready: list[tuple[_Pending, str, list]] = []  # prepared (letterboxed) images awaiting the model
     done_queue: deque[_Pending] = deque()  # in order; written when complete
     key_iter = iter(keys)
+
+    letterbox_in_workers = getattr(detector, "letterbox_in_workers", True)
+
+    def load(view, token: str):  # in a decode worker
+        image = decode(view, token)
+        return detector.prepare(image) if letterbox_in_workers else image
 
     def submit(pool: ThreadPoolExecutor) -> bool:
         key = next(key_iter, None)
@@ -126,14 +133,15 @@ def detect_frames(
             views = []
         for v in views:
             p.cameras.append(v.name)
-            p.futures.append(pool.submit(decode, v, key.frame_token))
+            p.futures.append(pool.submit(load, v, key.frame_token))
         inflight.append(p)
         done_queue.append(p)
         return True
 
-    def run_model(items: list[tuple[_Pending, str, np.ndarray]]) -> None:
+    def run_model(items: list[tuple[_Pending, str, list]]) -> None:
         tm = time.perf_counter()
-        raws = detector.detect_images([im for _, _, im in items])
+        prepared = [p if letterbox_in_workers else detector.prepare(p) for _, _, p in items]
+        raws = detector.detect_prepared(prepared)
         summary.model_s += time.perf_counter() - tm
         summary.images += len(items)
         for (p, cam, _), raw in zip(items, raws):

@@ -41,9 +41,9 @@ CARD_KEY = "te_label_model_card"
 _BY_NORMALIZED = {c.name: c.class_id for c in TE_CLASSES}
 TTA_FUSIONS = ("wbf", "nms")
 CUDA_DEFAULT_BATCH = 16
-# Decode threads ahead of the model. On the CPU the model's own threads already use every core and
-# a second decoder only competes with them (make bench-detect at 1280 px on 2 cores: 0.87-0.97x the
-# bare loop with 2, 1.04-1.08x with 1); a GPU leaves the cores to the decoders.
+# Decode threads ahead of the model. On the CPU the model's own threads already use every core, so
+# one decoder keeps ahead and more only compete with them (make bench-detect on 2 cores: one or two
+# are level with the bare loop, within the machine's noise); a GPU leaves the cores to the decoders.
 CPU_DEFAULT_DECODE_WORKERS = 1
 CUDA_DEFAULT_DECODE_WORKERS = 4
 
@@ -211,6 +211,47 @@ def scaled_imgsz(imgsz: int, scale: float, stride: int = 32) -> int:
 
 
 @dataclass(frozen=True)
+class Letterboxed:
+    """An image resized and padded to a network input size (what the model sees), and the way back.
+
+    Made where the image is decoded (a decode worker), so the model's thread only runs the model.
+    The geometry is Ultralytics' own rectangular letterbox for ``.pt`` models (scale the long side
+    to ``imgsz``, pad each side to a multiple of the stride, centred, grey 114), so that its
+    predictor finds nothing left to resize and the boxes equal those of ``predict`` on the image.
+    """
+
+    pixels: np.ndarray  # BGR uint8 (H, W, 3), H and W multiples of the stride
+    ratio_x: float  # network pixels per image pixel: the resized size over the image's (exact, after rounding)
+    ratio_y: float
+    left_px: int
+    top_px: int
+    width_px: int  # the image's own size
+    height_px: int
+
+    def to_image(self, xyxy: np.ndarray) -> np.ndarray:
+        """Boxes in network pixels -> image pixels, clipped to the image."""
+        out = (np.asarray(xyxy, dtype=np.float64) - [self.left_px, self.top_px, self.left_px, self.top_px])
+        out /= [self.ratio_x, self.ratio_y, self.ratio_x, self.ratio_y]
+        out[:, [0, 2]] = out[:, [0, 2]].clip(0, self.width_px)
+        out[:, [1, 3]] = out[:, [1, 3]].clip(0, self.height_px)
+        return out
+
+
+def letterbox(image: np.ndarray, imgsz: int, stride: int = 32) -> Letterboxed:
+    import cv2
+
+    h, w = image.shape[:2]
+    r = min(imgsz / h, imgsz / w)
+    new_w, new_h = max(round(w * r), 1), max(round(h * r), 1)
+    dw, dh = ((imgsz - new_w) % stride) / 2, ((imgsz - new_h) % stride) / 2
+    top, bottom, left, right = round(dh - 0.1), round(dh + 0.1), round(dw - 0.1), round(dw + 0.1)
+    pixels = image if (new_w, new_h) == (w, h) else cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_LINEAR)
+    if top or bottom or left or right:
+        pixels = cv2.copyMakeBorder(pixels, top, bottom, left, right, cv2.BORDER_CONSTANT, value=(114, 114, 114))
+    return Letterboxed(pixels, new_w / w, new_h / h, left, top, w, h)
+
+
+@dataclass(frozen=True)
 class RawBoxes:
     """Boxes of one image in its pixels: ``xyxy`` (N, 4), ``scores`` (N,), TE ``class_ids`` (N,)."""
 
@@ -374,6 +415,12 @@ class YoloDetector:
         self.batch = int(batch) if batch else (CUDA_DEFAULT_BATCH if self.device.startswith("cuda") else 1)
         if self.batch < 1:
             raise ConfigError(f"detect batch must be >= 1, got {batch}")
+        # where te-label detect letterboxes (detect.stream): on CUDA in the decode workers, so the thread that
+        # feeds the GPU only runs the model; on the CPU in the model's thread, whose torch threads hold the
+        # cores anyway (a worker would only compete with them; bench-detect --letterbox-ab compares)
+        self.letterbox_in_workers = self.device.startswith("cuda")
+        self.stride = max(32, int(max(getattr(self.model.model, "stride", [32]))))
+        self.imgsz = max(self.stride, math.ceil(self.imgsz / self.stride) * self.stride)  # as Ultralytics rounds it
         self.decode_workers = int(decode_workers or (CUDA_DEFAULT_DECODE_WORKERS if self.device.startswith("cuda") else CPU_DEFAULT_DECODE_WORKERS))
         self.half = self.device.startswith("cuda")
 
@@ -402,12 +449,21 @@ class YoloDetector:
 
     # -- inference ------------------------------------------------------------------------
 
-    def _predict(self, images: Sequence[np.ndarray], imgsz: int) -> list[RawBoxes]:
+    def input_sizes(self) -> tuple[int, ...]:
+        """The network input size of each scale the model runs at (one without TTA)."""
+        return tuple(scaled_imgsz(self.imgsz, s) for s in self.tta_scales) if self.tta_scales else (self.imgsz,)
+
+    def prepare(self, image: np.ndarray) -> list[Letterboxed]:
+        """The image letterboxed for each input size (``detect_frames`` runs this in its decode workers)."""
+        return [letterbox(image, size, self.stride) for size in self.input_sizes()]
+
+    def _predict(self, boxed: Sequence[Letterboxed], imgsz: int) -> list[RawBoxes]:
+        """Boxes in image pixels of letterboxed images of one input size."""
         extra = {"quantize": 16} if self.half else {}
-        results = self.model.predict(list(images), imgsz=imgsz, conf=self.conf, iou=self.iou, max_det=self.max_det,
+        results = self.model.predict([b.pixels for b in boxed], imgsz=imgsz, conf=self.conf, iou=self.iou, max_det=self.max_det,
                                      device=self.device, verbose=False, save=False, **extra)
         out = []
-        for r in results:
+        for r, lb in zip(results, boxed):
             b = r.boxes
             if b is None or len(b) == 0:
                 out.append(RawBoxes.empty())
@@ -415,28 +471,37 @@ class YoloDetector:
             cls = b.cls.cpu().numpy().astype(np.int64)
             te = self._lut[np.clip(cls, 0, len(self._lut) - 1)]
             keep = (cls < len(self._lut)) & (te >= 0)
-            out.append(RawBoxes(b.xyxy.cpu().numpy().astype(np.float64)[keep], b.conf.cpu().numpy().astype(np.float64)[keep], te[keep]))
+            xyxy = lb.to_image(b.xyxy.cpu().numpy().astype(np.float64)[keep])
+            out.append(RawBoxes(xyxy, b.conf.cpu().numpy().astype(np.float64)[keep], te[keep]))
         return out
 
     def predict_scales(self, images: Sequence[np.ndarray], scales: Sequence[float]) -> list[list[RawBoxes]]:
         """Per image, the boxes at each scale (no fusion): ``out[i][k]`` for image i, scale k."""
-        per_scale = [self._predict(images, scaled_imgsz(self.imgsz, s)) for s in scales]
+        per_scale = []
+        for s in scales:
+            size = scaled_imgsz(self.imgsz, s)
+            per_scale.append(self._predict([letterbox(im, size, self.stride) for im in images], size))
         return [[per_scale[k][i] for k in range(len(scales))] for i in range(len(images))]
+
+    def detect_prepared(self, prepared: Sequence[Sequence[Letterboxed]]) -> list[RawBoxes]:
+        """Boxes per image from its ``prepare`` output (TE class ids, image pixels), TTA-fused when set."""
+        if not prepared:
+            return []
+        sizes = self.input_sizes()
+        out = []
+        for start in range(0, len(prepared), self.batch):
+            chunk = prepared[start : start + self.batch]
+            per_scale = [self._predict([p[k] for p in chunk], size) for k, size in enumerate(sizes)]
+            for i, p in enumerate(chunk):
+                w, h = p[0].width_px, p[0].height_px
+                raw = per_scale[0][i] if not self.tta_scales else fuse_boxes(
+                    [per_scale[k][i] for k in range(len(sizes))], w, h, self.tta_fusion, self.tta_iou, self.conf, self.max_det)
+                out.append(sanitize(raw, w, h))
+        return out
 
     def detect_images(self, images: Sequence[np.ndarray]) -> list[RawBoxes]:
         """Boxes per BGR image (TE class ids, image pixels), TTA-fused when ``tta_scales`` is set."""
-        if not images:
-            return []
-        out = []
-        for start in range(0, len(images), self.batch):
-            chunk = images[start : start + self.batch]
-            if not self.tta_scales:
-                raw = self._predict(chunk, self.imgsz)
-            else:
-                raw = [fuse_boxes(scales, im.shape[1], im.shape[0], self.tta_fusion, self.tta_iou, self.conf, self.max_det)
-                       for im, scales in zip(chunk, self.predict_scales(chunk, self.tta_scales))]
-            out.extend(sanitize(r, im.shape[1], im.shape[0]) for r, im in zip(raw, chunk))
-        return out
+        return self.detect_prepared([self.prepare(im) for im in images])
 
     @staticmethod
     def detections(camera: str, raw: RawBoxes) -> list[Detection2D]:
