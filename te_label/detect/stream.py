@@ -5,9 +5,9 @@ frames whose images are being decoded by a worker pool (threads: OpenCV's decode
 release the GIL) while it runs the model on the images already decoded, ``batch`` at a time (one
 call per batch, so a GPU sees real batches). On CUDA the workers also letterbox each image to the
 network's input size, so the thread feeding the GPU does no image work; on the CPU the letterbox
-stays in the model's thread (``detector.letterbox_in_workers``). Frames are written in order as soon as they are done,
-so memory is bounded by the window (``queue_size`` frames) and one batch, whatever the dataset
-size. A frame whose image is missing or undecodable gets an error row naming the frame and the
+stays in the model's thread (``detector.letterbox_in_workers``). Frames are written in order as
+soon as they are done, so memory is bounded by the window (``queue_size`` frames) and one batch,
+whatever the dataset size. A frame whose image is missing or undecodable gets an error row naming the frame and the
 file; the other frames are detected.
 """
 
@@ -19,7 +19,6 @@ from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
-
 
 from te_label.errors import FrameError, StrictModeError
 from te_label.records import FrameKey
@@ -107,7 +106,7 @@ def detect_frames(
     summary = DetectSummary()
     t0 = time.perf_counter()
     inflight: deque[_Pending] = deque()  # submitted, in order
-    ready: list[tuple[_Pending, str, list]] = []  # prepared (letterboxed) images awaiting the model
+    ready: list[tuple[_Pending, str, object]] = []  # decoded (on CUDA: letterboxed) images awaiting the model
     done_queue: deque[_Pending] = deque()  # in order; written when complete
     key_iter = iter(keys)
 
@@ -138,7 +137,7 @@ def detect_frames(
         done_queue.append(p)
         return True
 
-    def run_model(items: list[tuple[_Pending, str, list]]) -> None:
+    def run_model(items: list[tuple[_Pending, str, object]]) -> None:
         tm = time.perf_counter()
         prepared = [p if letterbox_in_workers else detector.prepare(p) for _, _, p in items]
         raws = detector.detect_prepared(prepared)
