@@ -23,7 +23,7 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Mapping, Optional, Sequence
+from typing import Callable, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -71,10 +71,10 @@ def read_truth(truth_path: str | Path, required: Sequence[str], optional: Sequen
     return pq.read_table(truth_file, columns=list(dict.fromkeys(cols))).to_pylist()
 
 
-def assign_truth(shards: str | Path | Sequence[Path], truth: list[dict]) -> tuple[dict[tuple[str, str], dict], set[str]]:
-    """(frame_token, te_id) of each lifted element -> its truth row, and the frames labelled ok.
+def _rows_with_truth(shards: str | Path | Sequence[Path], truth: list[dict]) -> Iterator[tuple[dict, list[tuple[dict, Optional[dict]]]]]:
+    """Each frame labelled ok, with its lifted elements paired to their truth rows (None: no match).
 
-    By te_id first; the rest by 2D box (see the module text) when the truth has boxes.
+    By te_id first; the rest by 2D box (see the module text) when the truth has boxes. One read per shard.
     """
     by_key = {(t["frame_token"], str(t["te_id"])): t for t in truth}
     has_boxes = bool(truth) and all(c in truth[0] for c in _TRUTH_BOX)
@@ -84,42 +84,45 @@ def assign_truth(shards: str | Path | Sequence[Path], truth: list[dict]) -> tupl
     files = shard_files(shards)
     if not files:
         raise OutputError(f"no shards in {shards}")
-    assigned: dict[tuple[str, str], dict] = {}
-    labelled: set[str] = set()
     for f in files:
-        for row in pq.read_table(f, columns=["frame_token", "status", "tes"]).to_pylist():
+        cols = ["frame_token", "status", "tes"] + (["unlifted"] if "unlifted" in pq.read_schema(f).names else [])
+        for row in pq.read_table(f, columns=cols).to_pylist():
             if row["status"] != "ok":
                 continue
-            labelled.add(row["frame_token"])
             pairs = [(te, by_key.get((row["frame_token"], te["te_id"]))) for te in row["tes"]]
             if has_boxes and any(t is None for _, t in pairs):
                 pairs = _match_boxes(pairs, by_frame.get(row["frame_token"], []))
-            assigned.update({(row["frame_token"], te["te_id"]): t for te, t in pairs if t is not None})
+            yield row, pairs
+
+
+def assign_truth(shards: str | Path | Sequence[Path], truth: list[dict]) -> tuple[dict[tuple[str, str], dict], set[str]]:
+    """(frame_token, te_id) of each lifted element -> its truth row, and the frames labelled ok."""
+    assigned: dict[tuple[str, str], dict] = {}
+    labelled: set[str] = set()
+    for row, pairs in _rows_with_truth(shards, truth):
+        labelled.add(row["frame_token"])
+        assigned.update({(row["frame_token"], te["te_id"]): t for te, t in pairs if t is not None})
     return assigned, labelled
 
 
 def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple[list[Matched], int, int, int]:
     truth = read_truth(truth_path, ("frame_token", "te_id", "center_ego_m", "depth_m"), ("has_background_points",))
-    assigned, labelled_frames = assign_truth(shards, truth)
     matched: list[Matched] = []
+    labelled_frames: set[str] = set()
     unmatched = unlifted = 0
-    for f in shard_files(shards):
-        shard_cols = ["frame_token", "status", "tes"] + (["unlifted"] if "unlifted" in pq.read_schema(f).names else [])
-        for row in pq.read_table(f, columns=shard_cols).to_pylist():
-            if row["status"] != "ok":
+    for row, pairs in _rows_with_truth(shards, truth):
+        labelled_frames.add(row["frame_token"])
+        unlifted += len(row.get("unlifted") or ())
+        for te, t in pairs:
+            if t is None:
+                unmatched += 1
                 continue
-            unlifted += len(row.get("unlifted") or ())
-            for te in row["tes"]:
-                t = assigned.get((row["frame_token"], te["te_id"]))
-                if t is None:
-                    unmatched += 1
-                    continue
-                p, q = np.asarray(te["center_ego_m"]), np.asarray(t["center_ego_m"])
-                matched.append(
-                    Matched(row["frame_token"], te["te_id"], te["kind"], te["depth_source"], float(np.linalg.norm(p - q)),
-                            abs(te["depth_m"] - t["depth_m"]) / t["depth_m"], float(np.linalg.norm(q)),
-                            t.get("has_background_points"))
-                )
+            p, q = np.asarray(te["center_ego_m"]), np.asarray(t["center_ego_m"])
+            matched.append(
+                Matched(row["frame_token"], te["te_id"], te["kind"], te["depth_source"], float(np.linalg.norm(p - q)),
+                        abs(te["depth_m"] - t["depth_m"]) / t["depth_m"], float(np.linalg.norm(q)),
+                        t.get("has_background_points"))
+            )
     n_truth = sum(1 for t in truth if t["frame_token"] in labelled_frames)
     return matched, n_truth, unmatched, unlifted
 
