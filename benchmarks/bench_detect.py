@@ -8,7 +8,7 @@ Both sides see the same frames of a generated sample (1600x900 CAM_FRONT JPEGs) 
 with the same Ultralytics model and settings; decoding is counted for both:
 
 - bare loop: per frame, decode the JPEG (the same decoder), then ``model.predict(image)``;
-- pipelined: ``te_label.detect.stream.detect_frames`` (decode workers ahead of the model, rows
+- pipelined: ``te_label.stages.detect.stream.detect_frames`` (decode workers ahead of the model, rows
   written to a JSON-lines file as they come), once per ``--decode-workers`` value ("default" is
   the stage's own choice: 1 on CPU, 4 on CUDA);
 - for reference, the parts: the model alone over images decoded beforehand, and decoding alone.
@@ -50,10 +50,10 @@ def main() -> int:
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
 
-    from te_label.datasets.nuscenes import NuScenesAdapter
-    from te_label.detect.boxes_file import BoxesWriter
-    from te_label.detect.stream import detect_frames
-    from te_label.detect.yolo import YoloDetector, decode_bgr, te_model_yaml
+    from te_label.io.datasets.nuscenes import NuScenesAdapter
+    from te_label.stages.detect.boxes_file import BoxesWriter
+    from te_label.stages.detect.stream import detect_frames
+    from te_label.stages.detect.yolo import YoloDetector, decode_bgr, te_model_yaml
     from te_label.sample import generate_sample
 
     work = a.work or Path(tempfile.mkdtemp(prefix="te-bench-detect-"))

@@ -44,14 +44,14 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from te_label.depth.size_prior import SizePriorDepth  # noqa: E402
-from te_label.geometry import SE3, PinholeCamera  # noqa: E402
-from te_label.geometry.se3 import rotation_from_rpy  # noqa: E402
-from te_label.lift import FusionParams, lift_frame  # noqa: E402
-from te_label.lift import lifter as lifter_mod  # noqa: E402
-from te_label.lift import project as project_mod  # noqa: E402
-from te_label.records import CameraView, Detection2D, Frame, FrameKey, LidarSweep  # noqa: E402
-from te_label.records.boxes import Box2D  # noqa: E402
+from te_label.stages.depth.size_prior import SizePriorDepth  # noqa: E402
+from te_label.foundation.geometry import SE3, PinholeCamera  # noqa: E402
+from te_label.foundation.geometry.se3 import rotation_from_rpy  # noqa: E402
+from te_label.stages.lift import FusionParams, lift_frame  # noqa: E402
+from te_label.stages.lift import lifter as lifter_mod  # noqa: E402
+from te_label.stages.lift import project as project_mod  # noqa: E402
+from te_label.foundation.records import CameraView, Detection2D, Frame, FrameKey, LidarSweep  # noqa: E402
+from te_label.foundation.records.boxes import Box2D  # noqa: E402
 
 # nuScenes CAM_FRONT / LIDAR_TOP calibration (ego <- sensor)
 NUS_CAM = dict(fx=1266.417, cx=816.267, cy=491.507, w=1600, h=900)

@@ -28,7 +28,7 @@ fusion:
   tolerance_abs_m: 1.0
   band_m: 0.5
   min_depth_m: 1.0
-# BEV heatmap targets read by te_label.planner (not part of the shards). Ego frame, rear-axle
+# BEV heatmap targets read by te_label.consumers.planner (not part of the shards). Ego frame, rear-axle
 # origin: x forward (longitudinal), y left (lateral). 0.25 m cells: 128 x 256 (TransFuser/LTF's grid).
 bev:
   lateral_range_m: [-32.0, 32.0]

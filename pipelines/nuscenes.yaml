@@ -17,7 +17,7 @@ fusion:
   band_m: 0.5            # median of the points within band_m of the closest one
   min_depth_m: 1.0       # ignore LiDAR points closer than this to the camera
 frames_per_shard: 500
-# BEV heatmap targets read by te_label.planner (not part of the shards). Ego frame: x forward
+# BEV heatmap targets read by te_label.consumers.planner (not part of the shards). Ego frame: x forward
 # (longitudinal), y left (lateral), metres; REFERENCE section 1's nuScenes grid, 0.5 m cells (60 x 60).
 bev:
   lateral_range_m: [-15.0, 15.0]

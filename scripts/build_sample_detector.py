@@ -8,7 +8,7 @@
    second ``train-detector`` from those weights, same recipe (a warm restart of the schedule);
 3. generate a held-out sample (seed 21, 20 frames: another world), ``te-label detect`` on it at
    the card's input size and ``te-label eval-detect`` against its truth;
-4. with ``--install``: copy the weights to ``te_label/detect/weights/te-yolo26n-sample.pt`` and
+4. with ``--install``: copy the weights to ``te_label/stages/detect/weights/te-yolo26n-sample.pt`` and
    write its card (``te-yolo26n-sample.json``: input size, training data, the held-out metrics).
 
 A step whose output is already in ``--work`` is not redone (so a finished training can be
@@ -45,11 +45,11 @@ def main() -> int:
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--epochs", type=int, default=30)
     ap.add_argument("--finetune-epochs", type=int, default=30, help="second round from the first weights (0: none)")
-    ap.add_argument("--install", action="store_true", help="copy the weights and card into te_label/detect/weights/")
+    ap.add_argument("--install", action="store_true", help="copy the weights and card into te_label/stages/detect/weights/")
     a = ap.parse_args()
 
-    from te_label.detect.train import image_width, model_card
-    from te_label.detect.yolo import BUILTIN_MODELS, builtin_model_path, card_path
+    from te_label.training.train import image_width, model_card
+    from te_label.stages.detect.yolo import BUILTIN_MODELS, builtin_model_path, card_path
 
     work = (a.work or Path(tempfile.mkdtemp(prefix="te-sample-detector-"))).resolve()
     train, held, det = work / "train", work / "held-out", work / "det"

@@ -77,6 +77,6 @@ def shard_tables(out: Path) -> dict:
     """The shards of a run folder as Arrow tables, by file name."""
     import pyarrow.parquet as pq
 
-    from te_label.shards.reader import shard_files
+    from te_label.io.shards.reader import shard_files
 
     return {f.name: pq.read_table(f) for f in shard_files(out)}

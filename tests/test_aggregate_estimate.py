@@ -2,9 +2,9 @@
 
 import numpy as np
 
-from te_label.aggregate.config import AggregateConfig
-from te_label.aggregate.estimate import Observation, estimate_track
-from te_label.aggregate.records import METHOD_LIDAR, METHOD_MONO, METHOD_SINGLE, METHOD_TRIANGULATED
+from te_label.runs.aggregate.config import AggregateConfig
+from te_label.runs.aggregate.estimate import Observation, estimate_track
+from te_label.runs.aggregate.records import METHOD_LIDAR, METHOD_MONO, METHOD_SINGLE, METHOD_TRIANGULATED
 
 CFG = AggregateConfig()
 TARGET = np.array([100.0, 3.0, 5.0])

@@ -6,8 +6,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import run_cli
-from te_label.aggregate.evaluate import evaluate_aggregate
-from te_label.shards.reader import shard_files
+from te_label.consumers.evaluation.aggregate import evaluate_aggregate
+from te_label.io.shards.reader import shard_files
 
 
 @pytest.fixture(scope="module")
@@ -71,6 +71,6 @@ def test_eval_3d_shows_the_aggregated_errors_beside_the_single_frame_ones(sample
     assert "depth_source=lidar" in proc.stdout  # the single-frame report
     assert "multi-frame aggregation" in proc.stdout and "60m+" in proc.stdout
     report = json.loads((tmp_path / "e.json").read_text())
-    from te_label.aggregate.evaluate import evaluate_aggregate
+    from te_label.consumers.evaluation.aggregate import evaluate_aggregate
 
     assert report["matched"] > 0 and report["aggregated"] == json.loads(json.dumps(evaluate_aggregate(out, sample20 / "truth.parquet")))

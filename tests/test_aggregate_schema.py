@@ -5,16 +5,16 @@ from pathlib import Path
 
 import pyarrow as pa
 
-from te_label.aggregate.records import (
+from te_label.runs.aggregate.records import (
     AGGREGATE_SCHEMA,
     AGGREGATE_SCHEMA_FILE,
     AggregatedTE,
     AggregateFrame,
     aggregate_schema_json,
 )
-from te_label.records.arrow import from_row, schema_of, to_row
-from te_label.shards.reader import read_shard_metadata
-from te_label.shards.writer import write_records
+from te_label.foundation.records.arrow import from_row, schema_of, to_row
+from te_label.io.shards.reader import read_shard_metadata
+from te_label.io.shards.writer import write_records
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -24,7 +24,7 @@ def test_checked_in_aggregate_schema_matches_the_records():
     assert path.is_file(), f"{path} is missing"
     assert json.loads(path.read_text()) == aggregate_schema_json(), (
         "the aggregate records changed but schemas/ did not: run "
-        "python -c \"from te_label.aggregate.records import write_aggregate_schema as w; w('schemas')\" and review the diff"
+        "python -c \"from te_label.runs.aggregate.records import write_aggregate_schema as w; w('schemas')\" and review the diff"
     )
 
 

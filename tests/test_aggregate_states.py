@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from te_label.aggregate.states import GREEN, RED, UNKNOWN, YELLOW, LightHMM
+from te_label.runs.aggregate.states import GREEN, RED, UNKNOWN, YELLOW, LightHMM
 
 
 def _times(n, dt_s=0.5):

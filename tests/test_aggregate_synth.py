@@ -8,11 +8,11 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from te_label.aggregate import AGGREGATE_SCHEMA, aggregate_run
-from te_label.aggregate.evaluate import evaluate_aggregate
-from te_label.aggregate.synth import default_elements, synth_log
-from te_label.errors import OutputError
-from te_label.shards.reader import read_shard_metadata
+from te_label.runs.aggregate import AGGREGATE_SCHEMA, aggregate_run
+from te_label.consumers.evaluation.aggregate import evaluate_aggregate
+from aggregate_synth import default_elements, synth_log
+from te_label.foundation.errors import OutputError
+from te_label.io.shards.reader import read_shard_metadata
 
 
 def _quiet(_msg):

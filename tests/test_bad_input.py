@@ -7,15 +7,16 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
-from te_label.datasets.nuscenes import NuScenesAdapter
-from te_label.pipeline import load_config, run
-from te_label.shards.reader import read_table
+from te_label.io.datasets.nuscenes import NuScenesAdapter
+from te_label.pipeline import load_config
+from te_label.runs.job import run_job
+from te_label.io.shards.reader import read_table
 
 
 def _run(sample, out, **over):
     cfg = load_config(None, {"out": str(out), "dataroot": str(sample / "nuscenes"), "openlanev2": str(sample / "openlanev2"),
                              "progress": False, **over})
-    summary = run(cfg, log=lambda m: None)
+    summary = run_job(cfg, log=lambda m: None)
     return summary, {r["frame_token"]: r for r in read_table(out).to_pylist()}
 
 

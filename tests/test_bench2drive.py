@@ -10,16 +10,16 @@ import pytest
 
 from bench2drive_fixture import GOLDEN_PIXEL_101, LIGHTS, ROUTE, write_route
 from conftest import run_cli
-from te_label.datasets import open_adapter
-from te_label.datasets.bench2drive import (
+from te_label.io.datasets import open_adapter
+from te_label.io.datasets.bench2drive import (
     LIGHT_STATE_CLASS,
     Bench2DriveAdapter,
     Bench2DriveBoxes,
     light_state,
     project_native,
 )
-from te_label.errors import DatasetError, FrameError
-from te_label.records import te_class
+from te_label.foundation.errors import DatasetError, FrameError
+from te_label.foundation.records import te_class
 
 
 @pytest.fixture(scope="module")
@@ -135,14 +135,15 @@ def test_native_boxes_lift_and_evaluate_against_native_truth(b2d_root, tmp_path)
     np.testing.assert_allclose(t0["center_ego_m"], (20.0, -3.0, 5.0), atol=1e-9)
     assert t0["depth_m"] == pytest.approx(19.2) and t0["state"] == "red" and t0["affects_ego"]
 
-    from te_label.evaluation.lift3d import evaluate
-    from te_label.pipeline import load_config, run
-    from te_label.shards.reader import read_table
+    from te_label.consumers.evaluation.lift3d import evaluate
+    from te_label.pipeline import load_config
+    from te_label.runs.job import run_job
+    from te_label.io.shards.reader import read_table
 
     out = tmp_path / "run"
     cfg = load_config(None, {"out": str(out), "dataset": "bench2drive", "dataroot": str(b2d_root), "boxes": str(boxes / "boxes.jsonl"),
                              "stages": ["lift", "topo"], "progress": False})
-    run(cfg, log=lambda m: None)
+    run_job(cfg, log=lambda m: None)
     rows = read_table(out).to_pylist()
     assert [r["num_tes"] for r in rows] == [2, 2]
     te = {t["te_id"]: t for t in rows[0]["tes"]}

@@ -7,7 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import run_cli
-from te_label.shards.reader import read_table
+from te_label.io.shards.reader import read_table
 
 
 def _truth_rows(sample):

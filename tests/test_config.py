@@ -1,6 +1,6 @@
 import pytest
 
-from te_label.errors import ConfigError
+from te_label.foundation.errors import ConfigError
 from te_label.pipeline.config import load_config
 
 

@@ -8,9 +8,9 @@ import pytest
 
 from conftest import run_cli
 from consume_common import labelled_sample20
-from te_label.errors import OutputError
-from te_label.planner.corrupt import INJECTED_PREFIX, CorruptionSpec, CorruptionTable, corrupt_run, fit_rigid
-from te_label.shards.reader import read_shard_metadata, read_table, shard_files
+from te_label.foundation.errors import OutputError
+from te_label.runs.corrupt import INJECTED_PREFIX, CorruptionSpec, CorruptionTable, corrupt_run, fit_rigid
+from te_label.io.shards.reader import read_shard_metadata, read_table, shard_files
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +100,7 @@ def test_changed_fractions_match_the_severities(run_dir, tmp_path):
 
 def test_noised_centers_stay_on_their_pixels(run_dir, sample20, tmp_path):
     """A noised center still projects onto its box center with the dataset's own calibration."""
-    from te_label.datasets.nuscenes import NuScenesAdapter
+    from te_label.io.datasets.nuscenes import NuScenesAdapter
 
     out = tmp_path / "c"
     corrupt_run(run_dir, out, CorruptionSpec(depth_noise=0.2, seed=1))
@@ -148,7 +148,7 @@ def test_rigid_fit_and_bad_options(run_dir, tmp_path):
 def test_checked_in_corruption_schema_matches_the_record():
     from pathlib import Path
 
-    from te_label.records.arrow import schema_of, schema_to_json
+    from te_label.foundation.records.arrow import schema_of, schema_to_json
 
     path = Path(__file__).resolve().parents[1] / "schemas" / "corruption.v1.json"
     expect = {"table": CorruptionTable.name, "schema_version": CorruptionTable.schema_version,

@@ -9,8 +9,8 @@ from PIL import Image
 
 from conftest import run_cli
 from consume_common import labelled_sample20
-from te_label.planner import bev_grid
-from te_label.planner.render import CLASS_COLORS, FrameRenderer, frame_rows
+from te_label.consumers.planner import bev_grid
+from te_label.consumers.render import CLASS_COLORS, FrameRenderer, frame_rows
 
 
 @pytest.fixture(scope="module")

@@ -9,8 +9,8 @@ import pytest
 
 from conftest import run_cli
 from consume_common import labelled_sample20
-from te_label.planner.stats import compute_stats, format_stats
-from te_label.records import TE_CLASSES
+from te_label.consumers.stats import compute_stats, format_stats
+from te_label.foundation.records import TE_CLASSES
 
 
 @pytest.fixture(scope="module")

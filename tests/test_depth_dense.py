@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from te_label.depth.dense import DepthMap, DepthMapCache, sample_boxes
-from te_label.errors import ConfigError
-from te_label.geometry import SE3, PinholeCamera
-from te_label.geometry.se3 import rotation_from_rpy
-from te_label.lift.project import project_to_camera
+from te_label.stages.depth.dense import DepthMap, DepthMapCache, sample_boxes
+from te_label.foundation.errors import ConfigError
+from te_label.foundation.geometry import SE3, PinholeCamera
+from te_label.foundation.geometry.se3 import rotation_from_rpy
+from te_label.stages.lift.project import project_to_camera
 from te_label.pipeline import load_config
-from te_label.records import Box2D, Detection2D
+from te_label.foundation.records import Box2D, Detection2D
 
 CAM = PinholeCamera("CAM_FRONT", 1266.4, 1266.4, 816.3, 491.5, 1600, 900, SE3.identity())
 
@@ -140,7 +140,7 @@ class _Gradient:
 
     @staticmethod
     def make(max_batch):
-        from te_label.depth.dense import DenseDepthBackend
+        from te_label.stages.depth.dense import DenseDepthBackend
 
         class Gradient(DenseDepthBackend):
             name = "gradient"
@@ -158,7 +158,7 @@ class _Gradient:
 def _two_camera_frame(tmp_path):
     from PIL import Image
 
-    from te_label.records import CameraView, Frame, FrameKey
+    from te_label.foundation.records import CameraView, Frame, FrameKey
 
     path = tmp_path / "img.jpg"
     Image.new("RGB", (160, 90), (90, 90, 90)).save(path)
@@ -171,7 +171,7 @@ def _two_camera_frame(tmp_path):
 
 @pytest.mark.parametrize("max_batch, calls", [(8, 1), (1, 2)])
 def test_cameras_with_boxes_go_through_the_network_together(tmp_path, max_batch, calls):
-    from te_label.lift import FusionParams, lift_frame
+    from te_label.stages.lift import FusionParams, lift_frame
 
     frame = _two_camera_frame(tmp_path)
     backend = _Gradient.make(max_batch)

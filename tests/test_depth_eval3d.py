@@ -7,8 +7,9 @@ import json
 import pytest
 
 from conftest import run_cli
-from te_label.evaluation.lift3d import RANGE_BINS_M, range_bin_name
-from te_label.pipeline import load_config, run
+from te_label.consumers.evaluation.lift3d import RANGE_BINS_M, range_bin_name
+from te_label.pipeline import load_config
+from te_label.runs.job import run_job
 
 METHODS = ("reference", "lidar-cluster", "lidar-median", "mono")
 
@@ -16,7 +17,7 @@ METHODS = ("reference", "lidar-cluster", "lidar-median", "mono")
 @pytest.fixture(scope="module")
 def size_prior_run(sample6, tmp_path_factory):
     out = tmp_path_factory.mktemp("eval3d") / "run"
-    run(load_config(None, {"out": str(out), "dataroot": str(sample6 / "nuscenes"), "openlanev2": str(sample6 / "openlanev2"),
+    run_job(load_config(None, {"out": str(out), "dataroot": str(sample6 / "nuscenes"), "openlanev2": str(sample6 / "openlanev2"),
                            "progress": False}), log=lambda m: None)
     return out
 

@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
-from te_label.depth import BACKENDS
-from te_label.evaluation.lift3d import evaluate
-from te_label.lift import FusionParams
-from te_label.lift.fuse import dbscan, fuse_lidar_cluster, fuse_lidar_median, fuse_mono, fuse_reference
-from te_label.pipeline import load_config, run
-from te_label.shards.reader import read_frames
+from te_label.stages.depth import BACKENDS
+from te_label.consumers.evaluation.lift3d import evaluate
+from te_label.stages.lift import FusionParams
+from te_label.stages.lift.fuse import dbscan, fuse_lidar_cluster, fuse_lidar_median, fuse_mono, fuse_reference
+from te_label.pipeline import load_config
+from te_label.runs.job import run_job
+from te_label.io.shards.reader import read_frames
 from test_depth_support import element_errors, truth_rows
 
 P = FusionParams()
@@ -82,7 +83,7 @@ def test_ideal_reference_beats_lidar_median_on_boxes_with_background_points(samp
         cfg = load_config(None, {"out": str(out), "dataroot": str(sample20 / "nuscenes"), "openlanev2": str(sample20 / "openlanev2"),
                                  "depth": {"backend": "truth-oracle", "model": str(sample20 / "truth.parquet")},
                                  "fusion": {"method": method}, "progress": False})
-        run(cfg, log=lambda m: None)
+        run_job(cfg, log=lambda m: None)
         errors[method] = element_errors(out, sample20)
     truth = truth_rows(sample20)
     bg = [k for k in errors["reference"] if truth[k]["has_background_points"]]
@@ -98,7 +99,7 @@ def test_none_backend_reports_boxes_without_lidar_support(sample6, tmp_path):
     out = tmp_path / "lidar-only"
     cfg = load_config(None, {"out": str(out), "dataroot": str(sample6 / "nuscenes"), "openlanev2": str(sample6 / "openlanev2"),
                              "depth": {"backend": "none"}, "fusion": {"method": "lidar-median"}, "progress": False})
-    run(cfg, log=lambda m: None)
+    run_job(cfg, log=lambda m: None)
     records = [r for r in read_frames(out) if r.status == "ok"]
     lifted = [te for r in records for te in r.tes]
     unlifted = [u for r in records for u in r.unlifted]

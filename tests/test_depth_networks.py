@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 
 from conftest import run_cli
-from te_label.datasets.nuscenes import NuScenesAdapter
-from te_label.depth import open_depth_backend
-from te_label.depth.dense import DenseDepthBackend, DepthMap, load_rgb
-from te_label.detect import open_box_source
-from te_label.errors import ConfigError
-from te_label.evaluation.depth import evaluate_depth
-from te_label.lift import FusionParams, lift_frame, project_to_camera
+from te_label.io.datasets.nuscenes import NuScenesAdapter
+from te_label.stages.depth import open_depth_backend
+from te_label.stages.depth.dense import DenseDepthBackend, DepthMap, load_rgb
+from te_label.stages.detect import open_box_source
+from te_label.foundation.errors import ConfigError
+from te_label.consumers.evaluation.depth import evaluate_depth
+from te_label.stages.lift import FusionParams, lift_frame, project_to_camera
 from te_label.pipeline.labeller import FrameLabeller
 from te_label.pipeline.timers import StageTimers
 from test_depth_support import build_tiny_depth_anything, build_tiny_yolo_depth

@@ -34,7 +34,7 @@ offline_env()
 
 import numpy as np  # noqa: E402
 
-from te_label.depth import BoxDepth  # noqa: E402
+from te_label.stages.depth import BoxDepth  # noqa: E402
 
 
 def build_tiny_depth_anything(folder: Path, seed: int = 0, metric: bool = True, image_px: int = 140) -> Path:
@@ -106,7 +106,7 @@ def truth_rows(sample: Path) -> dict[tuple[str, str], dict]:
 
 def element_errors(run_dir: Path, sample: Path) -> dict[tuple[str, str], float]:
     """(frame_token, te_id) -> 3D center error (m) of every lifted element of a run."""
-    from te_label.shards.reader import read_frames
+    from te_label.io.shards.reader import read_frames
 
     truth = truth_rows(sample)
     out = {}

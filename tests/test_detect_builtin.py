@@ -15,8 +15,8 @@ import yaml
 
 from conftest import REPO, run_cli
 from detect_common import boxes_rows, recall
-from te_label.errors import ConfigError
-from te_label.shards.reader import read_table
+from te_label.foundation.errors import ConfigError
+from te_label.io.shards.reader import read_table
 
 # measured when the shipped model was built (torch 2.14.1 CPU, Ultralytics 8.4.190): sample6 has 91
 # TEs; 97 boxes, class-agnostic recall 0.90, class-aware 0.75, precision 0.85; card mAP50 0.77
@@ -27,11 +27,11 @@ HELD_OUT_MAP50_BOUND = 0.7  # the card's own held-out measurement (eval-detect o
 
 
 def test_the_builtin_model_ships_in_the_package_with_its_card():
-    from te_label.detect.yolo import BUILTIN_MODELS, builtin_model_path, read_model_card, resolve_model
+    from te_label.stages.detect.yolo import BUILTIN_MODELS, builtin_model_path, read_model_card, resolve_model
 
     path = builtin_model_path("te-label-sample")
     assert resolve_model("te-label-sample") == str(path)
-    assert path.parent == REPO / "te_label" / "detect" / "weights" and path.name == BUILTIN_MODELS["te-label-sample"]
+    assert path.parent == REPO / "te_label" / "stages" / "detect" / "weights" and path.name == BUILTIN_MODELS["te-label-sample"]
     assert 1e6 < path.stat().st_size < 10e6  # a few MB
     card = read_model_card(path)
     assert card["name"] == "te-label-sample" and card["detect_imgsz"] == 1600
@@ -40,7 +40,7 @@ def test_the_builtin_model_ships_in_the_package_with_its_card():
     assert card["held_out"]["gt"] > 100 and card["held_out"]["mAP50"] >= HELD_OUT_MAP50_BOUND  # measured when it was built
     # the package data declaration ships it in a wheel too
     pyproject = (REPO / "pyproject.toml").read_text()
-    assert '"detect/weights/*.pt"' in pyproject and '"detect/weights/*.json"' in pyproject
+    assert '"stages/detect/weights/*.pt"' in pyproject and '"stages/detect/weights/*.json"' in pyproject
 
 
 def test_detect_with_the_defaults_uses_the_builtin_model_and_finds_the_tes(sample6, tmp_path, capsys):
@@ -81,7 +81,7 @@ def test_run_with_the_detect_stage_and_no_model_writes_shards(sample6, tmp_path)
 
 @pytest.fixture(scope="module")
 def weights_copy(tmp_path_factory):
-    from te_label.detect.yolo import builtin_model_path
+    from te_label.stages.detect.yolo import builtin_model_path
 
     d = tmp_path_factory.mktemp("weights")
     shutil.copyfile(builtin_model_path("te-label-sample"), d / "m.pt")
@@ -89,7 +89,7 @@ def weights_copy(tmp_path_factory):
 
 
 def test_the_model_card_sets_the_default_input_size_and_an_explicit_one_wins(weights_copy):
-    from te_label.detect.yolo import DEFAULT_IMGSZ, YoloDetector
+    from te_label.stages.detect.yolo import DEFAULT_IMGSZ, YoloDetector
 
     assert YoloDetector(str(weights_copy)).imgsz == DEFAULT_IMGSZ  # no card beside it
     weights_copy.with_suffix(".json").write_text(json.dumps({"te_label_model_card": 1, "name": "m", "detect_imgsz": 960}))
@@ -101,7 +101,7 @@ def test_the_model_card_sets_the_default_input_size_and_an_explicit_one_wins(wei
 
 @pytest.mark.parametrize("text", ['{"te_label_model_card": 1, "detect_imgsz": "big"}', "{not json"])
 def test_a_bad_model_card_is_an_error_naming_it(weights_copy, text):
-    from te_label.detect.yolo import YoloDetector
+    from te_label.stages.detect.yolo import YoloDetector
 
     card = weights_copy.with_suffix(".json")
     card.write_text(text)
@@ -117,8 +117,8 @@ def test_letterboxing_in_the_decode_workers_gives_ultralytics_own_boxes(sample6,
     """The stage letterboxes where it decodes; its boxes equal ``model.predict`` on the raw image."""
     import numpy as np
 
-    from te_label.datasets.nuscenes import NuScenesAdapter
-    from te_label.detect.yolo import YoloDetector, decode_bgr
+    from te_label.io.datasets.nuscenes import NuScenesAdapter
+    from te_label.stages.detect.yolo import YoloDetector, decode_bgr
 
     adapter = NuScenesAdapter(sample6 / "nuscenes")
     key = adapter.frame_keys()[0]
@@ -147,7 +147,7 @@ def test_letterbox_geometry_round_trips(shape, imgsz):
     """A rectangle drawn in the image is found in the letterboxed pixels and maps back onto itself."""
     import numpy as np
 
-    from te_label.detect.yolo import letterbox
+    from te_label.stages.detect.yolo import letterbox
 
     h, w = shape
     image = np.zeros((h, w, 3), dtype=np.uint8)

@@ -8,7 +8,7 @@ import pytest
 import yaml
 from PIL import Image
 
-from te_label.detect.dataset import (
+from te_label.training.dataset import (
     LabelledImage,
     RepeatConfig,
     build_yolo_dataset,
@@ -56,7 +56,7 @@ def test_subset_a_layout_with_its_val_split(tmp_path):
 def test_malformed_traffic_element_is_named(tmp_path):
     root = tmp_path / "olv2"
     _olv2_frame(root, "train", "s", 1, "CAM_FRONT", [{"id": "x", "attribute": 13, "points": [[0, 0], [5, 5]]}])
-    from te_label.errors import DatasetError
+    from te_label.foundation.errors import DatasetError
 
     with pytest.raises(DatasetError, match=r"info/1.json: traffic_element 0 \(id 'x'\)"):
         from_openlanev2(root)

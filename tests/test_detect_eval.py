@@ -7,7 +7,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import run_cli
-from te_label.detect.evaluate import Box, evaluate_boxes
+from te_label.consumers.evaluation.detect import Box, evaluate_boxes
 
 # three images, three classes: exact and loose matches, a duplicate, a wrong class, a miss,
 # a class with predictions but no ground truth, tied scores across images
@@ -168,7 +168,7 @@ def test_eval_detect_refuses_disjoint_frames(sample6, tmp_path):
 
 @pytest.mark.parametrize("suffix", [".jsonl", ".json", ".parquet"])
 def test_boxes_writer_round_trips_and_keeps_a_partial_file_on_failure(tmp_path, suffix):
-    from te_label.detect.boxes_file import BoxesWriter, read_rows
+    from te_label.stages.detect.boxes_file import BoxesWriter, read_rows
 
     rows = [{"frame_token": "a", "camera": "CAM_FRONT", "x_min": 1.0, "y_min": 2.0, "x_max": 5.0, "y_max": 9.0, "class_id": 3,
              "class_name": "yellow", "score": 0.5, "te_id": "CAM_FRONT:0", "error": None},

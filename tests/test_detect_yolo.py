@@ -26,7 +26,7 @@ import yaml
 from conftest import REPO, run_cli
 from detect_common import boxes_rows as _rows
 from detect_common import recall as _recall
-from te_label.shards.reader import read_table
+from te_label.io.shards.reader import read_table
 
 RECALL_BOUND = 0.3  # class-agnostic, IoU >= 0.5, conf 0.25, on sample6 (measured 0.42)
 CLASS_RECALL_BOUND = 0.15  # class-aware, same matching (measured 0.24)
@@ -47,7 +47,7 @@ def trained(sample20, tmp_path_factory):
 @pytest.fixture(scope="module")
 def held_out(sample6):
     """(frame tokens, truth rows) of sample6: another seed's world, never seen in training."""
-    from te_label.datasets.nuscenes import NuScenesAdapter
+    from te_label.io.datasets.nuscenes import NuScenesAdapter
 
     truth = pq.read_table(sample6 / "truth.parquet").to_pylist()
     frames = {k.frame_token for k in NuScenesAdapter(sample6 / "nuscenes").frame_keys()}
@@ -87,7 +87,7 @@ def test_training_follows_the_recipe(trained, sample20, held_out):
     assert [data["names"][i] for i in range(13)][:4] == ["unknown", "red", "green", "yellow"] and len(data["names"]) == 13
     # the training images are windows of the training sample's frames only
     frames, _ = held_out
-    from te_label.datasets.nuscenes import NuScenesAdapter
+    from te_label.io.datasets.nuscenes import NuScenesAdapter
 
     train_frames = {k.frame_token for k in NuScenesAdapter(sample20 / "nuscenes").frame_keys()}
     train_images = [p.name for p in (out / "dataset" / "images" / "train").iterdir()]
@@ -170,7 +170,7 @@ def test_run_with_the_detect_stage(trained, sample6, tmp_path):
 
 
 def test_a_bad_image_gives_an_error_row_and_the_rest_are_detected(trained, sample6, tmp_path):
-    from te_label.datasets.nuscenes import NuScenesAdapter
+    from te_label.io.datasets.nuscenes import NuScenesAdapter
 
     out_dir, _ = trained
     sample = tmp_path / "sample"
@@ -211,15 +211,15 @@ def test_a_bad_image_gives_an_error_row_and_the_rest_are_detected(trained, sampl
 
 
 def _detector(trained, **kw):
-    from te_label.detect.yolo import YoloDetector
+    from te_label.stages.detect.yolo import YoloDetector
 
     out_dir, _ = trained
     return YoloDetector(str(out_dir / "model.pt"), **kw)
 
 
 def _held_out_images(sample6, held_out):
-    from te_label.datasets.nuscenes import NuScenesAdapter
-    from te_label.detect.yolo import decode_bgr
+    from te_label.io.datasets.nuscenes import NuScenesAdapter
+    from te_label.stages.detect.yolo import decode_bgr
 
     frames, _ = held_out
     adapter = NuScenesAdapter(sample6 / "nuscenes")
@@ -232,8 +232,8 @@ def _held_out_images(sample6, held_out):
 
 
 def test_tta_fused_boxes_are_well_formed(trained, sample6, held_out):
-    from te_label.detect.yolo import fuse_boxes, scaled_imgsz
-    from te_label.detect.evaluate import iou_matrix
+    from te_label.stages.detect.yolo import fuse_boxes, scaled_imgsz
+    from te_label.consumers.evaluation.detect import iou_matrix
 
     scales = (0.7, 1.0, 1.4)
     det = _detector(trained, imgsz=960, conf=0.1, tta_scales=scales)
@@ -269,8 +269,8 @@ def test_tta_upscaling_recalls_small_tes_that_one_scale_misses(trained, sample6,
     """Constructed case: at imgsz 960 (0.6 of the native 1600) small TEs (<= 40 px tall) fall below
     what the model learned to see; adding the 1.4x scale (imgsz 1344) recovers them (measured:
     2 of 71 at 1.0x, 18 with TTA)."""
-    from te_label.detect.evaluate import iou_matrix
-    from te_label.detect.yolo import fuse_boxes
+    from te_label.consumers.evaluation.detect import iou_matrix
+    from te_label.stages.detect.yolo import fuse_boxes
 
     _, truth = held_out
     images = _held_out_images(sample6, held_out)
@@ -297,8 +297,8 @@ def test_tta_upscaling_recalls_small_tes_that_one_scale_misses(trained, sample6,
 
 
 def test_a_model_whose_names_are_not_te_classes_is_refused(trained, sample6, tmp_path):
-    from te_label.detect.yolo import class_map, te_model_yaml
-    from te_label.errors import ConfigError
+    from te_label.stages.detect.yolo import class_map, te_model_yaml
+    from te_label.foundation.errors import ConfigError
 
     path = te_model_yaml("yolo26n.yaml", tmp_path)
     d = yaml.safe_load(path.read_text())
@@ -320,7 +320,7 @@ def test_a_model_whose_names_are_not_te_classes_is_refused(trained, sample6, tmp
     det = _detector(trained, imgsz=320)
     assert det.class_ids == {i: i for i in range(13)}
     # a model file that is not on disk is refused, never downloaded
-    from te_label.detect.yolo import resolve_model
+    from te_label.stages.detect.yolo import resolve_model
 
     with pytest.raises(ConfigError, match="does not exist on disk"):
         resolve_model("yolo26n.pt")
@@ -334,9 +334,9 @@ def test_pseudo_labels_add_confident_boxes_that_no_label_covers(trained, tmp_pat
     confident boxes come back as labels on the real TEs; boxes a label already covers are not added."""
     from PIL import Image
 
-    from te_label.detect.dataset import read_label
-    from te_label.detect.train import TrainSettings, pseudo_label
-    from te_label.detect.evaluate import iou_matrix
+    from te_label.training.dataset import read_label
+    from te_label.training.train import TrainSettings, pseudo_label
+    from te_label.consumers.evaluation.detect import iou_matrix
 
     out_dir, _ = trained
     src = out_dir / "dataset"

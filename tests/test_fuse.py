@@ -1,6 +1,6 @@
 import numpy as np
 
-from te_label.lift import FusionParams, fuse_reference
+from te_label.stages.lift import FusionParams, fuse_reference
 
 
 P = FusionParams()

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from te_label.geometry import SE3, GeometryError, PinholeCamera, quat_wxyz_to_rotation
-from te_label.geometry.se3 import rotation_from_rpy
+from te_label.foundation.geometry import SE3, GeometryError, PinholeCamera, quat_wxyz_to_rotation
+from te_label.foundation.geometry.se3 import rotation_from_rpy
 
 
 def test_quaternion_yaw_90_maps_x_to_y():

@@ -12,10 +12,10 @@ import pytest
 
 import navsim_fixture as nf
 from conftest import run_cli
-from te_label.datasets import open_adapter
-from te_label.datasets.navsim import NAVSIM_CAMERAS, NavsimAdapter, load_frame_pickle
-from te_label.errors import DatasetError, FrameError
-from te_label.shards.reader import read_table
+from te_label.io.datasets import open_adapter
+from te_label.io.datasets.navsim import NAVSIM_CAMERAS, NavsimAdapter, load_frame_pickle
+from te_label.foundation.errors import DatasetError, FrameError
+from te_label.io.shards.reader import read_table
 
 REPO = Path(__file__).resolve().parents[1]
 LOG_A, LOG_B = list(nf.LOGS)
@@ -226,9 +226,9 @@ def test_end_to_end_with_a_boxes_file(fixture, tmp_path):
         assert r["driving_command"] == [0, 1, 0, 0] and r["map_location"] == "us-nv-las-vegas-strip"
 
     # the consumers read NAVSIM runs too: stats, and a picture (NAVSIM grid 128 x 256 cells at 4 px)
-    from te_label.planner import bev_grid
-    from te_label.planner.render import CLASS_COLORS, FrameRenderer
-    from te_label.planner.stats import compute_stats
+    from te_label.consumers.planner import bev_grid
+    from te_label.consumers.render import CLASS_COLORS, FrameRenderer
+    from te_label.consumers.stats import compute_stats
 
     st = compute_stats(out).as_dict()
     assert (st["frames"], st["scenes"], st["frames_labelled"], st["frames_with_te"], st["tes"]) == (5, 2, 4, 3, 6)
@@ -280,7 +280,7 @@ def test_end_to_end_with_a_boxes_file(fixture, tmp_path):
 
 
 def test_navsim_schema_is_checked_in():
-    from te_label.shards.schema import component_schema_json
+    from te_label.runs.schemas import component_schema_json
 
     path = REPO / "schemas" / "navsim.v1.json"
     assert json.loads(path.read_text()) == component_schema_json("navsim-meta")
@@ -292,7 +292,7 @@ def test_end_to_end_with_a_detector_built_from_a_yaml(fixture, tmp_path):
     """The plumbing with a YOLO built from a model yaml (random weights): every frame labelled, no error."""
     import yaml
 
-    from te_label.detect.yolo import te_model_yaml
+    from te_label.stages.detect.yolo import te_model_yaml
 
     model = te_model_yaml("yolo26n.yaml", tmp_path)
     pipeline = yaml.safe_load((REPO / "pipelines" / "navsim.yaml").read_text())

@@ -7,9 +7,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import run_cli
-from te_label.datasets.nuscenes import NuScenesAdapter
-from te_label.lift import project_to_camera
-from te_label.shards.reader import shard_files
+from te_label.io.datasets.nuscenes import NuScenesAdapter
+from te_label.stages.lift import project_to_camera
+from te_label.io.shards.reader import shard_files
 
 
 @pytest.fixture(scope="module")

@@ -10,11 +10,11 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
-from te_label.datasets import open_adapter
-from te_label.datasets.nuscenes import NuScenesAdapter
-from te_label.datasets.openlanev2 import OpenLaneV2Adapter, timestamp_us
-from te_label.detect.openlanev2 import OpenLaneV2Boxes
-from te_label.errors import DatasetError, FrameError
+from te_label.io.datasets import open_adapter
+from te_label.io.datasets.nuscenes import NuScenesAdapter
+from te_label.io.datasets.openlanev2 import OpenLaneV2Adapter, timestamp_us
+from te_label.stages.detect.openlanev2 import OpenLaneV2Boxes
+from te_label.foundation.errors import DatasetError, FrameError
 
 
 @pytest.fixture(scope="module")
@@ -71,13 +71,14 @@ def test_the_openlanev2_box_source_joins_its_frames(olv2, sample20):
 
 
 def test_lifting_without_lidar_is_mono_and_says_so(sample20, tmp_path):
-    from te_label.pipeline import load_config, run
-    from te_label.shards.reader import read_table
+    from te_label.pipeline import load_config
+    from te_label.runs.job import run_job
+    from te_label.io.shards.reader import read_table
 
     out = tmp_path / "run"
     cfg = load_config(None, {"out": str(out), "dataset": "openlanev2", "dataroot": str(sample20 / "openlanev2"),
                              "openlanev2": str(sample20 / "openlanev2"), "progress": False})
-    run(cfg, log=lambda m: None)
+    run_job(cfg, log=lambda m: None)
     rows = read_table(out).to_pylist()
     assert len(rows) == 18 and {r["status"] for r in rows} == {"ok"}
     tes = [t for r in rows for t in r["tes"]]

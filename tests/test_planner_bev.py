@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from te_label.errors import ConfigError
-from te_label.planner import GROUPED, KIND, BevGrid, bev_grid, display_view
+from te_label.foundation.errors import ConfigError
+from te_label.consumers.planner import GROUPED, KIND, BevGrid, bev_grid, display_view
 
 REPO = Path(__file__).resolve().parents[1]
 NUS = BevGrid()  # nuScenes preset: lateral [-15, 15), longitudinal [0, 30), 0.5 m, radius 2

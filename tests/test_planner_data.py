@@ -10,8 +10,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from consume_common import labelled_sample20
-from te_label.planner import bev_grid, read_te_arrays
-from te_label.shards.reader import read_table, shard_files
+from te_label.consumers.planner import bev_grid, read_te_arrays
+from te_label.io.shards.reader import read_table, shard_files
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +63,7 @@ def test_dataloader_batches_of_4_with_2_workers(run_dir):
     import torch
     from torch.utils.data import DataLoader
 
-    from te_label.planner import TEDataset, collate_tes
+    from te_label.consumers.planner import TEDataset, collate_tes
 
     ds = TEDataset(run_dir)
     assert len(ds) == 18  # the ok frames
@@ -95,7 +95,7 @@ def test_dataloader_batches_of_4_with_2_workers(run_dir):
 
 
 def test_topology_table_is_joined_when_present(run_dir, tmp_path):
-    from te_label.planner import TEDataset, collate_tes
+    from te_label.consumers.planner import TEDataset, collate_tes
 
     run = tmp_path / "run"
     shutil.copytree(run_dir, run)
@@ -119,6 +119,6 @@ def test_topology_table_is_joined_when_present(run_dir, tmp_path):
 
 
 def test_planner_imports_without_torch_or_the_cli():
-    code = ("import sys, te_label.planner as p; p.read_te_arrays; p.bev_grid; "
+    code = ("import sys, te_label.consumers.planner as p; p.read_te_arrays; p.bev_grid; "
             "assert 'torch' not in sys.modules and 'typer' not in sys.modules, sorted(m for m in sys.modules if m in ('torch', 'typer'))")
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -9,10 +9,10 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import TE_LABEL, run_cli, sample_config, shard_tables
-from te_label.errors import OutputError
-from te_label.pipeline import run
+from te_label.foundation.errors import OutputError
+from te_label.runs.job import run_job
 from te_label.pipeline import runner as runner_mod
-from te_label.shards.reader import shard_files
+from te_label.io.shards.reader import shard_files
 
 
 def _cfg(sample, out, **over):
@@ -22,7 +22,7 @@ def _cfg(sample, out, **over):
 @pytest.fixture(scope="module")
 def reference(sample20, tmp_path_factory):
     out = tmp_path_factory.mktemp("ref") / "run"
-    run(_cfg(sample20, out), log=lambda m: None)
+    run_job(_cfg(sample20, out), log=lambda m: None)
     return shard_tables(out)
 
 
@@ -49,16 +49,16 @@ def test_interrupt_inside_a_shard_then_resume(sample20, tmp_path, monkeypatch, r
 
     monkeypatch.setattr(runner_mod.FrameLabeller, "label", interrupting)
     with pytest.raises(KeyboardInterrupt):
-        run(_cfg(sample20, out), log=lambda m: None)
+        run_job(_cfg(sample20, out), log=lambda m: None)
     assert len(shard_files(out)) == 3  # three complete shards of 3 frames, nothing partial
     assert not [p for p in (out / "shards").iterdir() if p.name.startswith(".")]
     monkeypatch.setattr(runner_mod.FrameLabeller, "label", real_call)
-    summary = run(_cfg(sample20, out), log=lambda m: None)
+    summary = run_job(_cfg(sample20, out), log=lambda m: None)
     assert summary.shards_skipped == 3 and summary.frames_labelled == 20 - 9
     _assert_same(out, reference)
-    again = run(_cfg(sample20, out), log=lambda m: None)
+    again = run_job(_cfg(sample20, out), log=lambda m: None)
     assert again.frames_labelled == 0 and again.shards_written == 0
-    forced = run(_cfg(sample20, out, force=True), log=lambda m: None)
+    forced = run_job(_cfg(sample20, out, force=True), log=lambda m: None)
     assert forced.frames_labelled == 20
     _assert_same(out, reference)
 
@@ -90,9 +90,9 @@ def test_sigkill_at_different_moments_then_resume(sample20, tmp_path, reference)
 
 def test_other_configuration_is_refused_in_the_same_folder(sample20, tmp_path):
     out = tmp_path / "run"
-    run(_cfg(sample20, out, limit=4), log=lambda m: None)
+    run_job(_cfg(sample20, out, limit=4), log=lambda m: None)
     with pytest.raises(OutputError, match="another configuration"):
-        run(_cfg(sample20, out, limit=4, fusion={"tolerance_rel": 0.5}), log=lambda m: None)
+        run_job(_cfg(sample20, out, limit=4, fusion={"tolerance_rel": 0.5}), log=lambda m: None)
     proc = run_cli("run", "--dataroot", sample20 / "nuscenes", "--openlanev2", sample20 / "openlanev2", "--out", out,
                    "--frames-per-shard", "5", "--limit", "4", "--no-progress")
     assert proc.returncode == 6 and "--force" in proc.stderr

@@ -7,8 +7,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import run_cli
-from te_label.evaluation.lift3d import evaluate
-from te_label.shards.reader import read_shard_metadata, read_table, shard_files
+from te_label.consumers.evaluation.lift3d import evaluate
+from te_label.io.shards.reader import read_shard_metadata, read_table, shard_files
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +56,7 @@ def test_frames_statuses_and_partitioning(sample_run, sample20):
 
 
 def test_every_element_reprojects_onto_its_box_center(sample_run, sample20):
-    from te_label.datasets.nuscenes import NuScenesAdapter
+    from te_label.io.datasets.nuscenes import NuScenesAdapter
 
     out, _ = sample_run
     adapter = NuScenesAdapter(sample20 / "nuscenes")

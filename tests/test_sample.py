@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from te_label.geometry import SE3
-from te_label.records.classes import NUM_CLASSES, te_class
+from te_label.foundation.geometry import SE3
+from te_label.foundation.records.classes import NUM_CLASSES, te_class
 from te_label.sample import TRUTH_SCHEMA, SampleExistsError, SampleOptionError, SampleSummary, generate_sample, load_truth
 
 TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "log")
@@ -291,7 +291,7 @@ def test_openlanev2_matches_truth(sample, tables, truth, index):
 
 
 def _ego_lane_index(lanes: list[dict]) -> int:
-    from te_label.topo.graph import Lane, find_ego_lane
+    from te_label.stages.topo.graph import Lane, find_ego_lane
 
     found = find_ego_lane([Lane(str(l["id"]), np.array(l["points"])) for l in lanes])
     return [str(l["id"]) for l in lanes].index(found[0])
@@ -333,7 +333,7 @@ def test_openlanev2_lanes_and_topology_are_consistent(sample, tables):
             ends = [np.array(lanes[j]["points"]) for j in np.nonzero(lclc[i])[0]]
             headings = [np.degrees(np.arctan2(*(e[-1, :2] - e[-2, :2])[::-1])) for e in ends]
             turns += int(max(headings) - min(headings) > 60)
-        from te_label.topo.graph import point_polyline_distance
+        from te_label.stages.topo.graph import point_polyline_distance
 
         ego = _ego_lane_index(lanes)
         assert point_polyline_distance(np.zeros(2), np.array(lanes[ego]["points"])[:, :2])[0] < 0.5  # the ego drives on y = 0

@@ -5,10 +5,10 @@ import os
 import pytest
 
 from conftest import run_cli, sample_config, shard_tables
-from te_label.pipeline import run
+from te_label.runs.job import run_job
 from te_label.pipeline import labeller as labeller_mod
 from te_label.pipeline.runner import UnitsFailedError
-from te_label.shards.reader import read_table
+from te_label.io.shards.reader import read_table
 
 
 def _cfg(sample, out, **over):
@@ -18,7 +18,7 @@ def _cfg(sample, out, **over):
 @pytest.fixture(scope="module")
 def local1(sample20, tmp_path_factory):
     out = tmp_path_factory.mktemp("w1") / "run"
-    run(_cfg(sample20, out), log=lambda m: None)
+    run_job(_cfg(sample20, out), log=lambda m: None)
     return out
 
 
@@ -36,7 +36,7 @@ def test_two_workers_write_identical_shards(sample20, tmp_path, local1):
 def test_shard_slices_cover_every_frame_once(sample20, tmp_path, local1):
     out = tmp_path / "run"
     for i in range(3):
-        s = run(_cfg(sample20, out, shard=f"{i}/3"), log=lambda m: None)
+        s = run_job(_cfg(sample20, out, shard=f"{i}/3"), log=lambda m: None)
         assert s.shards_written == len(range(i, 5, 3))
         assert (out / f"run.{i}-of-3.json").is_file()
     tokens = read_table(out).column("frame_token").to_pylist()
@@ -68,7 +68,7 @@ def test_failed_unit_is_retried_then_reported(sample20, tmp_path, monkeypatch, l
     out = tmp_path / "run"
     logs = []
     with pytest.raises(UnitsFailedError, match="1 unit\\(s\\) failed.*always fails"):
-        run(_cfg(sample20, out, retries=1), log=logs.append)
+        run_job(_cfg(sample20, out, retries=1), log=logs.append)
     assert any("retrying 2 failed unit(s)" in m for m in logs)
     written = shard_tables(out)
     assert len(written) == 4  # every unit but the broken one, the flaky one included
@@ -87,13 +87,13 @@ def test_ray_executor_matches_local_run(sample20, tmp_path, local1):
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         out = tmp_path / "run"
-        s = run(_cfg(sample20, out, executor="ray", workers=2), log=lambda m: None)
+        s = run_job(_cfg(sample20, out, executor="ray", workers=2), log=lambda m: None)
         assert s.shards_written == 5 and s.frames_labelled == 20
         a, b = shard_tables(local1), shard_tables(out)
         assert sorted(a) == sorted(b)
         for name in a:
             assert a[name].equals(b[name])
-        again = run(_cfg(sample20, out, executor="ray", workers=2), log=lambda m: None)
+        again = run_job(_cfg(sample20, out, executor="ray", workers=2), log=lambda m: None)
         assert again.shards_written == 0 and again.shards_skipped == 5
     finally:
         ray.shutdown()

@@ -7,10 +7,10 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from te_label import __version__
-from te_label.records import Box2D, CameraRef, FrameRecord, TrafficElement3D
-from te_label.records.arrow import from_row, schema_of, to_row
-from te_label.shards import FRAME_SCHEMA, SCHEMA_VERSION, frame_schema_json, write_shard
-from te_label.shards.reader import read_frames, read_shard_metadata
+from te_label.foundation.records import Box2D, CameraRef, FrameRecord, TrafficElement3D
+from te_label.foundation.records.arrow import from_row, schema_of, to_row
+from te_label.io.shards import FRAME_SCHEMA, SCHEMA_VERSION, frame_schema_json, write_shard
+from te_label.io.shards.reader import read_frames, read_shard_metadata
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -8,8 +8,8 @@ import re
 import numpy as np
 import pytest
 
-from te_label.errors import ConfigError
-from te_label.topo.encoder import DEFAULT_ENCODER, DEFAULT_ENCODER_DIM, open_encoder
+from te_label.foundation.errors import ConfigError
+from te_label.stages.topo.encoder import DEFAULT_ENCODER, DEFAULT_ENCODER_DIM, open_encoder
 
 S1 = "There are a green traffic_light ahead controlling the current ego-lane, which connects 1 straight centerline."
 S2 = "There are a red traffic_light ahead controlling the current ego-lane, which connects 1 straight centerline."

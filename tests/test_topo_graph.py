@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from te_label.topo.association import AssociationParams, TEPosition, agreement, associate
-from te_label.topo.graph import Lane, LaneGraph, LCTEEdge, TEInfo, direction_word, extract, find_ego_lane
-from te_label.topo.sentence import NO_LANE, topology_sentence
+from te_label.stages.topo.association import AssociationParams, TEPosition, agreement, associate
+from te_label.stages.topo.graph import Lane, LaneGraph, LCTEEdge, TEInfo, direction_word, extract, find_ego_lane
+from te_label.stages.topo.sentence import NO_LANE, topology_sentence
 
 # REFERENCE section 1 / issue 5; the backticks there mark the filled slots.
 REFERENCE_EXAMPLE = ("There are a green traffic_light, a green traffic_light ahead controlling the current ego-lane, "

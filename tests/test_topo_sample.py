@@ -12,9 +12,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from conftest import REPO, run_cli
-from te_label.records.arrow import schema_of
-from te_label.shards.schema import component_schema_json
-from te_label.topo.records import topology_record_type
+from te_label.foundation.records.arrow import schema_of
+from te_label.runs.schemas import component_schema_json
+from te_label.stages.topo.records import topology_record_type
 
 NAMES = ["unknown", "red", "green", "yellow", "go_straight", "turn_left", "turn_right", "no_left_turn", "no_right_turn",
          "u_turn", "no_u_turn", "slight_left", "slight_right"]
@@ -28,7 +28,7 @@ def _seg_dist(p, a, b):
 
 
 def expected_sentence(ann: dict) -> str:
-    """The method's sentence read straight from an OpenLane-V2 annotation (independent of te_label.topo)."""
+    """The method's sentence read straight from an OpenLane-V2 annotation (independent of te_label.stages.topo)."""
     lanes = [np.array(l["points"])[:, :2] for l in ann["lane_centerline"]]
     if not lanes:
         return "There is no lane centerline around the ego vehicle."
@@ -120,10 +120,11 @@ def test_inspect_shows_topology(olv2_run):
 
 @pytest.fixture(scope="module")
 def nus_run(sample20, tmp_path_factory):
-    from te_label.pipeline import load_config, run
+    from te_label.pipeline import load_config
+    from te_label.runs.job import run_job
 
     out = tmp_path_factory.mktemp("nus") / "run"
-    run(load_config(REPO / "pipelines" / "nuscenes.yaml", {"out": str(out), "dataroot": str(sample20 / "nuscenes"),
+    run_job(load_config(REPO / "pipelines" / "nuscenes.yaml", {"out": str(out), "dataroot": str(sample20 / "nuscenes"),
                                                             "openlanev2": str(sample20 / "openlanev2"), "progress": False,
                                                             "stages": ["lift", "topo"]}),
         log=lambda m: None)
@@ -161,7 +162,7 @@ def test_topo_command_after_the_fact_on_nuscenes(nus_run, olv2_run, sample20):
 
 
 def test_geometric_association_agrees_with_the_annotated_lcte(nus_run):
-    from te_label.topo.summary import summarize_topology
+    from te_label.runs.topology_summary import summarize_topology
 
     run_cli("topo", nus_run, "--encoder", "none", "--force", check=True)
     s = summarize_topology(sorted((nus_run / "topology").glob("*.parquet")))
@@ -174,9 +175,9 @@ def test_geometric_association_agrees_with_the_annotated_lcte(nus_run):
 
 def test_geometric_lcte_when_the_annotation_has_none(nus_run, sample20, tmp_path):
     """Lanes without LCTE: the subgraph is governed by the geometric association of the lifted TEs."""
-    from te_label.records.arrow import from_row
-    from te_label.records import FrameRecord
-    from te_label.topo.component import TopologyComponent
+    from te_label.foundation.records.arrow import from_row
+    from te_label.foundation.records import FrameRecord
+    from te_label.stages.topo.component import TopologyComponent
 
     olv2 = tmp_path / "olv2"
     shutil.copytree(sample20 / "openlanev2", olv2)
@@ -197,9 +198,9 @@ def test_geometric_lcte_when_the_annotation_has_none(nus_run, sample20, tmp_path
 
 
 def test_malformed_topology_is_an_error_row_naming_the_file(nus_run, sample20, tmp_path):
-    from te_label.records.arrow import from_row
-    from te_label.records import FrameRecord
-    from te_label.topo.component import TopologyComponent
+    from te_label.foundation.records.arrow import from_row
+    from te_label.foundation.records import FrameRecord
+    from te_label.stages.topo.component import TopologyComponent
 
     olv2 = tmp_path / "olv2"
     shutil.copytree(sample20 / "openlanev2", olv2)
@@ -218,9 +219,9 @@ def test_malformed_topology_is_an_error_row_naming_the_file(nus_run, sample20, t
 def test_component_takes_the_run_config(sample20, nus_run):
     """With the run's config (what the runner would pass), nuScenes frames join OpenLane-V2 in the stage."""
     from te_label.pipeline import load_config
-    from te_label.records.arrow import from_row
-    from te_label.records import FrameRecord
-    from te_label.topo.component import TopologyComponent
+    from te_label.foundation.records.arrow import from_row
+    from te_label.foundation.records import FrameRecord
+    from te_label.stages.topo.component import TopologyComponent
 
     cfg = load_config(None, {"out": str(nus_run), "dataroot": str(sample20 / "nuscenes"), "openlanev2": str(sample20 / "openlanev2")})
     comp = TopologyComponent(run_config=cfg, encoder="none")

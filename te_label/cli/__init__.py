@@ -1,7 +1,7 @@
 """The te-label command line: parses options, builds a config, calls the runner.
 
 One module per command group registers its commands on ``app``. Domain errors map to exit
-codes (see ``te_label.errors``): 2 config, 3 dataset, 4 frame, 5 strict-mode failure,
+codes (see ``te_label.foundation.errors``): 2 config, 3 dataset, 4 frame, 5 strict-mode failure,
 6 output folder conflict, 130 interrupted.
 """
 
@@ -14,7 +14,7 @@ from typing import Any, Callable, List, Optional
 
 import typer
 
-from te_label.errors import TELabelError
+from te_label.foundation.errors import TELabelError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Offline 3D traffic-element labels for driving datasets.")
 

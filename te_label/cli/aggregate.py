@@ -21,12 +21,12 @@ def aggregate_cmd(
     """Track each static traffic element over its scene, place it once, smooth light states; writes RUN/aggregate/<shard>.parquet."""
 
     def go() -> int:
-        from te_label.aggregate import aggregate_run
+        from te_label.runs.aggregate import aggregate_run
 
         summary = aggregate_run(run_dir, force=force, log=echo_err)
         report = None
         if truth is not None:
-            from te_label.aggregate.evaluate import evaluate_aggregate
+            from te_label.consumers.evaluation.aggregate import evaluate_aggregate
 
             report = evaluate_aggregate(run_dir, truth)
         if as_json:
@@ -43,7 +43,7 @@ def aggregate_cmd(
                 typer.echo("single-frame fallback (frames): " + ", ".join(f"{k}={v}" for k, v in summary["frame_fallback"].items()))
             typer.echo(f"light states changed by smoothing: {summary['lights_changed_by_smoothing']}")
         if report is not None:
-            from te_label.aggregate.evaluate import format_report
+            from te_label.consumers.evaluation.aggregate import format_report
 
             typer.echo(format_report(report))
         return 0

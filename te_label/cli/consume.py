@@ -1,6 +1,6 @@
 """What people and planners consume: ``stats``, ``render``, ``report``, ``corrupt``.
 
-The work is done in ``te_label.planner`` (importable without the CLI); these commands parse
+The work is done in ``te_label.consumers.planner`` (importable without the CLI); these commands parse
 options and print.
 """
 
@@ -24,8 +24,8 @@ def stats_cmd(
     """Frames and scenes, the share with >=1 TE, TEs per class, depth-source mix, errors."""
 
     def go() -> int:
-        from te_label.errors import OutputError
-        from te_label.planner.stats import compute_stats, format_stats
+        from te_label.foundation.errors import OutputError
+        from te_label.consumers.stats import compute_stats, format_stats
 
         try:
             s = compute_stats(run_dir)
@@ -51,8 +51,8 @@ def render_cmd(
     """A PNG per frame: the front image with the boxes (class colour, label, depth) and a BEV panel."""
 
     def go() -> int:
-        from te_label.errors import ConfigError
-        from te_label.planner.render import FrameRenderer, frame_rows, pick_frames
+        from te_label.foundation.errors import ConfigError
+        from te_label.consumers.render import FrameRenderer, frame_rows, pick_frames
 
         tokens = [t.strip() for v in (frame or []) for t in v.split(",") if t.strip()]
         if bool(tokens) == (sample is not None):
@@ -85,8 +85,8 @@ def report_cmd(
     """A static HTML page of thumbnails with per-frame figures, viewable offline."""
 
     def go() -> int:
-        from te_label.errors import ConfigError
-        from te_label.planner.report import write_report
+        from te_label.foundation.errors import ConfigError
+        from te_label.consumers.report import write_report
 
         if limit < 0:
             raise ConfigError(f"--limit must be >= 0, got {limit}")
@@ -110,7 +110,7 @@ def corrupt_cmd(
     """The robustness protocol: depth noise, dropped TEs, injected false positives, as new shards."""
 
     def go() -> int:
-        from te_label.planner.corrupt import CorruptionSpec, corrupt_run
+        from te_label.runs.corrupt import CorruptionSpec, corrupt_run
 
         s = corrupt_run(run_dir, out_dir, CorruptionSpec(depth_noise, drop, false_positives, seed), force=force)
         typer.echo(f"{s.frames} frame(s), {s.tes_in} element(s) in: {s.dropped} dropped, {s.noised} with depth noise, "

@@ -35,8 +35,8 @@ def eval_depth_cmd(
     def go() -> int:
         import dataclasses
 
-        from te_label.errors import ConfigError
-        from te_label.evaluation.depth import evaluate_depth, format_depth_report
+        from te_label.foundation.errors import ConfigError
+        from te_label.consumers.evaluation.depth import evaluate_depth, format_depth_report
         from te_label.pipeline.config import DepthConfig, read_pipeline_yaml
 
         values = read_pipeline_yaml(pipeline) if pipeline else {}

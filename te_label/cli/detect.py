@@ -13,7 +13,7 @@ from te_label.cli import app, guard, split_values as _split, write_json
 
 
 def _scales(value: Optional[str]) -> Optional[tuple[float, ...]]:
-    from te_label.errors import ConfigError
+    from te_label.foundation.errors import ConfigError
 
     if value is None:
         return None
@@ -80,11 +80,11 @@ def detect_cmd(
     def go() -> int:
         from tqdm import tqdm
 
-        from te_label.datasets import open_adapter
-        from te_label.detect import open_box_source
-        from te_label.detect.boxes_file import BoxesWriter, check_output
-        from te_label.detect.stream import detect_frames
-        from te_label.errors import ConfigError
+        from te_label.io.datasets import open_adapter
+        from te_label.stages.detect import open_box_source
+        from te_label.stages.detect.boxes_file import BoxesWriter, check_output
+        from te_label.stages.detect.stream import detect_frames
+        from te_label.foundation.errors import ConfigError
 
         selection, cfg = detect_config(pipeline, {
             "dataset": dataset, "version": version, "cameras": _split(camera), "scenes": _split(scene),
@@ -156,8 +156,8 @@ def train_cmd(
     """Train a TE detector with the reference recipe; writes OUT/model.pt and OUT/train_report.json."""
 
     def go() -> int:
-        from te_label.detect.dataset import RepeatConfig
-        from te_label.detect.train import TrainSettings, parse_overrides, train_detector
+        from te_label.training.dataset import RepeatConfig
+        from te_label.training.train import TrainSettings, parse_overrides, train_detector
 
         s = TrainSettings(
             model=model, epochs=epochs, imgsz=imgsz, batch=batch, device=device, workers=workers, crop=crop,
@@ -190,7 +190,7 @@ def eval_cmd(
     """mAP50, mAP50:95, P/R at best F1 (per class and overall) and OpenLane-V2 DET_t."""
 
     def go() -> int:
-        from te_label.detect.evaluate import evaluate, format_report, write_report
+        from te_label.consumers.evaluation.detect import evaluate, format_report, write_report
 
         report = evaluate(predictions, truth, dataroot, dataset, version, max_det)
         typer.echo(format_report(report))

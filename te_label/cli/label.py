@@ -53,7 +53,8 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
         summary_json: Optional[Path] = typer.Option(None, "--summary-json", help="Also write the run summary here."),
     ) -> None:
         def go() -> int:
-            from te_label.pipeline import load_config, run
+            from te_label.pipeline import load_config
+            from te_label.runs.job import run_job
             from te_label.pipeline.summary import format_summary
 
             overrides = {
@@ -90,7 +91,7 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
             cfg = load_config(pipeline, overrides)
             if command_stages != ("run",):  # `te-label lift`: just that stage
                 cfg = dataclasses.replace(cfg, stages=command_stages)
-            summary = run(cfg)
+            summary = run_job(cfg)
             typer.echo(format_summary(summary.totals))
             typer.echo(
                 f"labelled {summary.frames_labelled} frame(s) this run, {summary.shards_written} shard(s) written, "

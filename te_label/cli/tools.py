@@ -23,7 +23,7 @@ def sample_cmd(
     """Generate the built-in sample: a nuScenes-layout dataset with OpenLane-V2 boxes and exact truth."""
 
     def go() -> int:
-        from te_label.errors import ConfigError
+        from te_label.foundation.errors import ConfigError
         from te_label.sample import generate_sample
 
         if frames < 1 or frames_per_scene < 1:
@@ -43,15 +43,15 @@ def inspect_cmd(
     """Summarise written shards: frames, TEs per class, depth sources, errors."""
 
     def go() -> int:
-        from te_label.errors import OutputError
+        from te_label.foundation.errors import OutputError
         from te_label.pipeline.summary import format_summary, summarize_shards
-        from te_label.shards.reader import shard_files
+        from te_label.io.shards.reader import shard_files
 
         files = shard_files(run_dir)
         if not files:
             raise OutputError(f"no shards in {run_dir}")
         s = summarize_shards(files)
-        from te_label.topo.summary import format_topology, summarize_topology, topology_dir
+        from te_label.runs.topology_summary import format_topology, summarize_topology, topology_dir
 
         topo = topology_dir(run_dir)
         t = summarize_topology(sorted(topo.glob("*.parquet"))) if topo is not None else None
@@ -78,11 +78,11 @@ def eval3d_cmd(
     """3D center error of lifted elements against ground truth (median / p90, by source, kind, range; per fusion method)."""
 
     def go() -> int:
-        from te_label.errors import ConfigError
-        from te_label.evaluation.lift3d import (
-            compare, comparison_json, evaluate, format_comparison, format_report, fusion_variants, labelled_runs,
-            plot_error_vs_range,
+        from te_label.foundation.errors import ConfigError
+        from te_label.consumers.evaluation.lift3d import (
+            compare, comparison_json, evaluate, format_comparison, format_report, labelled_runs, plot_error_vs_range,
         )
+        from te_label.runs.fusion import fusion_variants
 
         methods = [m.strip() for v in (fusion or []) for m in v.split(",") if m.strip()]
         if methods and len(run_dirs) != 1:
@@ -92,7 +92,7 @@ def eval3d_cmd(
             typer.echo(format_report(report))
             aggregated = _aggregated_errors(run_dirs[0], truth)
             if aggregated is not None:
-                from te_label.aggregate.evaluate import format_report as format_aggregated
+                from te_label.consumers.evaluation.aggregate import format_report as format_aggregated
 
                 report = {**report, "aggregated": aggregated}
                 typer.echo("\nmulti-frame aggregation (RUN/aggregate), single-frame vs aggregated error:")
@@ -117,11 +117,11 @@ def eval3d_cmd(
 
 def _aggregated_errors(run_dir: Path, truth: Path) -> Optional[dict]:
     """Single-frame vs aggregated errors when the run has aggregate tables, else None."""
-    from te_label.aggregate.records import AGGREGATE_DIR
+    from te_label.runs.aggregate.records import AGGREGATE_DIR
 
     if not any((Path(run_dir) / AGGREGATE_DIR).glob("*.parquet")):
         return None
-    from te_label.aggregate.evaluate import evaluate_aggregate
+    from te_label.consumers.evaluation.aggregate import evaluate_aggregate
 
     return evaluate_aggregate(run_dir, truth)
 
@@ -131,7 +131,7 @@ def schema_cmd(folder: Path = typer.Argument(Path("schemas"), help="Folder to wr
     """Write the shard schema derived from the records (checked in under schemas/)."""
 
     def go() -> int:
-        from te_label.shards.schema import write_schema_files
+        from te_label.runs.schemas import write_schema_files
 
         for path in write_schema_files(folder):
             typer.echo(str(path))

@@ -29,8 +29,8 @@ def topo_cmd(
     """Write RUN/topology/<shard>.parquet for every frames shard (the topo stage, after the fact)."""
 
     def go() -> int:
-        from te_label.topo.posthoc import run_topology
-        from te_label.topo.summary import format_topology
+        from te_label.runs.topology import run_topology
+        from te_label.runs.topology_summary import format_topology
 
         options = {"encoder": encoder, "encoder_device": encoder_device, "max_depth": max_depth,
                    "straight_threshold_deg": straight_threshold_deg, "lcte": lcte}
@@ -55,7 +55,7 @@ def bench2drive_boxes_cmd(
     """Project Bench2Drive's native 3D lights into a camera: a boxes file to lift and a truth table for eval-3d."""
 
     def go() -> int:
-        from te_label.datasets.bench2drive import export_native_boxes
+        from te_label.io.datasets.bench2drive import export_native_boxes
 
         scenes = tuple(s.strip() for s in scene.split(",") if s.strip()) if scene else None
         res = export_native_boxes(dataroot, out, camera=camera, scenes=scenes)

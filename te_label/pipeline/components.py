@@ -12,10 +12,10 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any, Optional, Protocol
 
-from te_label.errors import ConfigError
+from te_label.foundation.errors import ConfigError
 
 if TYPE_CHECKING:
-    from te_label.records import Frame, FrameRecord
+    from te_label.foundation.records import Frame, FrameRecord
 
 
 class FrameComponent(Protocol):
@@ -29,8 +29,8 @@ class FrameComponent(Protocol):
 
 # stage name -> "module:Class" of its component; imported only when the stage is asked for.
 COMPONENTS: dict[str, str] = {
-    "navsim-meta": "te_label.datasets.navsim:NavsimMetaComponent",  # NAVSIM traffic_lights etc. -> OUT/navsim/
-    "topo": "te_label.topo.component:TopologyComponent",  # lane graph, ego-centric subgraph, sentence, embedding -> OUT/topology/
+    "navsim-meta": "te_label.io.datasets.navsim:NavsimMetaComponent",  # NAVSIM traffic_lights etc. -> OUT/navsim/
+    "topo": "te_label.stages.topo.component:TopologyComponent",  # lane graph, ego-centric subgraph, sentence, embedding -> OUT/topology/
 }
 
 

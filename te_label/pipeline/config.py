@@ -17,8 +17,8 @@ from typing import Any, Mapping, Optional
 
 import yaml
 
-from te_label.errors import ConfigError
-from te_label.shards.schema import SCHEMA_VERSION
+from te_label.foundation.errors import ConfigError
+from te_label.io.shards.schema import SCHEMA_VERSION
 
 
 @dataclass(frozen=True)
@@ -65,7 +65,7 @@ class FusionConfig:
 
 @dataclass(frozen=True)
 class TopoConfig:
-    """The ``topo`` stage (te_label.topo): ego-centric subgraph, sentence, optional embedding."""
+    """The ``topo`` stage (te_label.stages.topo): ego-centric subgraph, sentence, optional embedding."""
 
     encoder: Optional[str] = "all-MiniLM-L6-v2"  # or a local BERT folder; "none": no embedding
     encoder_device: str = "cpu"
@@ -77,7 +77,7 @@ class TopoConfig:
 
 @dataclass(frozen=True)
 class BevConfig:
-    """The BEV target grid planners train on (read by ``te_label.planner``; not part of the shards).
+    """The BEV target grid planners train on (read by ``te_label.consumers.planner``; not part of the shards).
 
     Ego frame: x forward (longitudinal), y left (lateral).
     """
@@ -154,12 +154,12 @@ class RunConfig:
             raise ConfigError(f"frames_per_shard must be >= 1, got {self.frames_per_shard}")
         if self.limit is not None and self.limit < 1:
             raise ConfigError(f"limit must be >= 1, got {self.limit}")
-        from te_label.lift.fuse import FUSION_METHODS
+        from te_label.stages.lift.fuse import FUSION_METHODS
 
         if self.fusion.method not in FUSION_METHODS:
             raise ConfigError(f"unknown fusion method {self.fusion.method!r} (known: {sorted(FUSION_METHODS)})")
-        from te_label.depth import BACKENDS
-        from te_label.lift.fuse import NEEDS_REFERENCE
+        from te_label.stages.depth import BACKENDS
+        from te_label.stages.lift.fuse import NEEDS_REFERENCE
 
         if self.depth.backend not in BACKENDS:
             raise ConfigError(f"unknown depth backend {self.depth.backend!r}; known: {sorted(BACKENDS)}")
@@ -268,7 +268,7 @@ def load_config(pipeline: str | Path | None = None, overrides: Mapping[str, Any]
         values["box_source"] = "boxes"
     where = str(pipeline) if pipeline else "config"
     if isinstance(values.get("tokens"), (str, Path)):  # a token-list file
-        from te_label.datasets.navsim import read_token_file
+        from te_label.io.datasets.navsim import read_token_file
 
         values["tokens"] = read_token_file(values["tokens"])
     if "out" not in values:

@@ -19,7 +19,7 @@ from typing import Iterable, Iterator, Optional, Sequence
 
 from te_label.pipeline.config import RunConfig
 from te_label.pipeline.labeller import FrameResult, Worker
-from te_label.records import FrameKey
+from te_label.foundation.records import FrameKey
 
 _WORKER: Optional[Worker] = None
 
@@ -153,7 +153,7 @@ def run_shards_on_ray(cfg: RunConfig, plans: Sequence, write_unit, retries: int,
         import ray
         from ray.util import ActorPool
     except ImportError:
-        from te_label.errors import ConfigError
+        from te_label.foundation.errors import ConfigError
 
         raise ConfigError("--executor ray needs Ray: pip install 'te-label[ray]'") from None
 

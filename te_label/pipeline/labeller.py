@@ -10,19 +10,19 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
-from te_label.datasets import DatasetAdapter
-from te_label.datasets.images import check_image
-from te_label.depth import DepthBackend
-from te_label.detect import BoxSource
-from te_label.errors import FrameError
-from te_label.lift import FusionParams, lift_frame
+from te_label.io.datasets import DatasetAdapter
+from te_label.io.datasets.images import check_image
+from te_label.stages.depth import DepthBackend
+from te_label.stages.detect import BoxSource
+from te_label.foundation.errors import FrameError
+from te_label.stages.lift import FusionParams, lift_frame
 from te_label.pipeline.components import COMPONENTS, FrameComponent, open_component
 from te_label.pipeline.config import RunConfig
 from te_label.pipeline.sources import open_sources
 from te_label.pipeline.timers import StageTimers
-from te_label.records.arrow import to_row
-from te_label.records.te3d import UnliftedTE
-from te_label.records import (
+from te_label.foundation.records.arrow import to_row
+from te_label.foundation.records.te3d import UnliftedTE
+from te_label.foundation.records import (
     STATUS_ERROR,
     STATUS_NO_ANNOTATION,
     STATUS_OK,

@@ -24,18 +24,19 @@ from typing import Callable, Iterable, Optional, Sequence
 from tqdm import tqdm
 
 from te_label import __version__
-from te_label.errors import OutputError, StrictModeError, TELabelError
+from te_label.foundation.errors import OutputError, StrictModeError, TELabelError
 from te_label.pipeline.config import RunConfig
 from te_label.pipeline.executors import LocalExecutor, Outcome, run_shards_on_ray
+from te_label.pipeline.run_folder import RunFolder
 from te_label.pipeline.labeller import FrameLabeller, Worker, make_record, open_components  # noqa: F401 (re-exported)
 from te_label.pipeline.sources import open_sources
 from te_label.pipeline.summary import ShardSummary, summarize_shards
 from te_label.pipeline.timers import StageTimers
-from te_label.records import STATUS_ERROR, FrameKey
-from te_label.records.arrow import schema_of
-from te_label.shards.reader import SHARD_DIR, read_shard_metadata
-from te_label.shards.schema import FRAME_SCHEMA
-from te_label.shards.writer import TMP_SUFFIX, tmp_is_stale, write_rows
+from te_label.foundation.records import STATUS_ERROR, FrameKey
+from te_label.foundation.records.arrow import schema_of
+from te_label.io.shards.reader import SHARD_DIR, read_shard_metadata
+from te_label.io.shards.schema import FRAME_SCHEMA
+from te_label.io.shards.writer import TMP_SUFFIX, tmp_is_stale, write_rows
 
 
 class UnitsFailedError(TELabelError):
@@ -76,7 +77,7 @@ class RunSummary:
     timers: dict
     totals: ShardSummary = field(repr=False)
     failed_units: list = field(default_factory=list)
-    aggregate: Optional[dict] = None  # the aggregation summary, when it ran
+    post_passes: dict = field(default_factory=dict)  # name -> summary of each post-pass that ran (aggregate)
 
     @property
     def num_errors(self) -> int:
@@ -96,7 +97,8 @@ class RunSummary:
             "frames_per_s": round(self.frames_labelled / self.elapsed_s, 3) if self.elapsed_s > 0 else None,
             "timers": self.timers,
             "totals": self.totals.as_dict(),
-            "aggregate": self.aggregate,
+            "aggregate": self.post_passes.get("aggregate"),
+            **{k: v for k, v in self.post_passes.items() if k != "aggregate"},
         }
 
 
@@ -174,7 +176,15 @@ def _group_by_plan(outcomes: Iterable[Outcome], plans: Sequence[ShardPlan]) -> I
         yield plan, [next(it) for _ in plan.keys]
 
 
-def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr)) -> RunSummary:
+# A pass over the finished run folder (``te_label.runs``: aggregation), run after all units are written:
+# (name, fn(out, cfg, log) -> its summary). The runner takes them as arguments so that this layer
+# never imports the post-passes; ``te_label.runs.run_job`` chooses them from the configuration.
+PostPass = tuple[str, Callable[[Path, RunConfig, Callable[[str], None]], Optional[dict]]]
+
+
+def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+        post_passes: Sequence[PostPass] = ()) -> RunSummary:
+    """Label the configured frames into ``cfg.out`` (frames shards and component tables), then ``post_passes``."""
     t0 = time.perf_counter()
     timers = StageTimers()
     config_hash = cfg.config_hash()
@@ -190,7 +200,8 @@ def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys
     shard_dir = out / SHARD_DIR
     components = open_components(cfg)
     _prepare_out(shard_dir, config_hash, cfg.force, {p.file_name for p in plans}, [out / c.name for c in components])
-    (out / "config.json").write_text(json.dumps({"config_hash": config_hash, "config": cfg.to_dict()}, indent=2) + "\n")
+    folder = RunFolder(out)
+    folder.write_config(cfg, config_hash)
 
     todo = [p for p in mine if not (shard_dir / p.file_name).exists()]
     skipped = len(mine) - len(todo)
@@ -218,19 +229,16 @@ def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys
     totals = summarize_shards(present)
     summary = RunSummary(out, config_hash, len(keys), sum(r["frames"] for r in written), len(written), skipped,
                          time.perf_counter() - t0, timers.as_dict(), totals, failed)
-    if cfg.aggregate and slice_n == 1 and not failed:
-        from te_label.aggregate import aggregate_run  # skips the files it already wrote
-
-        with timers("aggregate"):
-            summary.aggregate = aggregate_run(out, force=cfg.force, log=log)
+    if post_passes and slice_n == 1 and not failed:
+        for name, post_pass in post_passes:
+            with timers(name):
+                summary.post_passes[name] = post_pass(out, cfg, log)
         summary.timers = timers.as_dict()
         summary.elapsed_s = time.perf_counter() - t0
-    elif cfg.aggregate and slice_n > 1:
-        log(f"--shard {slice_i}/{slice_n}: aggregation waits for all slices; run `te-label aggregate {out}` when they are done")
-    tmp = out / f".run.json.{socket.gethostname()}-{os.getpid()}{TMP_SUFFIX}"
-    tmp.write_text(json.dumps(summary.as_dict(), indent=2, default=str) + "\n")
-    name = "run.json" if slice_n == 1 else f"run.{slice_i}-of-{slice_n}.json"
-    os.replace(tmp, out / name)
+    elif post_passes and slice_n > 1:
+        names = ", ".join(n for n, _ in post_passes)
+        log(f"--shard {slice_i}/{slice_n}: {names} waits for all slices; run `te-label aggregate {out}` when they are done")
+    folder.write_summary(summary.as_dict(), slice_i, slice_n)
     if failed:
         raise UnitsFailedError(f"{len(failed)} unit(s) failed after {cfg.retries} retries (the rest were written; rerun to retry): "
                                + "; ".join(f"{f['shard_id']}: {f['failed']}" for f in failed[:5]))

@@ -2,17 +2,27 @@
 
 from __future__ import annotations
 
-from te_label.datasets import DatasetAdapter, open_adapter
-from te_label.depth import DepthBackend, open_depth_backend
-from te_label.detect import BoxSource, open_box_source
-from te_label.errors import ConfigError
+from typing import Any, Optional, Sequence
+
+from te_label.io.datasets import DatasetAdapter, open_adapter
+from te_label.stages.depth import DepthBackend, open_depth_backend
+from te_label.stages.detect import BoxSource, open_box_source
+from te_label.foundation.errors import ConfigError
 from te_label.pipeline.config import RunConfig
 
 
+def open_dataset(dataset: str, dataroot: str, version: Optional[str] = None, cameras: Optional[Sequence[str]] = None,
+                 scenes: Optional[Sequence[str]] = None, logs: Optional[Sequence[str]] = None,
+                 tokens: Optional[Sequence[str]] = None, **options: Any) -> DatasetAdapter:
+    """The one way to open a run's dataset: without cameras the adapter's own front camera; NAVSIM's
+    logs/tokens passed only when set (the other adapters do not take them)."""
+    selection: dict[str, Any] = {"cameras": tuple(cameras)} if cameras else {}
+    selection.update({k: tuple(v) for k, v in (("logs", logs), ("tokens", tokens)) if v})
+    return open_adapter(dataset, dataroot, version=version, scenes=tuple(scenes) if scenes else None, **selection, **options)
+
+
 def open_sources(cfg: RunConfig) -> tuple[DatasetAdapter, BoxSource, DepthBackend]:
-    selection = {"cameras": cfg.cameras} if cfg.cameras is not None else {}  # else the adapter's front camera
-    selection.update({k: v for k, v in (("logs", cfg.logs), ("tokens", cfg.tokens)) if v})  # NAVSIM only (validated)
-    adapter = open_adapter(cfg.dataset, cfg.dataroot, version=cfg.version, scenes=cfg.scenes, **selection)
+    adapter = open_dataset(cfg.dataset, cfg.dataroot, cfg.version, cfg.cameras, cfg.scenes, cfg.logs, cfg.tokens)
     cameras = tuple(adapter.cameras)
     if cfg.box_source == "detector":
         boxes = open_box_source("detector", cfg.detect.model, cameras=cameras, **{k: v for k, v in vars(cfg.detect).items() if k != "model"})

@@ -9,7 +9,7 @@ from typing import Sequence
 
 import pyarrow.parquet as pq
 
-from te_label.records import STATUS_ERROR, TE_CLASSES
+from te_label.foundation.records import STATUS_ERROR, TE_CLASSES
 
 
 @dataclass

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from te_label.geometry import SE3, PinholeCamera
+from te_label.foundation.geometry import SE3, PinholeCamera
 from te_label.sample.lidar import SimulatedSweep
 from te_label.sample.raycast import NO_HIT, RayCaster
 from te_label.sample.world import SceneWorld

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from te_label.errors import ConfigError, OutputError
-from te_label.records.classes import LIGHT, SIGN, TE_CLASSES
+from te_label.foundation.errors import ConfigError, OutputError
+from te_label.foundation.records.classes import LIGHT, SIGN, TE_CLASSES
 from te_label.sample.annotate import TETruth, annotate_frame
 from te_label.sample.lanes import build_lanes, find_intersection, frame_annotation
 from te_label.sample.lidar import simulate_sweep

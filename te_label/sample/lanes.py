@@ -37,7 +37,7 @@ from typing import Optional
 
 import numpy as np
 
-from te_label.geometry import SE3
+from te_label.foundation.geometry import SE3
 from te_label.sample.world import LANE_LINE_Y_M, ROAD_HALF_WIDTH_M, Intersection, SceneWorld
 
 LANE_ID_BASE = 1000

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from te_label.geometry import SE3
+from te_label.foundation.geometry import SE3
 from te_label.sample.raycast import GROUND_ID, RayCaster
 from te_label.sample.sensors import (
     LIDAR_AZIMUTH_STEPS,

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from PIL import Image, ImageDraw
 
-from te_label.geometry import SE3, PinholeCamera
+from te_label.foundation.geometry import SE3, PinholeCamera
 from te_label.sample.glyphs import SIGN_BACK, SIGN_FACES
 from te_label.sample.world import (
     LAMP_OFFSETS_FRAC,

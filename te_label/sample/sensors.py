@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from te_label.geometry import SE3, PinholeCamera
+from te_label.foundation.geometry import SE3, PinholeCamera
 
 CAM_NAME = "CAM_FRONT"
 LIDAR_NAME = "LIDAR_TOP"

@@ -35,8 +35,8 @@ from typing import Optional
 
 import numpy as np
 
-from te_label.geometry.se3 import SE3, rotation_from_rpy
-from te_label.records.classes import LIGHT, te_class
+from te_label.foundation.geometry.se3 import SE3, rotation_from_rpy
+from te_label.foundation.records.classes import LIGHT, te_class
 from te_label.sample.raycast import ray_box_t, ray_disc_t
 from te_label.sample.sensors import EGO_SE3_CAM_FRONT
 

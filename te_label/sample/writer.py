@@ -18,8 +18,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from te_label.geometry import SE3
-from te_label.records.classes import te_class
+from te_label.foundation.geometry import SE3
+from te_label.foundation.records.classes import te_class
 from te_label.sample.annotate import TETruth
 from te_label.sample.sensors import CAM_FRONT_K, CAM_NAME, IMAGE_HEIGHT_PX, IMAGE_WIDTH_PX, LIDAR_NAME
 

@@ -1,0 +1,122 @@
+"""The aggregate table against a truth table: 3D error single-frame vs aggregated, and track identity.
+
+Truth: ``frame_token``, ``te_id``, ``center_ego_m`` (ego at camera time), optionally ``element_id``
+(stable per physical element within a scene, e.g. the built-in sample's truth.parquet). Elements are
+joined on (frame_token, te_id), or by 2D box where the ids are a detector's, as ``te-label eval-3d``
+does (``te_label.consumers.evaluation.lift3d.assign_truth``). Range is the truth center's distance from the ego origin, binned like
+``te-label eval-3d`` (0-15, 15-30, 30-60, 60+ m).
+
+Identity agreement: per scene, tracks and elements are matched one to one (Hungarian on the number
+of observations they share); an observation agrees when its track is matched to its element. A
+split track or a merge of two elements therefore costs the observations of the smaller part.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from te_label.runs.aggregate.records import AGGREGATE_DIR
+from te_label.foundation.errors import OutputError
+
+RANGE_BINS_M = ((0.0, 15.0), (15.0, 30.0), (30.0, 60.0), (60.0, float("inf")))
+
+
+def _bin_name(lo: float, hi: float) -> str:
+    return f"{lo:.0f}-{hi:.0f}m" if hi != float("inf") else f"{lo:.0f}m+"
+
+
+def _stats(single: list[float], agg: list[float]) -> dict:
+    if not single:
+        return {"n": 0, "single_median_m": None, "aggregated_median_m": None, "single_p90_m": None, "aggregated_p90_m": None}
+    return {"n": len(single), "single_median_m": float(np.median(single)), "aggregated_median_m": float(np.median(agg)),
+            "single_p90_m": float(np.percentile(single, 90)), "aggregated_p90_m": float(np.percentile(agg, 90))}
+
+
+def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
+    """Errors by range bin and method, and identity agreement (when the truth has ``element_id``)."""
+    from te_label.consumers.evaluation.lift3d import assign_truth, read_truth
+    from te_label.io.shards.reader import run_folder_shards
+
+    run_dir = Path(run_dir)
+    rows = read_truth(truth_path, ("frame_token", "te_id", "center_ego_m"), ("element_id",))
+    files = sorted((run_dir / AGGREGATE_DIR).glob("*.parquet"))
+    if not files:
+        raise OutputError(f"no aggregate tables in {run_dir / AGGREGATE_DIR} (run te-label aggregate first)")
+    truth, _ = assign_truth(run_folder_shards(run_dir)[1], rows)
+    bins: dict[str, tuple[list, list]] = {_bin_name(lo, hi): ([], []) for lo, hi in RANGE_BINS_M}
+    methods: dict[str, tuple[list, list]] = defaultdict(lambda: ([], []))
+    contingency: dict[str, dict[tuple, int]] = defaultdict(lambda: defaultdict(int))
+    n_obs = unmatched = 0
+    for f in files:
+        for row in pq.read_table(f, columns=["frame_token", "scene_token", "tes"]).to_pylist():
+            for te in row["tes"]:
+                t = truth.get((row["frame_token"], str(te["te_id"])))
+                if t is None:
+                    unmatched += 1
+                    continue
+                n_obs += 1
+                c = np.asarray(t["center_ego_m"])
+                e_single = float(np.linalg.norm(np.asarray(te["center_ego_m"]) - c))
+                e_agg = float(np.linalg.norm(np.asarray(te["agg_center_ego_m"]) - c))
+                r = float(np.linalg.norm(c))
+                for lo, hi in RANGE_BINS_M:
+                    if lo <= r < hi:
+                        bins[_bin_name(lo, hi)][0].append(e_single)
+                        bins[_bin_name(lo, hi)][1].append(e_agg)
+                methods[te["method"]][0].append(e_single)
+                methods[te["method"]][1].append(e_agg)
+                if "element_id" in t and te["track_id"] is not None:
+                    contingency[row["scene_token"]][(te["track_id"], t["element_id"])] += 1
+    all_single = [e for s, _ in bins.values() for e in s]
+    all_agg = [e for _, a in bins.values() for e in a]
+    report = {
+        "matched": n_obs, "unmatched_aggregate_elements": unmatched,
+        "overall": _stats(all_single, all_agg),
+        "by_range": {k: _stats(*v) for k, v in bins.items()},
+        "by_method": {k: _stats(*v) for k, v in sorted(methods.items())},
+    }
+    if contingency:
+        report["identity"] = _identity(contingency)
+    return report
+
+
+def _identity(contingency: dict[str, dict[tuple, int]]) -> dict:
+    from scipy.optimize import linear_sum_assignment
+
+    total = agree = 0
+    tracks = elements = 0
+    for pairs in contingency.values():
+        t_ids = sorted({t for t, _ in pairs})
+        e_ids = sorted({e for _, e in pairs})
+        m = np.zeros((len(t_ids), len(e_ids)))
+        for (t, e), n in pairs.items():
+            m[t_ids.index(t), e_ids.index(e)] = n
+        rows, cols = linear_sum_assignment(-m)
+        agree += int(m[rows, cols].sum())
+        total += int(m.sum())
+        tracks += len(t_ids)
+        elements += len(e_ids)
+    return {"observations": total, "agreement": agree / total if total else None, "tracks": tracks, "elements": elements}
+
+
+def format_report(report: dict) -> str:
+    def fmt(v: Optional[float]) -> str:
+        return "-" if v is None else f"{v:.3f}"
+
+    lines = [f"{'group':<16}{'n':>6}{'single med':>12}{'agg med':>10}{'single p90':>12}{'agg p90':>10}"]
+    for name, s in [("all", report["overall"]), *report["by_range"].items(), *report["by_method"].items()]:
+        lines.append(f"{name:<16}{s['n']:>6}{fmt(s['single_median_m']):>12}{fmt(s['aggregated_median_m']):>10}"
+                     f"{fmt(s['single_p90_m']):>12}{fmt(s['aggregated_p90_m']):>10}")
+    if "identity" in report:
+        i = report["identity"]
+        lines.append(f"identity: {fmt(i['agreement'])} of {i['observations']} observations agree "
+                     f"({i['tracks']} tracks, {i['elements']} elements)")
+    return "\n".join(lines)
+
+
+__all__ = ["evaluate_aggregate", "format_report", "RANGE_BINS_M"]

@@ -1,0 +1,327 @@
+"""3D center error of lifted traffic elements against a truth table, and fusion-method comparisons.
+
+Truth: a Parquet table with ``frame_token``, ``te_id``, ``center_ego_m`` (ego frame at camera
+time) and ``depth_m`` (camera z), e.g. the built-in sample's ``truth.parquet``; optional columns
+``has_background_points`` (the box holds points of a surface behind the element) add a group.
+Elements are matched by (frame_token, te_id); a prediction whose te_id the truth does not know
+(a detector's ``CAM_FRONT:3``) is matched by its 2D box instead, when the truth has boxes
+(``camera``, ``x_min_px`` ... ``y_max_px``): one-to-one within the frame and camera, in score
+order, to the unmatched truth box of highest IoU >= ``BOX_MATCH_IOU`` (any class: this measures
+the 3D error, the detector's classes are eval-detect's business). Range is the truth center's
+distance from the ego origin. Groups: depth source, class kind, range bin (0-15, 15-30, 30-60, 60+ m).
+
+Comparisons (``compare``): several runs (each labelled by its fusion method, from the shard
+metadata) or one run re-lifted with each method of a list (``te_label.runs.fusion.fusion_variants``). Output: a table,
+a JSON report, and a PNG plot of the error against range per method (``plot_error_vs_range``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator, Mapping, Optional, Sequence
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from te_label.foundation.errors import ConfigError, OutputError
+from te_label.io.shards.reader import read_shard_metadata, shard_files
+
+RANGE_BINS_M = ((0.0, 15.0), (15.0, 30.0), (30.0, 60.0), (60.0, float("inf")))
+BOX_MATCH_IOU = 0.5
+_TRUTH_BOX = ("camera", "x_min_px", "y_min_px", "x_max_px", "y_max_px")
+
+
+@dataclass(frozen=True)
+class Matched:
+    frame_token: str
+    te_id: str
+    kind: str
+    depth_source: str
+    error_m: float
+    rel_depth_error: float
+    range_m: float
+    has_background_points: Optional[bool] = None
+
+
+def range_bin_name(lo: float, hi: float) -> str:
+    return f"{lo:.0f}-{hi:.0f}m" if hi != float("inf") else f"{lo:.0f}m+"
+
+
+def match_truth(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple[list[Matched], int, int]:
+    """Matched elements, the number of truth elements in labelled frames, and unmatched predictions."""
+    matched, n_truth, unmatched, _ = _match(shards, truth_path)
+    return matched, n_truth, unmatched
+
+
+def read_truth(truth_path: str | Path, required: Sequence[str], optional: Sequence[str] = ()) -> list[dict]:
+    truth_file = Path(truth_path)
+    if not truth_file.is_file():
+        raise ConfigError(f"truth table does not exist: {truth_file}")
+    names = set(pq.read_schema(truth_file).names)
+    missing = set(required) - names
+    if missing:
+        raise ConfigError(f"truth table {truth_file} lacks column(s) {sorted(missing)}")
+    cols = list(required) + [c for c in optional if c in names] + (list(_TRUTH_BOX) if set(_TRUTH_BOX) <= names else [])
+    return pq.read_table(truth_file, columns=list(dict.fromkeys(cols))).to_pylist()
+
+
+def _rows_with_truth(shards: str | Path | Sequence[Path], truth: list[dict]) -> Iterator[tuple[dict, list[tuple[dict, Optional[dict]]]]]:
+    """Each frame labelled ok, with its lifted elements paired to their truth rows (None: no match).
+
+    By te_id first; the rest by 2D box (see the module text) when the truth has boxes. One read per shard.
+    """
+    by_key = {(t["frame_token"], str(t["te_id"])): t for t in truth}
+    has_boxes = bool(truth) and all(c in truth[0] for c in _TRUTH_BOX)
+    by_frame: dict[str, list[dict]] = {}
+    for t in truth:
+        by_frame.setdefault(t["frame_token"], []).append(t)
+    files = shard_files(shards)
+    if not files:
+        raise OutputError(f"no shards in {shards}")
+    for f in files:
+        cols = ["frame_token", "status", "tes"] + (["unlifted"] if "unlifted" in pq.read_schema(f).names else [])
+        for row in pq.read_table(f, columns=cols).to_pylist():
+            if row["status"] != "ok":
+                continue
+            pairs = [(te, by_key.get((row["frame_token"], te["te_id"]))) for te in row["tes"]]
+            if has_boxes and any(t is None for _, t in pairs):
+                pairs = _match_boxes(pairs, by_frame.get(row["frame_token"], []))
+            yield row, pairs
+
+
+def assign_truth(shards: str | Path | Sequence[Path], truth: list[dict]) -> tuple[dict[tuple[str, str], dict], set[str]]:
+    """(frame_token, te_id) of each lifted element -> its truth row, and the frames labelled ok."""
+    assigned: dict[tuple[str, str], dict] = {}
+    labelled: set[str] = set()
+    for row, pairs in _rows_with_truth(shards, truth):
+        labelled.add(row["frame_token"])
+        assigned.update({(row["frame_token"], te["te_id"]): t for te, t in pairs if t is not None})
+    return assigned, labelled
+
+
+def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple[list[Matched], int, int, int]:
+    truth = read_truth(truth_path, ("frame_token", "te_id", "center_ego_m", "depth_m"), ("has_background_points",))
+    matched: list[Matched] = []
+    labelled_frames: set[str] = set()
+    unmatched = unlifted = 0
+    for row, pairs in _rows_with_truth(shards, truth):
+        labelled_frames.add(row["frame_token"])
+        unlifted += len(row.get("unlifted") or ())
+        for te, t in pairs:
+            if t is None:
+                unmatched += 1
+                continue
+            p, q = np.asarray(te["center_ego_m"]), np.asarray(t["center_ego_m"])
+            matched.append(
+                Matched(row["frame_token"], te["te_id"], te["kind"], te["depth_source"], float(np.linalg.norm(p - q)),
+                        abs(te["depth_m"] - t["depth_m"]) / t["depth_m"], float(np.linalg.norm(q)),
+                        t.get("has_background_points"))
+            )
+    n_truth = sum(1 for t in truth if t["frame_token"] in labelled_frames)
+    return matched, n_truth, unmatched, unlifted
+
+
+def _box_iou(a: dict, t: dict) -> float:
+    ix = min(a["x_max_px"], t["x_max_px"]) - max(a["x_min_px"], t["x_min_px"])
+    iy = min(a["y_max_px"], t["y_max_px"]) - max(a["y_min_px"], t["y_min_px"])
+    if ix <= 0 or iy <= 0:
+        return 0.0
+    inter = ix * iy
+    area = lambda b: (b["x_max_px"] - b["x_min_px"]) * (b["y_max_px"] - b["y_min_px"])  # noqa: E731
+    return inter / (area(a) + area(t) - inter)
+
+
+def _match_boxes(pairs: list[tuple[dict, Optional[dict]]], frame_truth: list[dict]) -> list[tuple[dict, Optional[dict]]]:
+    """Predictions without a te_id match get the free truth element of their camera with the best box IoU."""
+    taken = {id(t) for _, t in pairs if t is not None}
+    out = list(pairs)
+    order = sorted((i for i, (_, t) in enumerate(pairs) if t is None), key=lambda i: -(pairs[i][0].get("score") or 0.0))
+    for i in order:
+        te = pairs[i][0]
+        best, choice = BOX_MATCH_IOU, None
+        for t in frame_truth:
+            if id(t) in taken or t["camera"] != te["camera"]:
+                continue
+            v = _box_iou(te["box"], t)
+            if v >= best:
+                best, choice = v, t
+        if choice is not None:
+            taken.add(id(choice))
+            out[i] = (te, choice)
+    return out
+
+
+def _stats(items: list[Matched]) -> dict:
+    if not items:
+        return {"n": 0}
+    err = np.array([m.error_m for m in items])
+    rel = np.array([m.rel_depth_error for m in items])
+    return {
+        "n": len(items),
+        "median_error_m": float(np.median(err)),
+        "p90_error_m": float(np.percentile(err, 90)),
+        "median_rel_depth_error": float(np.median(rel)),
+        "p90_rel_depth_error": float(np.percentile(rel, 90)),
+    }
+
+
+def report_of(matched: list[Matched], n_truth: int, unmatched: int, unlifted: int = 0) -> dict:
+    report = {
+        "truth_elements": n_truth,
+        "matched": len(matched),
+        "unmatched_predictions": unmatched,
+        "unlifted": unlifted,
+        "overall": _stats(matched),
+        "by_depth_source": {s: _stats([m for m in matched if m.depth_source == s]) for s in sorted({m.depth_source for m in matched})},
+        "by_kind": {k: _stats([m for m in matched if m.kind == k]) for k in sorted({m.kind for m in matched})},
+        "by_range": {},
+    }
+    for lo, hi in RANGE_BINS_M:
+        report["by_range"][range_bin_name(lo, hi)] = _stats([m for m in matched if lo <= m.range_m < hi])
+    if any(m.has_background_points is not None for m in matched):
+        report["by_background_points"] = {
+            "with": _stats([m for m in matched if m.has_background_points]),
+            "without": _stats([m for m in matched if m.has_background_points is False]),
+        }
+    return report
+
+
+def evaluate(shards: str | Path | Sequence[Path], truth_path: str | Path) -> dict:
+    matched, n_truth, unmatched, unlifted = _match(shards, truth_path)
+    return report_of(matched, n_truth, unmatched, unlifted)
+
+
+def _row(name: str, s: dict, width: int = 22) -> str:
+    if not s.get("n"):
+        return f"{name:<{width}}{0:>6}"
+    return (f"{name:<{width}}{s['n']:>6}{s['median_error_m']:>11.3f}{s['p90_error_m']:>9.3f}"
+            f"{100 * s['median_rel_depth_error']:>10.1f}%{100 * s['p90_rel_depth_error']:>10.1f}%")
+
+
+def format_report(report: dict) -> str:
+    head = f"matched {report['matched']} of {report['truth_elements']} truth elements ({report['unmatched_predictions']} predictions unmatched"
+    head += f", {report['unlifted']} boxes unlifted)" if report.get("unlifted") else ")"
+    lines = [head, f"{'group':<22}{'n':>6}{'median m':>11}{'p90 m':>9}{'med rel z':>11}{'p90 rel z':>11}"]
+    lines.append(_row("all", report["overall"]))
+    for group in ("by_depth_source", "by_kind", "by_range", "by_background_points"):
+        for k, s in report.get(group, {}).items():
+            lines.append(_row(f"{group[3:]}={k}", s))
+    return "\n".join(lines)
+
+
+# -- comparisons ---------------------------------------------------------------------------------
+
+def run_label(run_dir: Path) -> tuple[str, str]:
+    """(fusion method, depth backend) of a run, from its first shard's metadata."""
+    files = shard_files(run_dir)
+    if not files:
+        raise OutputError(f"no shards in {run_dir}")
+    meta = read_shard_metadata(files[0])
+    try:
+        cfg = json.loads(meta.get("config", "{}"))  # the run's hashed configuration
+    except ValueError:
+        cfg = {}
+    return cfg.get("fusion", {}).get("method", "?"), cfg.get("depth", {}).get("backend", "?")
+
+
+def compare(runs: Mapping[str, str | Path], truth_path: str | Path) -> dict:
+    """One report per labelled run, plus the matched elements for plotting (not in the JSON)."""
+    result: dict = {"truth": str(truth_path), "runs": {}}
+    for label, path in runs.items():
+        matched, n_truth, unmatched, unlifted = _match(path, truth_path)
+        method, backend = run_label(Path(path))
+        result["runs"][label] = {"path": str(path), "fusion": method, "depth_backend": backend,
+                                 "report": report_of(matched, n_truth, unmatched, unlifted), "_matched": matched}
+    return result
+
+
+def labelled_runs(run_dirs: Sequence[str | Path]) -> dict[str, Path]:
+    """Label each run by its fusion method (and the folder name when two share one)."""
+    labels = [run_label(Path(p))[0] for p in run_dirs]
+    out = {}
+    for p, lab in zip(run_dirs, labels):
+        name = lab if labels.count(lab) == 1 else f"{lab} ({Path(p).name})"
+        out[name] = Path(p)
+    return out
+
+
+def comparison_json(result: dict) -> dict:
+    return {"truth": result["truth"], "runs": {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")}
+                                               for k, v in result["runs"].items()}}
+
+
+def format_comparison(result: dict) -> str:
+    bins = [range_bin_name(lo, hi) for lo, hi in RANGE_BINS_M]
+    width = max([len("method")] + [len(k) for k in result["runs"]]) + 2
+    head = f"{'method':<{width}}{'n':>5}{'lidar':>7}{'median m':>10}{'p90 m':>8}{'med rel z':>11}" + "".join(f"{'med ' + b:>13}" for b in bins)
+    has_bg = any("by_background_points" in r["report"] for r in result["runs"].values())
+    if has_bg:
+        head += f"{'med bg-pts':>12}"
+    lines = [f"3D center error against {result['truth']} (median error per range bin in m)", head]
+    for label, r in result["runs"].items():
+        rep = r["report"]
+        s = rep["overall"]
+        lidar = rep["by_depth_source"].get("lidar", {}).get("n", 0)
+        if not s.get("n"):
+            lines.append(f"{label:<{width}}{0:>5}")
+            continue
+        line = (f"{label:<{width}}{s['n']:>5}{lidar:>7}{s['median_error_m']:>10.3f}{s['p90_error_m']:>8.3f}"
+                f"{100 * s['median_rel_depth_error']:>10.1f}%")
+        for b in bins:
+            bs = rep["by_range"][b]
+            line += f"{bs['median_error_m']:>13.3f}" if bs.get("n") else f"{'-':>13}"
+        if has_bg:
+            bg = rep.get("by_background_points", {}).get("with", {})
+            line += f"{bg['median_error_m']:>12.3f}" if bg.get("n") else f"{'-':>12}"
+        lines.append(line)
+    for label, r in result["runs"].items():
+        rep = r["report"]
+        if rep["matched"] != rep["truth_elements"] or rep.get("unlifted"):
+            lines.append(f"{label}: matched {rep['matched']} of {rep['truth_elements']} truth elements, {rep.get('unlifted', 0)} unlifted")
+    return "\n".join(lines)
+
+
+def plot_error_vs_range(result: dict, path: str | Path) -> Path:
+    """PNG: per method, the elements' 3D error against range (points) and the median per range bin (line)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:
+        raise ConfigError(f"the error-vs-range plot needs matplotlib (pip install matplotlib): {exc}") from None
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 5), dpi=100)
+    floor = 1e-3
+    edges = [lo for lo, _ in RANGE_BINS_M]
+    for i, (label, r) in enumerate(result["runs"].items()):
+        matched = r.get("_matched") or []
+        color = f"C{i % 10}"
+        if not matched:
+            continue
+        rng = np.array([m.range_m for m in matched])
+        err = np.maximum(np.array([m.error_m for m in matched]), floor)
+        ax.scatter(rng, err, s=10, alpha=0.35, color=color)
+        centers, medians = [], []
+        for lo, hi in RANGE_BINS_M:
+            sel = (rng >= lo) & (rng < hi)
+            if sel.any():
+                centers.append(float(np.median(rng[sel])))
+                medians.append(float(np.median(err[sel])))
+        ax.plot(centers, medians, "-o", color=color, label=f"{label} (median per bin)")
+    for e in edges[1:]:
+        ax.axvline(e, color="0.85", lw=0.8, zorder=0)
+    ax.set_yscale("log")
+    ax.set_xlabel("range of the true center from the ego (m)")
+    ax.set_ylabel(f"3D center error (m, floored at {floor:g})")
+    ax.set_title("Lifted TE center error against range")
+    ax.legend(fontsize=8)
+    ax.grid(True, which="major", axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    plt.close(fig)
+    return path

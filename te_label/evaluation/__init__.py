@@ -1,1 +1,0 @@
-"""Label-quality evaluation against ground truth."""

@@ -1,9 +1,0 @@
-"""Rigid transforms and camera models, named by their frames (``target_SE3_src``).
-
-This package imports nothing else of te_label.
-"""
-
-from te_label.geometry.se3 import SE3, GeometryError, quat_wxyz_to_rotation
-from te_label.geometry.camera import PinholeCamera
-
-__all__ = ["SE3", "GeometryError", "PinholeCamera", "quat_wxyz_to_rotation"]

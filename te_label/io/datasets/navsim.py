@@ -1,0 +1,473 @@
+"""NAVSIM / OpenScene logs read directly (no navsim or nuplan-devkit).
+
+Layout under the dataroot (the folder holding ``navsim_logs/`` and ``sensor_blobs/``)::
+
+    navsim_logs/<split>/<log_name>.pkl          a list of frame dicts at 2 Hz
+    sensor_blobs/<split>/<log_name>/CAM_F0/<token>.jpg   (and CAM_L0..L2, CAM_R0..R2, CAM_B0; 1920x1080)
+    sensor_blobs/<split>/<log_name>/MergedPointCloud/<token>.pcd
+
+``<split>`` is the adapter's ``version`` (``--dataset-version``: ``mini``, ``trainval``, ``test``,
+...); by default the only split present under ``navsim_logs/``.
+
+Conventions converted here (REFERENCE section 4):
+
+- Ego frame: NAVSIM's, with its origin at the **centre of the rear axle**; x forward, y left,
+  z up (the same axes as te-label's ego frame).
+- LiDAR: ``MergedPointCloud`` is the merged cloud of the five LiDARs, already in the ego frame,
+  so the sweep's ``ego_SE3_lidar`` is the identity. Fields x, y, z, intensity, ring, lidar_id
+  (read with pypcd4); ``load()`` returns x, y, z first, then the other fields present.
+- Cameras: ``sensor2lidar_rotation`` (3x3) / ``sensor2lidar_translation`` map camera (OpenCV:
+  x right, y down, z forward) to the frame's "lidar" frame, and ``lidar2ego_rotation`` (w, x, y,
+  z) / ``lidar2ego_translation`` map that to the ego frame: ``ego_SE3_cam = ego_SE3_lidar ∘
+  lidar_SE3_cam``. NAVSIM's own visualisation projects the merged cloud with ``sensor2lidar``
+  alone, which agrees with this when ``lidar2ego`` is the identity (check it on your data).
+  ``cam_intrinsic`` is the 3x3 K; ``distortion`` is not applied (the pinhole model, as NAVSIM's
+  own projection does). Images are taken to be 1920x1080 (``image_size_px``); an image of
+  another size is a frame error.
+- Poses: NAVSIM has **one** pose per frame (``ego2global_rotation`` w, x, y, z and
+  ``ego2global_translation``, ego -> global); all cameras and the LiDAR share it, and their
+  timestamps are the frame's ``timestamp`` (microseconds).
+- ``traffic_lights`` (a list of ``(lane_connector_id, is_red)``, no positions) is passed on as
+  it is in ``Frame.metadata["traffic_lights"]``; the ``navsim-meta`` stage writes it (with
+  ``log_name``, ``map_location`` and ``driving_command``) to the ``navsim`` component table.
+
+Pickle safety: pickles execute code when loaded. This adapter loads pickles only from
+``<dataroot>/navsim_logs/<split>/`` of the dataroot the user names; a pickle (or a log name)
+whose resolved path lies outside the dataroot (a symlink, ``..``) is refused before it is
+opened, and the unpickler resolves only the globals that plain frame dicts with numpy arrays
+need (numpy array/scalar reconstruction, ``collections.OrderedDict``); any other global is refused
+with a DatasetError naming the pickle and the global. Sensor paths named in a pickle must stay under
+``sensor_blobs/<split>/`` (checked lexically: no absolute path, no ``..``; blob folders may be symlinks).
+
+Selection: ``logs`` (log names, i.e. pickle stems; only those pickles are read), ``tokens``
+(frame tokens, or a path to a token-list file: one token per line, ``#`` comments), and
+``scenes`` (entries matched against log names, scene names, scene tokens and frame tokens;
+entries are OR-ed; ``te-label run --log/--tokens`` arrive here). The three selections AND.
+Frames are ordered by log, then time.
+"""
+
+from __future__ import annotations
+
+import collections
+import functools
+import importlib
+import importlib.util
+import os
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence
+
+import numpy as np
+
+from te_label.io.datasets.lidar_io import check_points
+from te_label.foundation.errors import ConfigError, DatasetError, FrameError
+from te_label.foundation.geometry import SE3, GeometryError, PinholeCamera, quat_wxyz_to_rotation
+from te_label.foundation.records import CameraView, Frame, FrameKey, LidarSweep
+
+NAVSIM_CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
+DEFAULT_CAMERAS = ("CAM_F0",)
+LIDAR_NAME = "MergedPointCloud"
+IMAGE_SIZE_PX = (1920, 1080)
+LOGS_DIR = "navsim_logs"
+BLOBS_DIR = "sensor_blobs"
+
+# metadata keys this adapter fills (Frame.metadata)
+META_TRAFFIC_LIGHTS = "traffic_lights"
+META_LOG_NAME = "log_name"
+META_MAP_LOCATION = "map_location"
+META_DRIVING_COMMAND = "driving_command"
+META_PICKLE = "pickle_path"
+
+# -- pickles ---------------------------------------------------------------------------------
+
+# "module.name" globals a NAVSIM frame pickle may reference (numpy 1.x and 2.x spellings)
+_ALLOWED_GLOBALS = frozenset({
+    "numpy.core.multiarray._reconstruct", "numpy._core.multiarray._reconstruct",
+    "numpy.core.multiarray.scalar", "numpy._core.multiarray.scalar",
+    "numpy.core.numeric._frombuffer", "numpy._core.numeric._frombuffer",
+    "numpy.ndarray", "numpy.dtype",
+    "collections.OrderedDict",
+    "builtins.set", "builtins.frozenset", "builtins.complex",
+    "_codecs.encode",  # bytes in protocol-2 pickles
+})
+
+
+class _FramePickleUnpickler(pickle.Unpickler):
+    def __init__(self, fh: Any, path: Path) -> None:
+        super().__init__(fh)
+        self._path = path
+
+    def find_class(self, module: str, name: str) -> Any:
+        key = f"{module}.{name}"
+        if key not in _ALLOWED_GLOBALS:
+            raise DatasetError(
+                f"NAVSIM pickle {self._path}: refusing global {key!r} (te-label resolves only numpy array/scalar "
+                "reconstruction and OrderedDict in frame pickles; a pickle that needs more may execute code)"
+            )
+        if module.startswith("numpy.core") and int(np.__version__.split(".")[0]) >= 2:
+            module = "numpy._core" + module[len("numpy.core"):]
+        if module == "collections":
+            return getattr(collections, name)
+        return getattr(importlib.import_module(module), name)
+
+
+def load_frame_pickle(path: Path, dataroot: Path) -> list[dict]:
+    """The frame dicts of one log pickle; refuses a pickle outside ``dataroot`` before opening it."""
+    root = Path(dataroot).resolve()
+    resolved = Path(path).resolve()
+    if not resolved.is_relative_to(root):
+        raise DatasetError(
+            f"refusing to load NAVSIM pickle {path}: it resolves to {resolved}, outside the dataroot {root} "
+            "(pickles execute code when loaded; te-label loads them only from the dataroot you name: "
+            "if the logs really live there, name that folder as the dataroot)"
+        )
+    try:
+        with resolved.open("rb") as fh:
+            frames = _FramePickleUnpickler(fh, resolved).load()
+    except DatasetError:
+        raise
+    except FileNotFoundError:
+        raise DatasetError(f"NAVSIM pickle {path} does not exist") from None
+    except Exception as exc:  # noqa: BLE001 - truncated/garbled pickles raise many kinds
+        raise DatasetError(f"NAVSIM pickle {path} cannot be read: {type(exc).__name__}: {exc}") from None
+    if not isinstance(frames, list) or not all(isinstance(f, dict) for f in frames):
+        raise DatasetError(f"NAVSIM pickle {path} does not hold a list of frame dicts (got {type(frames).__name__})")
+    return frames
+
+
+def read_token_file(path: str | Path) -> tuple[str, ...]:
+    """Frame tokens of a token-list file: one per line; blank lines and ``#`` comments ignored."""
+    p = Path(path).expanduser()
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"token-list file does not exist: {p}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"token-list file {p} cannot be read: {exc}") from None
+    tokens = tuple(t for t in (line.split("#", 1)[0].strip() for line in text.splitlines()) if t)
+    if not tokens:
+        raise ConfigError(f"token-list file {p} holds no token")
+    return tokens
+
+
+# -- LiDAR -----------------------------------------------------------------------------------
+
+
+def load_merged_pcd(path: Path, frame_token: str) -> np.ndarray:
+    """A NAVSIM ``MergedPointCloud`` .pcd as (N, >=3) float64: x, y, z, then its other fields."""
+    from pypcd4 import PointCloud
+
+    path = Path(path)
+    try:
+        pc = PointCloud.from_path(path)
+    except FileNotFoundError:
+        raise FrameError(frame_token, "LiDAR file is missing", path, "lidar") from None
+    except Exception as exc:  # noqa: BLE001 - pypcd4 raises ValueError, struct/lzf errors, ... on bad files
+        raise FrameError(frame_token, f"LiDAR file cannot be read as PCD: {type(exc).__name__}: {exc}", path, "lidar") from None
+    fields = tuple(pc.fields)
+    missing = [f for f in ("x", "y", "z") if f not in fields]
+    if missing:
+        raise FrameError(frame_token, f"LiDAR file has no field(s) {missing} (fields: {list(fields)})", path, "lidar")
+    order = ["x", "y", "z", *(f for f in fields if f not in ("x", "y", "z"))]
+    try:
+        points = np.asarray(pc.numpy(order), dtype=np.float64).reshape(-1, len(order))
+    except Exception as exc:  # noqa: BLE001
+        raise FrameError(frame_token, f"LiDAR file cannot be decoded: {type(exc).__name__}: {exc}", path, "lidar") from None
+    return check_points(points, frame_token, path)
+
+
+# -- frames ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _FrameInfo:
+    """What the adapter keeps of a frame dict (the rest, e.g. ``anns``, is dropped at once)."""
+
+    key: FrameKey
+    pickle_path: Path
+    raw: Mapping[str, Any]  # token, lidar_path, lidar2ego_*, ego2global_*, cams (selected), traffic_lights, ...
+
+
+_KEPT_FIELDS = ("lidar_path", "lidar2ego_translation", "lidar2ego_rotation", "ego2global_translation",
+                "ego2global_rotation", "traffic_lights", "map_location", "driving_command")
+
+
+def _as_rotation(value: Any, what: str) -> np.ndarray:
+    a = np.asarray(value, dtype=np.float64)
+    if a.shape == (4,):
+        return quat_wxyz_to_rotation(a)
+    if a.shape == (3, 3):
+        return a
+    raise GeometryError(f"{what} must be a (w, x, y, z) quaternion or a 3x3 matrix, got shape {a.shape}")
+
+
+def _se3(rotation: Any, translation: Any, what: str) -> SE3:
+    if rotation is None or translation is None:
+        raise GeometryError(f"{what} is missing")
+    t = np.asarray(translation, dtype=np.float64).reshape(-1)
+    if t.shape != (3,):
+        raise GeometryError(f"{what} translation must be 3 numbers, got {np.asarray(translation).tolist()}")
+    return SE3(_as_rotation(rotation, what), t)
+
+
+def _int_like(value: Any) -> bool:
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    if isinstance(value, (int, np.integer)):
+        return True
+    return isinstance(value, str) and value.strip().lstrip("-").isdigit()
+
+
+class NavsimAdapter:
+    name = "navsim"
+
+    def __init__(
+        self,
+        dataroot: str | Path,
+        version: str | None = None,
+        cameras: Sequence[str] = DEFAULT_CAMERAS,
+        logs: Sequence[str] | None = None,
+        tokens: str | Path | Sequence[str] | None = None,
+        scenes: Sequence[str] | None = None,
+        image_size_px: tuple[int, int] = IMAGE_SIZE_PX,
+        **_: object,
+    ) -> None:
+        self.dataroot = Path(dataroot).expanduser().resolve()
+        if not self.dataroot.is_dir():
+            raise DatasetError(f"NAVSIM dataroot does not exist: {self.dataroot}")
+        logs_root = self.dataroot / LOGS_DIR
+        if not logs_root.is_dir():
+            raise DatasetError(
+                f"not a NAVSIM dataroot: {logs_root} does not exist "
+                f"(expected {LOGS_DIR}/<split>/<log>.pkl and {BLOBS_DIR}/<split>/<log>/ under {self.dataroot})"
+            )
+        self.split = self._find_split(logs_root, version)
+        self.logs_dir = logs_root / self.split
+        self.blobs_dir = self.dataroot / BLOBS_DIR / self.split
+        if not self.blobs_dir.is_dir():
+            raise DatasetError(f"not a NAVSIM dataroot: {self.blobs_dir} does not exist (the sensor blobs of split {self.split!r})")
+        self.cameras = tuple(cameras or DEFAULT_CAMERAS)
+        unknown = [c for c in self.cameras if c not in NAVSIM_CAMERAS]
+        if unknown:
+            raise DatasetError(
+                f"NAVSIM has no camera(s) {unknown}; its cameras are {list(NAVSIM_CAMERAS)} "
+                "(e.g. --camera CAM_F0, or --pipeline pipelines/navsim.yaml)"
+            )
+        self.image_size_px = (int(image_size_px[0]), int(image_size_px[1]))
+        if importlib.util.find_spec("pypcd4") is None:
+            raise ConfigError("the NAVSIM adapter reads MergedPointCloud .pcd files with pypcd4, which is not installed "
+                              "(pip install 'te-label[pointcloud]')")
+
+        token_set = set(read_token_file(tokens) if isinstance(tokens, (str, Path)) else tokens) if tokens else None
+        entries = tuple(scenes) if scenes else ()
+        paths = self._log_paths(logs, entries)
+
+        infos: list[_FrameInfo] = []
+        for path in paths:
+            infos.extend(self._read_log(path))
+        seen: dict[str, Path] = {}
+        for info in infos:
+            other = seen.get(info.key.frame_token)
+            if other is not None:
+                raise DatasetError(f"NAVSIM frame token {info.key.frame_token} appears twice (in {other} and {info.pickle_path})")
+            seen[info.key.frame_token] = info.pickle_path
+
+        if entries:
+            entry_set = set(entries)
+            matched: set[str] = set()
+            kept = []
+            for info in infos:
+                k = info.key
+                hit = {k.log, k.scene, k.scene_token, k.frame_token} & entry_set
+                if hit:
+                    matched |= hit
+                    kept.append(info)
+            unmatched = sorted(entry_set - matched)
+            if unmatched:
+                raise DatasetError(f"{self.logs_dir}: no log, scene or frame {unmatched[:10]}" + (f" ... ({len(unmatched)} in all)" if len(unmatched) > 10 else ""))
+            infos = kept
+        if token_set is not None:
+            found = {i.key.frame_token for i in infos}
+            missing = sorted(token_set - found)
+            if missing:
+                raise DatasetError(f"{self.logs_dir}: {len(missing)} selected token(s) are not frames of the selection, "
+                                   f"e.g. {missing[:5]}")
+            infos = [i for i in infos if i.key.frame_token in token_set]
+        infos.sort(key=lambda i: (i.key.log, i.key.timestamp_us, i.key.frame_token))
+        self._infos = {i.key.frame_token: i for i in infos}
+        self._keys = [i.key for i in infos]
+
+    # -- index ---------------------------------------------------------------------------
+
+    @staticmethod
+    def _find_split(logs_root: Path, version: str | None) -> str:
+        if version:
+            if "/" in version or "\\" in version or version in (".", ".."):
+                raise DatasetError(f"NAVSIM split must be a folder name under {logs_root}, got {version!r}")
+            if not (logs_root / version).is_dir():
+                have = sorted(p.name for p in logs_root.iterdir() if p.is_dir())
+                raise DatasetError(f"not a NAVSIM split: {logs_root / version} does not exist (splits: {have})")
+            return version
+        splits = sorted(p.name for p in logs_root.iterdir() if p.is_dir() and any(p.glob("*.pkl")))
+        if not splits:
+            raise DatasetError(f"not a NAVSIM dataroot: {logs_root} has no <split>/*.pkl")
+        if len(splits) > 1:
+            raise DatasetError(f"{logs_root} holds several splits {splits}; name one with --dataset-version")
+        return splits[0]
+
+    def _log_paths(self, logs: Sequence[str] | None, entries: Sequence[str]) -> list[Path]:
+        available = {p.stem: p for p in sorted(self.logs_dir.glob("*.pkl"))}
+        if not available:
+            raise DatasetError(f"NAVSIM split {self.split}: {self.logs_dir} holds no .pkl")
+        wanted = None
+        if logs:
+            bad = [l for l in logs if Path(l).name != l or l in (".", "..")]
+            if bad:
+                raise DatasetError(f"NAVSIM log names must be pickle stems in {self.logs_dir}, got {bad}")
+            unknown = sorted(set(logs) - set(available))
+            if unknown:
+                raise DatasetError(f"{self.logs_dir}: no log(s) {unknown} (no such .pkl)")
+            wanted = set(logs)
+        if entries and all(e in available for e in entries):  # selection by log names only: read just those
+            wanted = set(entries) if wanted is None else wanted & set(entries)
+        names = sorted(available) if wanted is None else sorted(wanted)
+        return [available[n] for n in names]
+
+    def _read_log(self, path: Path) -> list[_FrameInfo]:
+        frames = load_frame_pickle(path, self.dataroot)
+        out = []
+        for i, f in enumerate(frames):
+            where = f"NAVSIM pickle {path} frame {i}"
+            try:
+                token = str(f["token"])
+                timestamp_us = int(f["timestamp"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise DatasetError(f"{where}: needs a token and an integer timestamp (microseconds): {exc!r}") from None
+            log_name = str(f.get("log_name") or path.stem)
+            scene_token = str(f.get("scene_token") or log_name)
+            scene = str(f.get("scene_name") or scene_token)
+            cams = f.get("cams") or {}
+            if not isinstance(cams, Mapping):
+                raise DatasetError(f"{where} ({token}): cams is not a mapping")
+            raw = {k: f.get(k) for k in _KEPT_FIELDS}
+            raw["cams"] = {c: cams.get(c) for c in self.cameras}
+            key = FrameKey(dataset=self.name, log=log_name, scene=scene, scene_token=scene_token,
+                           frame_token=token, timestamp_us=timestamp_us)
+            out.append(_FrameInfo(key, path, raw))
+        return out
+
+    def frame_keys(self) -> list[FrameKey]:
+        return list(self._keys)
+
+    # -- frames --------------------------------------------------------------------------
+
+    def _blob(self, relpath: Any, frame_token: str, what: str, pickle_path: Path) -> tuple[Path, str]:
+        """Absolute path and dataroot-relative path of a sensor file named in a pickle."""
+        if not isinstance(relpath, str) or not relpath:
+            raise FrameError(frame_token, f"{what} path is missing in the frame dict", pickle_path, "load")
+        norm = os.path.normpath(relpath)
+        if os.path.isabs(relpath) or norm == ".." or norm.startswith(".." + os.sep):  # lexical: blobs may be symlinked
+            raise FrameError(frame_token, f"{what} path {relpath!r} leaves {self.blobs_dir}", pickle_path, "load")
+        return self.blobs_dir / norm, f"{BLOBS_DIR}/{self.split}/{norm}"
+
+    def load_frame(self, key: FrameKey) -> Frame:
+        info = self._infos.get(key.frame_token)
+        if info is None:
+            raise FrameError(key.frame_token, "not a frame of this NAVSIM selection", self.logs_dir, "load")
+        raw, token, src = info.raw, key.frame_token, info.pickle_path
+        try:
+            world_SE3_ego = _se3(raw["ego2global_rotation"], raw["ego2global_translation"], "ego2global")
+            ego_SE3_lidar_top = _se3(raw["lidar2ego_rotation"], raw["lidar2ego_translation"], "lidar2ego")
+        except GeometryError as exc:
+            raise FrameError(token, str(exc), src, "load") from None
+        views = []
+        width_px, height_px = self.image_size_px
+        for name in self.cameras:
+            cam = raw["cams"].get(name)
+            if not isinstance(cam, Mapping):
+                raise FrameError(token, f"no {name} in the frame's cams", src, "load")
+            try:
+                lidar_SE3_cam = SE3(np.asarray(cam.get("sensor2lidar_rotation"), dtype=np.float64),
+                                    np.asarray(cam.get("sensor2lidar_translation"), dtype=np.float64))
+                camera = PinholeCamera.from_K(name, np.asarray(cam.get("cam_intrinsic"), dtype=np.float64), width_px, height_px,
+                                              ego_SE3_lidar_top.compose(lidar_SE3_cam))
+            except (GeometryError, TypeError, ValueError) as exc:
+                raise FrameError(token, f"{name} calibration (sensor2lidar_*, cam_intrinsic): {exc}", src, "load") from None
+            path, relpath = self._blob(cam.get("data_path"), token, f"{name} image", src)
+            views.append(CameraView(camera=camera, image_path=path, image_relpath=relpath, timestamp_us=key.timestamp_us,
+                                    world_SE3_ego=world_SE3_ego))
+        lidar = None
+        if raw.get("lidar_path"):
+            path, relpath = self._blob(raw["lidar_path"], token, "LiDAR", src)
+            lidar = LidarSweep(name=LIDAR_NAME, path=path, relpath=relpath, timestamp_us=key.timestamp_us,
+                               ego_SE3_lidar=SE3.identity(), world_SE3_ego=world_SE3_ego,
+                               load=functools.partial(load_merged_pcd, path, token))
+        lights = raw.get("traffic_lights")
+        lights = [] if lights is None else lights
+        try:
+            pairs = list(lights)
+            ok = all(len(p) == 2 and _int_like(p[0]) for p in pairs)
+        except TypeError:
+            ok = False
+        if not ok:
+            raise FrameError(token, f"traffic_lights must be a list of (lane_connector_id, is_red), got {lights!r}"[:300], src, "load")
+        metadata = {
+            META_TRAFFIC_LIGHTS: lights,
+            META_LOG_NAME: key.log,
+            META_MAP_LOCATION: raw.get("map_location"),
+            META_DRIVING_COMMAND: raw.get("driving_command"),
+            META_PICKLE: str(src),
+        }
+        return Frame(key=key, cameras=tuple(views), lidar=lidar, metadata=metadata)
+
+
+# -- the navsim component table ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NavsimTrafficLight:
+    lane_connector_id: int  # nuPlan map lane connector id, as in the pickle
+    is_red: bool
+
+
+@dataclass(frozen=True)
+class NavsimFrameMeta:
+    """A row of ``OUT/navsim/<shard_id>.parquet``: NAVSIM facts of a frame, as the pickle has them."""
+
+    frame_token: str
+    log_name: str
+    map_location: Optional[str]
+    driving_command: Optional[tuple[int, ...]]  # NAVSIM's one-hot (left, straight, right, unknown)
+    traffic_lights: tuple[NavsimTrafficLight, ...]
+
+
+class NavsimMetaComponent:
+    """Stage ``navsim-meta``: writes ``traffic_lights`` (and log/map/command) per loaded frame."""
+
+    name = "navsim"
+    record_type = NavsimFrameMeta
+    schema_version = "1"
+
+    def __init__(self, **_: object) -> None:
+        pass
+
+    def compute(self, frame: Optional[Frame], record: Any) -> Optional[NavsimFrameMeta]:
+        if frame is None:  # the frame could not be loaded: its error row says why
+            return None
+        if META_TRAFFIC_LIGHTS not in frame.metadata:
+            raise ConfigError(
+                f"stage navsim-meta needs frames of the navsim dataset (Frame.metadata['traffic_lights']); "
+                f"frame {frame.key.frame_token} of dataset {frame.key.dataset} has none"
+            )
+        md = frame.metadata
+        command = md.get(META_DRIVING_COMMAND)
+        command_t = None if command is None else tuple(int(x) for x in np.asarray(command).reshape(-1))
+        location = md.get(META_MAP_LOCATION)
+        return NavsimFrameMeta(
+            frame_token=frame.key.frame_token,
+            log_name=str(md.get(META_LOG_NAME) or frame.key.log),
+            map_location=None if location is None else str(location),
+            driving_command=command_t,
+            traffic_lights=tuple(NavsimTrafficLight(int(lc), bool(red)) for lc, red in md[META_TRAFFIC_LIGHTS]),
+        )

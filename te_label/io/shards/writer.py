@@ -1,0 +1,106 @@
+"""Atomic shard writes: a temporary file in the same folder, fsync, then rename."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import socket
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from te_label import __version__
+from te_label.foundation.records import FrameRecord
+from te_label.foundation.records.arrow import to_row
+from te_label.io.shards.schema import FRAME_SCHEMA, SCHEMA_VERSION
+
+META_PREFIX = "te_label."
+TMP_SUFFIX = ".tmp"
+
+
+def shard_metadata(config_hash: str, shard_id: str, extra: Mapping[str, object] | None = None, schema_version: str = SCHEMA_VERSION) -> dict[bytes, bytes]:
+    meta = {
+        "schema_version": schema_version,
+        "version": __version__,
+        "config_hash": config_hash,
+        "shard_id": shard_id,
+    }
+    for k, v in (extra or {}).items():
+        meta[k] = v if isinstance(v, str) else json.dumps(v, sort_keys=True)
+    return {f"{META_PREFIX}{k}".encode(): str(v).encode() for k, v in meta.items()}
+
+
+def records_table(records: Sequence[object], schema: pa.Schema = FRAME_SCHEMA, metadata: dict[bytes, bytes] | None = None) -> pa.Table:
+    table = pa.Table.from_pylist([to_row(r) for r in records], schema=schema)
+    return table.replace_schema_metadata(metadata) if metadata else table
+
+
+def write_table_atomic(path: Path, table: pa.Table) -> Path:
+    """Write ``table`` to ``path`` through a temporary file and a rename; never a partial file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{socket.gethostname()}-{os.getpid()}{TMP_SUFFIX}")
+    try:
+        with tmp.open("wb") as fh:
+            pq.write_table(table, fh, compression="zstd")
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    try:  # make the rename durable
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except OSError:
+        pass
+    return path
+
+
+def write_records(path: Path, records: Sequence[object], schema: pa.Schema, config_hash: str, shard_id: str,
+                  extra_metadata: Mapping[str, object] | None = None, schema_version: str = SCHEMA_VERSION) -> Path:
+    return write_rows(path, [to_row(r) for r in records], schema, config_hash, shard_id, extra_metadata, schema_version)
+
+
+def write_rows(path: Path, rows: Sequence[dict], schema: pa.Schema, config_hash: str, shard_id: str,
+               extra_metadata: Mapping[str, object] | None = None, schema_version: str = SCHEMA_VERSION) -> Path:
+    """Rows already converted with ``to_row`` (e.g. in a worker process), written atomically."""
+    table = pa.Table.from_pylist(list(rows), schema=schema).replace_schema_metadata(
+        shard_metadata(config_hash, shard_id, extra_metadata, schema_version))
+    return write_table_atomic(path, table)
+
+
+def write_shard(path: Path, records: Sequence[FrameRecord], config_hash: str, shard_id: str, extra_metadata: Mapping[str, object] | None = None) -> Path:
+    """Write frame records to ``path`` atomically; a reader never sees a partial file."""
+    return write_records(path, records, FRAME_SCHEMA, config_hash, shard_id, extra_metadata)
+
+
+_TMP_NAME = re.compile(r"^\.(?P<name>.+\.(?:parquet|json))\.(?P<host>.+)-(?P<pid>\d+)" + re.escape(TMP_SUFFIX) + "$")
+
+
+def tmp_is_stale(path: Path) -> bool:
+    """A temporary file (``.<name>.<host>-<pid>.tmp``) left by a dead process on this host.
+
+    Files of other hosts, or of live processes, may belong to live writers and are kept.
+    """
+    m = _TMP_NAME.match(Path(path).name)
+    if m is None:
+        return True
+    if m["host"] != socket.gethostname():
+        return False
+    pid = int(m["pid"])
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False

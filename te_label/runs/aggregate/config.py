@@ -1,0 +1,59 @@
+"""Settings of the aggregation: the observation noise model, gates, and triangulation guards.
+
+Every value is in the aggregate files' metadata (``te_label.runs.aggregate``); a file written with other
+settings is recomputed. Sigmas are 1-sigma, in metres unless named otherwise.
+
+Noise model of one observation (ray length ``r`` = distance from the camera, ``f`` = focal length):
+
+- across the viewing ray: ``sigma_perp = sqrt((r * sigma_px / f)^2 + pose_sigma_m^2)`` with
+  ``sigma_px = pixel_sigma_px + pixel_sigma_box_frac * (long side of the box)`` (the box center's
+  error grows with the box);
+- along the ray, LiDAR-supported: ``(lidar_sigma_m + lidar_sigma_per_m * r) / sqrt(min(n, lidar_max_points))``
+  with ``n`` the support points (quality: range and number of points), plus the pose error;
+- along the ray, monocular: ``mono_sigma_rel * r`` (the weak prior of triangulation).
+
+Association gates use the along-ray sigma ``max(own, assoc_depth_sigma_rel * r)`` (a monocular or a
+wrong-surface LiDAR depth must not split a track; the perpendicular distance decides) and add
+``assoc_floor_m`` in every direction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+
+from te_label.runs.aggregate.states import LightHMM
+
+
+@dataclass(frozen=True)
+class AggregateConfig:
+    pixel_sigma_px: float = 1.0
+    pixel_sigma_box_frac: float = 0.03
+    pose_sigma_m: float = 0.05
+    lidar_sigma_m: float = 0.05
+    lidar_sigma_per_m: float = 0.003
+    lidar_max_points: int = 9
+    mono_sigma_rel: float = 0.15
+    default_focal_px: float = 1000.0  # when no intrinsics are known (calibration none)
+    assoc_depth_sigma_rel: float = 0.30
+    assoc_floor_m: float = 0.2
+    gate_chi2: float = 16.27  # 3 dof, 99.9 %: an observation joins a track below this Mahalanobis distance^2
+    merge_chi2: float = 11.34  # 3 dof, 99 %: two tracks never seen together merge below this
+    outlier_perp_chi2: float = 13.82  # 2 dof, 99.9 %: a ray this far off is not used
+    outlier_along_chi2: float = 10.83  # 1 dof, 99.9 %: a depth this far off along its ray is not used
+    lidar_consensus_chi2: float = 16.27  # two LiDAR-supported observations agree below this
+    min_baseline_m: float = 1.0  # triangulation needs camera centers at least this far apart
+    min_parallax_deg: float = 1.0  # and rays at least this angle apart
+    max_robust_iterations: int = 50
+    hmm: LightHMM = field(default_factory=LightHMM)
+
+    def hashed(self) -> dict:
+        return json.loads(json.dumps(dataclasses.asdict(self), sort_keys=True))
+
+    def config_hash(self) -> str:
+        return hashlib.sha256(json.dumps(self.hashed(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+__all__ = ["AggregateConfig"]

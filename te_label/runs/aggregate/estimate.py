@@ -1,0 +1,224 @@
+"""One position per track from its observations (world frame), with its uncertainty.
+
+An observation ``j`` is a point ``p_j`` on its viewing ray (origin ``o_j``, unit direction ``d_j``)
+with a covariance that is ``sigma_along^2`` along the ray and ``sigma_perp^2`` across it (see
+``AggregateConfig``); its information matrix is ``d d^T / sigma_along^2 + (I - d d^T) / sigma_perp^2``.
+The position is the generalised least-squares point of a set of observations,
+``X = (sum L_j)^-1 sum L_j p_j``, computed robustly (the worst offender beyond the chi-square gates
+is dropped, one at a time, and the fit repeated):
+
+- ``lidar-fused``: the LiDAR-supported observations only, each with its LiDAR depth; first the
+  largest mutually consistent group of them (a wrong surface behind or in front of the element
+  does not repeat across frames), then the fit;
+- ``triangulated`` / ``mono-fused``: every observation's ray (the across-ray terms: the point
+  closest to all rays) with its monocular depth as a weak prior along the ray (the along-ray
+  terms); an outlying ray drops the observation, an outlying depth only its prior. It is
+  ``triangulated`` when the supporting camera centers span ``min_baseline_m`` and the rays
+  ``min_parallax_deg``, else ``mono-fused`` (a degenerate baseline: the prior decides the depth).
+
+Without rays (calibration ``none``) every observation is isotropic with its along-ray sigma.
+The covariance is ``(sum L_j)^-1`` scaled by the reduced chi-square when that exceeds 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import numpy as np
+
+from te_label.runs.aggregate.config import AggregateConfig
+from te_label.runs.aggregate.records import METHOD_LIDAR, METHOD_MONO, METHOD_SINGLE, METHOD_TRIANGULATED
+
+
+@dataclass(eq=False)
+class Observation:
+    """One element of one frame, in the world frame."""
+
+    index: int  # position in the scene's observation list
+    step: int  # the (frame, camera) step it was seen in
+    frame_index: int
+    te_index: int
+    time_s: float
+    kind: str
+    class_id: int
+    te_id: str
+    p_world: np.ndarray  # single-frame center
+    p_mono_world: np.ndarray  # the point at the monocular reference depth on the same ray
+    origin_world: Optional[np.ndarray]  # camera center; None without a camera model
+    dir_world: Optional[np.ndarray]  # unit ray; None without a camera model
+    range_m: float
+    is_lidar: bool
+    sigma_perp_m: float
+    sigma_along_m: float  # of p_world (LiDAR or mono)
+    sigma_mono_m: float  # of p_mono_world
+    sigma_assoc_along_m: float
+
+    def info(self, along_sigma_m: float, use_ray: bool = True, use_prior: bool = True) -> np.ndarray:
+        if self.dir_world is None:
+            return np.eye(3) / along_sigma_m**2
+        d = self.dir_world
+        ddt = np.outer(d, d)
+        out = np.zeros((3, 3))
+        if use_prior:
+            out += ddt / along_sigma_m**2
+        if use_ray:
+            out += (np.eye(3) - ddt) / self.sigma_perp_m**2
+        return out
+
+    def cov(self, along_sigma_m: float) -> np.ndarray:
+        if self.dir_world is None:
+            return np.eye(3) * along_sigma_m**2
+        ddt = np.outer(self.dir_world, self.dir_world)
+        return ddt * along_sigma_m**2 + (np.eye(3) - ddt) * self.sigma_perp_m**2
+
+
+@dataclass(frozen=True, eq=False)
+class Estimate:
+    position_world_m: np.ndarray
+    cov_m2: np.ndarray
+    method: str
+    supporting: tuple[int, ...]  # observation indices the position rests on
+    outliers: tuple[int, ...]  # indices its robust fit rejected (the rest are unused: mono ones of a LiDAR fit)
+    num_lidar_supporting: int
+    uncertainty_m: float
+    spread_m: Optional[float]
+    residual_m: Optional[float]
+    baseline_m: Optional[float]
+    parallax_deg: Optional[float]
+
+
+def _solve(info: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """X and its covariance from stacked information matrices (n, 3, 3) and points (n, 3)."""
+    total = info.sum(axis=0)
+    rhs = np.einsum("nij,nj->i", info, points)
+    cov = np.linalg.pinv(total, hermitian=True)
+    return cov @ rhs, cov
+
+
+def _inflate(cov: np.ndarray, chi2: float, dof: int) -> np.ndarray:
+    return cov * max(1.0, chi2 / dof) if dof > 0 else cov
+
+
+def _sigma_max(cov: np.ndarray) -> float:
+    return float(np.sqrt(max(np.linalg.eigvalsh(cov).max(), 0.0)))
+
+
+def _fit_lidar(obs: Sequence[Observation], cfg: AggregateConfig) -> Optional[tuple[np.ndarray, np.ndarray, list[int], list[int]]]:
+    lid = [o for o in obs if o.is_lidar]
+    if not lid:
+        return None
+    pts = np.array([o.p_world for o in lid])
+    covs = np.array([o.cov(o.sigma_along_m) for o in lid])
+    floor = np.eye(3) * cfg.assoc_floor_m**2 * 0.25
+    # consensus: the observation with the largest weight of mutually consistent LiDAR observations
+    w = np.array([1.0 / o.sigma_along_m**2 for o in lid])
+    diff = pts[:, None, :] - pts[None, :, :]
+    s = covs[:, None] + covs[None, :] + floor
+    m2 = np.einsum("abi,abij,abj->ab", diff, np.linalg.inv(s), diff)
+    agree = m2 < cfg.lidar_consensus_chi2
+    support = agree @ w
+    seed = int(np.argmax(support))
+    keep = list(np.nonzero(agree[seed])[0])
+    for _ in range(cfg.max_robust_iterations):
+        info = np.array([lid[k].info(lid[k].sigma_along_m) for k in keep])
+        x, cov = _solve(info, pts[keep])
+        r = pts[keep] - x
+        m2_own = np.einsum("ni,nij,nj->n", r, info, r)
+        worst = int(np.argmax(m2_own))
+        if len(keep) > 1 and m2_own[worst] > cfg.gate_chi2:
+            keep.pop(worst)
+            continue
+        chi2 = float(m2_own.sum())
+        cov = _inflate(cov, chi2, 3 * len(keep) - 3)
+        return x, cov, [lid[k].index for k in keep], [o.index for k, o in enumerate(lid) if k not in keep]
+    raise RuntimeError("internal error: the LiDAR fit did not converge")
+
+
+def _fit_rays(obs: Sequence[Observation], cfg: AggregateConfig) -> tuple[np.ndarray, np.ndarray, list[int], list[int]]:
+    n = len(obs)
+    has_dir = np.array([o.dir_world is not None for o in obs])
+    d = np.array([o.dir_world if o.dir_world is not None else np.zeros(3) for o in obs])
+    pts = np.array([o.p_mono_world for o in obs])
+    s_perp = np.array([o.sigma_perp_m for o in obs])
+    s_mono = np.array([o.sigma_mono_m for o in obs])
+    ddt = np.einsum("ni,nj->nij", d, d)
+    ddt[~has_dir] = np.eye(3)  # no ray: the prior is isotropic
+    perp_proj = np.eye(3)[None] - ddt
+    use_ray = has_dir.copy()
+    use_prior = np.ones(n, dtype=bool)
+    for _ in range(cfg.max_robust_iterations + 2 * n):
+        info = (ddt * (use_prior / s_mono**2)[:, None, None]) + perp_proj * (use_ray / s_perp**2)[:, None, None]
+        x, cov = _solve(info, pts)
+        r = pts - x
+        along = np.einsum("ni,ni->n", r, d)
+        rr = np.einsum("ni,ni->n", r, r)
+        along2 = np.where(has_dir, along**2, rr) / s_mono**2
+        perp2 = np.where(has_dir, np.maximum(rr - along**2, 0.0), 0.0) / s_perp**2
+        # worst offender, normalised by its gate; never the last two rays / the last prior
+        cand_perp = np.where(use_ray & (perp2 > cfg.outlier_perp_chi2), perp2 / cfg.outlier_perp_chi2, 0.0)
+        cand_along = np.where(use_prior & (along2 > cfg.outlier_along_chi2), along2 / cfg.outlier_along_chi2, 0.0)
+        if use_ray.sum() <= 2:
+            cand_perp[:] = 0.0
+        if use_prior.sum() <= 1:
+            cand_along[:] = 0.0
+        if cand_perp.max(initial=0.0) == 0.0 and cand_along.max(initial=0.0) == 0.0:
+            chi2 = float(perp2[use_ray].sum() + along2[use_prior].sum())
+            dof = int(2 * use_ray.sum() + use_prior[has_dir].sum() + 3 * use_prior[~has_dir].sum()) - 3
+            keep = use_ray | (~has_dir & use_prior)
+            return (x, _inflate(cov, chi2, dof), [o.index for k, o in enumerate(obs) if keep[k]],
+                    [o.index for k, o in enumerate(obs) if not keep[k]])
+        if cand_perp.max() >= cand_along.max():
+            k = int(np.argmax(cand_perp))
+            use_ray[k] = False
+            use_prior[k] = False  # a ray that misses is another element or a bad pose: drop it whole
+        else:
+            use_prior[int(np.argmax(cand_along))] = False
+    raise RuntimeError("internal error: the ray fit did not converge")
+
+
+def _geometry(obs: Sequence[Observation], x: np.ndarray) -> tuple[Optional[float], Optional[float], Optional[float]]:
+    rays = [o for o in obs if o.dir_world is not None]
+    if not rays:
+        return None, None, None
+    o_w = np.array([o.origin_world for o in rays])
+    d_w = np.array([o.dir_world for o in rays])
+    r = x - o_w
+    along = np.einsum("ni,ni->n", r, d_w)
+    perp = np.sqrt(np.maximum(np.einsum("ni,ni->n", r, r) - along**2, 0.0))
+    residual = float(np.sqrt(np.mean(perp**2)))
+    if len(rays) < 2:
+        return residual, 0.0, 0.0
+    baseline = float(np.max(np.linalg.norm(o_w[:, None] - o_w[None], axis=2)))
+    cosines = np.clip(d_w @ d_w.T, -1.0, 1.0)
+    parallax = float(np.degrees(np.arccos(cosines.min())))
+    return residual, baseline, parallax
+
+
+def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate:
+    """The track's position, method and uncertainty (see the module docstring)."""
+    if not obs:
+        raise ValueError("a track needs at least one observation")
+    if len(obs) == 1:
+        o = obs[0]
+        cov = o.cov(o.sigma_along_m)
+        return Estimate(o.p_world.copy(), cov, METHOD_SINGLE, (o.index,), (), int(o.is_lidar), _sigma_max(cov), None, None, None, None)
+    by_index = {o.index: o for o in obs}
+    lidar = _fit_lidar(obs, cfg)
+    if lidar is not None:
+        x, cov, supporting, outliers = lidar
+        method = METHOD_LIDAR
+    else:
+        x, cov, supporting, outliers = _fit_rays(obs, cfg)
+        method = METHOD_MONO
+    sup = [by_index[i] for i in supporting]
+    residual, baseline, parallax = _geometry(sup, x)
+    if method == METHOD_MONO and baseline is not None and len(sup) >= 2 \
+            and baseline >= cfg.min_baseline_m and parallax >= cfg.min_parallax_deg:
+        method = METHOD_TRIANGULATED
+    spread = float(np.sqrt(np.mean([np.sum((o.p_world - x) ** 2) for o in sup]))) if len(sup) > 1 else None
+    return Estimate(x, cov, method, tuple(supporting), tuple(outliers), sum(1 for o in sup if o.is_lidar), _sigma_max(cov),
+                    spread, residual, baseline, parallax)
+
+
+__all__ = ["Observation", "Estimate", "estimate_track"]

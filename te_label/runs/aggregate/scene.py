@@ -1,0 +1,400 @@
+"""Aggregate one scene (nuScenes scene, NAVSIM log): observations, tracks, positions, light states.
+
+Association runs over the scene's (frame, camera) steps in time order. At each step the step's
+elements are matched to the scene's current tracks with one global assignment
+(``scipy.optimize.linear_sum_assignment``) on the squared Mahalanobis distance between the
+element's single-frame world point and the track's position, with covariance the track's plus the
+element's association covariance (tight across the viewing ray, loose along it: the perpendicular
+distance to the back-projected ray is what discriminates, also where the monocular depth is
+poor) plus ``assoc_floor_m``; pairs of another kind (light vs sign) or beyond ``gate_chi2`` are
+never matched, and unmatched elements start tracks. After the pass, tracks of one kind that were
+never seen in the same step and whose positions agree (``merge_chi2``) are merged. Then each
+track's position is estimated (``estimate.estimate_track``), light states are smoothed
+(``states.LightHMM``), and every element gets its track's position in its own frame.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Optional, Sequence
+
+import numpy as np
+
+from te_label.runs.aggregate.calib import AdapterCalibration, CameraPose, SceneFit, pose_from_row
+from te_label.runs.aggregate.config import AggregateConfig
+from te_label.runs.aggregate.estimate import Estimate, Observation, estimate_track
+from te_label.runs.aggregate.records import (
+    CALIB_NONE,
+    FALLBACK_NO_POSE,
+    FALLBACK_ONE_FRAME_SCENE,
+    FALLBACK_SINGLE_OBSERVATION,
+    LIGHT_STATES,
+    METHOD_SINGLE,
+    ROLE_OUTLIER,
+    ROLE_SUPPORTING,
+    ROLE_UNUSED,
+    AggregatedTE,
+    AggregateFrame,
+)
+from te_label.foundation.geometry import SE3
+from te_label.foundation.records.classes import LIGHT
+
+_BIG = 1e12
+
+
+@dataclass
+class AggregateStats:
+    """Counts over the scenes aggregated in this call."""
+
+    scenes: int = 0
+    frames: int = 0
+    observations: int = 0
+    tracks: int = 0
+    frame_fallback: Counter = field(default_factory=Counter)
+    calibration: Counter = field(default_factory=Counter)  # frames with elements, by source
+    methods: Counter = field(default_factory=Counter)  # observations by method
+    track_methods: Counter = field(default_factory=Counter)
+    outliers: int = 0  # observations not supporting their track's position
+    merges: int = 0
+    lights_smoothed: int = 0  # light observations whose smoothed state differs from the raw one
+    # annotation ids: consecutive observations of a track with the same te_id; consecutive frames'
+    # elements sharing a te_id that are in the same track
+    track_pairs: int = 0
+    track_pairs_same_id: int = 0
+    id_pairs: int = 0
+    id_pairs_same_track: int = 0
+
+    def as_dict(self) -> dict:
+        def ratio(a: int, b: int) -> Optional[float]:
+            return round(a / b, 4) if b else None
+
+        return {
+            "scenes": self.scenes, "frames": self.frames, "observations": self.observations, "tracks": self.tracks,
+            "frame_fallback": dict(sorted(self.frame_fallback.items())), "calibration": dict(sorted(self.calibration.items())),
+            "methods": dict(sorted(self.methods.items())), "track_methods": dict(sorted(self.track_methods.items())),
+            "outlier_observations": self.outliers, "track_merges": self.merges, "lights_changed_by_smoothing": self.lights_smoothed,
+            "annotation_id_agreement": {
+                "consecutive_track_pairs": self.track_pairs,
+                "same_id_given_same_track": ratio(self.track_pairs_same_id, self.track_pairs),
+                "consecutive_id_pairs": self.id_pairs,
+                "same_track_given_same_id": ratio(self.id_pairs_same_track, self.id_pairs),
+            },
+        }
+
+
+@dataclass(eq=False)
+class _Track:
+    kind: str
+    obs: list[Observation]
+    steps: set[int]
+    estimate: Estimate
+
+
+def _vec(a: Any) -> tuple[float, float, float]:
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+def _camera_time_us(row: Mapping[str, Any], camera: str) -> int:
+    for c in row.get("cameras") or ():
+        if c["camera"] == camera:
+            return int(c["timestamp_us"])
+    return int(row["timestamp_us"])
+
+
+def _box_long_side_px(te: Mapping[str, Any]) -> float:
+    b = te["box"]
+    return float(max(b["x_max_px"] - b["x_min_px"], b["y_max_px"] - b["y_min_px"]))
+
+
+def _sigmas(cfg: AggregateConfig, te: Mapping[str, Any], range_m: float, range_mono_m: float, fx_px: float) -> tuple[float, float, float, bool]:
+    """sigma_perp, sigma_along (of the single-frame point), sigma_mono (of the mono point), is_lidar."""
+    sigma_px = cfg.pixel_sigma_px + cfg.pixel_sigma_box_frac * _box_long_side_px(te)
+    perp = float(np.hypot(range_m * sigma_px / fx_px, cfg.pose_sigma_m))
+    mono = float(np.hypot(cfg.mono_sigma_rel * range_mono_m, cfg.pose_sigma_m))
+    n = int(te.get("num_support_points") or 0)
+    is_lidar = te.get("depth_source") == "lidar" and n > 0
+    if is_lidar:
+        along = (cfg.lidar_sigma_m + cfg.lidar_sigma_per_m * range_m) / np.sqrt(min(n, cfg.lidar_max_points))
+        along = float(np.hypot(along, cfg.pose_sigma_m))
+    else:
+        along = float(np.hypot(cfg.mono_sigma_rel * range_m, cfg.pose_sigma_m))
+    return perp, along, mono, is_lidar
+
+
+def _observation(cfg: AggregateConfig, index: int, step: int, frame_index: int, te_index: int, te: Mapping[str, Any],
+                 time_s: float, pose: SE3, view: Optional[CameraPose]) -> Observation:
+    p_cam = np.asarray(te["center_cam_m"], dtype=np.float64)
+    range_m = float(np.linalg.norm(p_cam))
+    ref, depth = te.get("reference_depth_m"), float(te["depth_m"])
+    p_mono_cam = p_cam * (float(ref) / depth) if ref is not None and depth > 0 and np.isfinite(ref) and ref > 0 else p_cam
+    if view is not None:
+        p_world = view.world_SE3_cam.transform_points(p_cam)
+        p_mono = view.world_SE3_cam.transform_points(p_mono_cam)
+        origin = view.world_SE3_cam.translation.copy()
+        direction = view.world_SE3_cam.rotation @ (p_cam / range_m)
+        fx = view.fx_px
+    else:
+        p_world = pose.transform_points(np.asarray(te["center_ego_m"], dtype=np.float64))
+        p_mono = p_world  # no ray: the mono point cannot be placed apart from the single-frame one
+        origin = direction = None
+        fx = cfg.default_focal_px
+    perp, along, mono, is_lidar = _sigmas(cfg, te, range_m, float(np.linalg.norm(p_mono_cam)), fx)
+    if view is None:
+        mono = float(np.hypot(cfg.mono_sigma_rel * range_m, cfg.pose_sigma_m))
+    return Observation(
+        index=index, step=step, frame_index=frame_index, te_index=te_index, time_s=time_s, kind=te["kind"],
+        class_id=int(te["class_id"]), te_id=str(te["te_id"]), p_world=p_world, p_mono_world=p_mono,
+        origin_world=origin, dir_world=direction, range_m=range_m, is_lidar=is_lidar, sigma_perp_m=perp,
+        sigma_along_m=along, sigma_mono_m=mono, sigma_assoc_along_m=max(along, cfg.assoc_depth_sigma_rel * range_m),
+    )
+
+
+def _mahalanobis2(r: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """r^T S^-1 r for stacked residuals (n, 3) and covariances (n, 3, 3)."""
+    return np.einsum("ni,ni->n", r, np.linalg.solve(s, r[..., None])[..., 0])
+
+
+def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
+    from scipy.optimize import linear_sum_assignment
+
+    by_step: dict[int, list[Observation]] = {}
+    for o in observations:
+        by_step.setdefault(o.step, []).append(o)
+    tracks: list[_Track] = []
+    floor = np.eye(3) * cfg.assoc_floor_m**2
+    for step in sorted(by_step):
+        obs = by_step[step]
+        matched: dict[int, int] = {}
+        if tracks:
+            x = np.array([t.estimate.position_world_m for t in tracks])
+            c = np.array([t.estimate.cov_m2 for t in tracks])
+            kinds = np.array([t.kind for t in tracks])
+            cost = np.full((len(tracks), len(obs)), _BIG)
+            for j, o in enumerate(obs):
+                same = np.nonzero(kinds == o.kind)[0]
+                if same.size == 0:
+                    continue
+                m2 = _mahalanobis2(o.p_world - x[same], c[same] + (o.cov(o.sigma_assoc_along_m) + floor)[None])
+                ok = m2 < cfg.gate_chi2
+                cost[same[ok], j] = m2[ok]
+            rows, cols = linear_sum_assignment(cost)
+            matched = {int(cc): int(rr) for rr, cc in zip(rows, cols) if cost[rr, cc] < _BIG}
+        for j, o in enumerate(obs):
+            if j in matched:
+                t = tracks[matched[j]]
+                t.obs.append(o)
+                t.steps.add(step)
+                t.estimate = estimate_track(t.obs, cfg)
+            else:
+                tracks.append(_Track(o.kind, [o], {step}, estimate_track([o], cfg)))
+    return _merge(tracks, cfg, stats)
+
+
+def _merge(tracks: list[_Track], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
+    """Merge tracks of one kind never seen in the same step whose positions agree, best pair first."""
+    floor = np.eye(3) * cfg.assoc_floor_m**2
+    while len(tracks) > 1:
+        a_idx, b_idx = np.triu_indices(len(tracks), k=1)
+        kinds = np.array([t.kind for t in tracks])
+        keep = kinds[a_idx] == kinds[b_idx]
+        a_idx, b_idx = a_idx[keep], b_idx[keep]
+        if a_idx.size == 0:
+            break
+        x = np.array([t.estimate.position_world_m for t in tracks])
+        c = np.array([t.estimate.cov_m2 for t in tracks])
+        m2 = _mahalanobis2(x[a_idx] - x[b_idx], c[a_idx] + c[b_idx] + floor[None])
+        best = None
+        for k in np.argsort(m2):
+            if m2[k] >= cfg.merge_chi2:
+                break
+            ta, tb = tracks[a_idx[k]], tracks[b_idx[k]]
+            if not ta.steps & tb.steps:
+                best = (int(a_idx[k]), int(b_idx[k]))
+                break
+        if best is None:
+            break
+        a, b = best
+        ta, tb = tracks[a], tracks[b]
+        obs = sorted(ta.obs + tb.obs, key=lambda o: o.index)
+        tracks[a] = _Track(ta.kind, obs, ta.steps | tb.steps, estimate_track(obs, cfg))
+        del tracks[b]
+        stats.merges += 1
+    return tracks
+
+
+def _smooth(track: _Track, cfg: AggregateConfig) -> dict[int, int]:
+    """Observation index -> smoothed class id."""
+    obs = sorted(track.obs, key=lambda o: (o.time_s, o.index))
+    if track.kind == LIGHT and all(0 <= o.class_id <= 3 for o in obs):
+        path = cfg.hmm.viterbi([o.class_id for o in obs], [o.time_s for o in obs])
+        return {o.index: s for o, s in zip(obs, path)}
+    counts = Counter(o.class_id for o in obs)
+    top = max(counts.values())
+    majority = min(c for c, n in counts.items() if n == top)
+    return {o.index: majority for o in obs}
+
+
+def _single(te: Mapping[str, Any], cfg: AggregateConfig, fallback: Optional[str], track_id: Optional[int],
+            pose: Optional[SE3]) -> AggregatedTE:
+    p_cam = np.asarray(te["center_cam_m"], dtype=np.float64)
+    r = float(np.linalg.norm(p_cam))
+    perp, along, _, is_lidar = _sigmas(cfg, te, r, r, cfg.default_focal_px)
+    state = LIGHT_STATES.get(int(te["class_id"])) if te["kind"] == LIGHT else None
+    world = None if pose is None else _vec(pose.transform_points(np.asarray(te["center_ego_m"], dtype=np.float64)))
+    return AggregatedTE(
+        te_id=str(te["te_id"]), camera=te["camera"], class_id=int(te["class_id"]), kind=te["kind"], track_id=track_id,
+        method=METHOD_SINGLE, fallback=fallback, role=ROLE_SUPPORTING,
+        center_cam_m=_vec(te["center_cam_m"]), center_ego_m=_vec(te["center_ego_m"]),
+        center_lidar_m=None if te.get("center_lidar_m") is None else _vec(te["center_lidar_m"]),
+        agg_center_cam_m=_vec(te["center_cam_m"]), agg_center_ego_m=_vec(te["center_ego_m"]),
+        agg_center_lidar_m=None if te.get("center_lidar_m") is None else _vec(te["center_lidar_m"]),
+        agg_center_world_m=world, uncertainty_m=max(perp, along), spread_m=None, residual_m=None, baseline_m=None,
+        parallax_deg=None, num_observations=1, num_supporting=1, num_lidar_supporting=int(is_lidar),
+        raw_state=state, smoothed_state=state, smoothed_class_id=int(te["class_id"]),
+    )
+
+
+def _frame(row: Mapping[str, Any], fallback: Optional[str], calibration: str, tes: Sequence[AggregatedTE]) -> AggregateFrame:
+    return AggregateFrame(
+        frame_token=row["frame_token"], dataset=row["dataset"], log=row["log"], scene=row["scene"],
+        scene_token=row["scene_token"], timestamp_us=int(row["timestamp_us"]), status=row["status"], fallback=fallback,
+        calibration=calibration, num_tes=len(tes), tes=tuple(tes),
+    )
+
+
+def aggregate_scene(rows: Sequence[Mapping[str, Any]], cfg: AggregateConfig, calibration: Optional[AdapterCalibration],
+                    stats: AggregateStats) -> list[AggregateFrame]:
+    """The aggregate rows of one scene's frames rows (plain dicts as the shards hold them), in input order."""
+    stats.scenes += 1
+    stats.frames += len(rows)
+    poses = [pose_from_row(r.get("world_SE3_ego")) for r in rows]
+    posed = [k for k, p in enumerate(poses) if p is not None]
+    out: dict[int, AggregateFrame] = {}
+    for k, row in enumerate(rows):  # no pose: single-frame, flagged
+        if poses[k] is None:
+            tes = [_single(te, cfg, FALLBACK_NO_POSE, None, None) for te in row.get("tes") or ()]
+            if tes:
+                stats.frame_fallback[FALLBACK_NO_POSE] += 1
+            out[k] = _frame(row, FALLBACK_NO_POSE if tes else None, CALIB_NONE, tes)
+    if len(posed) == 1:  # one frame: nothing to aggregate over
+        k = posed[0]
+        tes = [_single(te, cfg, FALLBACK_ONE_FRAME_SCENE, i, poses[k]) for i, te in enumerate(rows[k].get("tes") or ())]
+        if tes:
+            stats.frame_fallback[FALLBACK_ONE_FRAME_SCENE] += 1
+        out[k] = _frame(rows[k], FALLBACK_ONE_FRAME_SCENE if tes else None, CALIB_NONE, tes)
+        posed = []
+    views: dict[int, Optional[dict[str, CameraPose]]] = {}
+    fit: Optional[SceneFit] = None
+    observations: list[Observation] = []
+    step_keys: list[tuple[int, int, str]] = []
+    for k in posed:
+        row = rows[k]
+        if not row.get("tes"):
+            views[k] = None
+            continue
+        v = calibration.views(row, poses[k]) if calibration is not None else None
+        if v is None:
+            if fit is None:
+                fit = SceneFit([rows[i] for i in posed])
+            v = fit.views(row, poses[k], cfg.default_focal_px)
+        views[k] = v
+        stats.calibration[next(iter(v.values())).source if v else CALIB_NONE] += 1
+        for i, te in enumerate(row["tes"]):
+            t_us = _camera_time_us(row, te["camera"])
+            step_keys.append((t_us, k, te["camera"]))
+            observations.append(_observation(cfg, len(observations), -1, k, i, te, t_us / 1e6, poses[k],
+                                             v.get(te["camera"]) if v else None))
+    step_index = {key: s for s, key in enumerate(sorted(set(step_keys)))}
+    for o, key in zip(observations, step_keys):
+        o.step = step_index[key]
+    tracks = _associate(observations, cfg, stats) if observations else []
+    tracks.sort(key=lambda t: min((o.time_s, o.index) for o in t.obs))
+    one_frame_tracks = sum(len(f.tes) for f in out.values() if f.fallback == FALLBACK_ONE_FRAME_SCENE)
+    stats.tracks += len(tracks) + one_frame_tracks
+    if one_frame_tracks:
+        stats.track_methods[METHOD_SINGLE] += one_frame_tracks
+    stats.observations += len(observations) + sum(len(f.tes) for f in out.values())
+    assigned: dict[int, tuple[int, _Track, dict[int, int]]] = {}
+    for tid, t in enumerate(tracks):
+        smoothed = _smooth(t, cfg)
+        stats.track_methods[t.estimate.method] += 1
+        for o in t.obs:
+            assigned[o.index] = (tid, t, smoothed)
+        seq = sorted(t.obs, key=lambda o: (o.time_s, o.index))
+        for a, b in zip(seq, seq[1:]):
+            stats.track_pairs += 1
+            stats.track_pairs_same_id += a.te_id == b.te_id
+    _count_id_pairs(observations, assigned, posed, stats)
+    by_frame: dict[int, list[Observation]] = {}
+    for o in observations:
+        by_frame.setdefault(o.frame_index, []).append(o)
+    for k in posed:
+        row = rows[k]
+        v = views.get(k)
+        tes = []
+        for o in by_frame.get(k, []):
+            te = row["tes"][o.te_index]
+            tid, track, smoothed = assigned[o.index]
+            tes.append(_element(te, o, tid, track, smoothed[o.index], poses[k], v.get(te["camera"]) if v else None))
+            stats.methods[tes[-1].method] += 1
+            stats.outliers += tes[-1].role == ROLE_OUTLIER
+            stats.lights_smoothed += tes[-1].raw_state is not None and tes[-1].raw_state != tes[-1].smoothed_state
+        calib = next(iter(v.values())).source if v else CALIB_NONE
+        out[k] = _frame(row, None, calib, tes)
+    for f in out.values():
+        if f.fallback is not None:
+            stats.methods[METHOD_SINGLE] += f.num_tes
+    return [out[k] for k in range(len(rows))]
+
+
+def _count_id_pairs(observations: Sequence[Observation], assigned: Mapping[int, tuple], posed: Sequence[int], stats: AggregateStats) -> None:
+    by_frame: dict[int, dict[str, Observation]] = {}
+    for o in observations:
+        by_frame.setdefault(o.frame_index, {})[o.te_id] = o
+    frames = [k for k in posed if k in by_frame]
+    for a, b in zip(frames, frames[1:]):
+        for te_id, oa in by_frame[a].items():
+            ob = by_frame[b].get(te_id)
+            if ob is None or ob.kind != oa.kind:
+                continue
+            stats.id_pairs += 1
+            stats.id_pairs_same_track += assigned[oa.index][0] == assigned[ob.index][0]
+
+
+def _element(te: Mapping[str, Any], o: Observation, track_id: int, track: _Track, smoothed_class: int, pose: SE3,
+             view: Optional[CameraPose]) -> AggregatedTE:
+    e = track.estimate
+    light = te["kind"] == LIGHT and 0 <= int(te["class_id"]) <= 3
+    if e.method == METHOD_SINGLE:
+        agg_cam, agg_ego = _vec(te["center_cam_m"]), _vec(te["center_ego_m"])
+        agg_lidar = None if te.get("center_lidar_m") is None else _vec(te["center_lidar_m"])
+        world = _vec(o.p_world)
+        fallback: Optional[str] = FALLBACK_SINGLE_OBSERVATION
+    else:
+        x = e.position_world_m
+        world = _vec(x)
+        if view is not None:
+            agg_cam = _vec(view.world_SE3_cam.inverse().transform_points(x))
+            agg_ego = _vec(view.ego_SE3_world.transform_points(x))
+            agg_lidar = None if view.lidar_SE3_world is None else _vec(view.lidar_SE3_world.transform_points(x))
+        else:
+            agg_cam, agg_lidar = None, None
+            agg_ego = _vec(pose.inverse().transform_points(x))
+        fallback = None
+    return AggregatedTE(
+        te_id=str(te["te_id"]), camera=te["camera"], class_id=int(te["class_id"]), kind=te["kind"], track_id=track_id,
+        method=e.method, fallback=fallback,
+        role=ROLE_SUPPORTING if o.index in e.supporting else ROLE_OUTLIER if o.index in e.outliers else ROLE_UNUSED,
+        center_cam_m=_vec(te["center_cam_m"]), center_ego_m=_vec(te["center_ego_m"]),
+        center_lidar_m=None if te.get("center_lidar_m") is None else _vec(te["center_lidar_m"]),
+        agg_center_cam_m=agg_cam, agg_center_ego_m=agg_ego, agg_center_lidar_m=agg_lidar, agg_center_world_m=world,
+        uncertainty_m=float(e.uncertainty_m), spread_m=e.spread_m, residual_m=e.residual_m, baseline_m=e.baseline_m,
+        parallax_deg=e.parallax_deg, num_observations=len(track.obs), num_supporting=len(e.supporting),
+        num_lidar_supporting=e.num_lidar_supporting,
+        raw_state=LIGHT_STATES[int(te["class_id"])] if light else None,
+        smoothed_state=LIGHT_STATES[smoothed_class] if light else None, smoothed_class_id=int(smoothed_class),
+    )
+
+
+__all__ = ["aggregate_scene", "AggregateStats"]

@@ -1,7 +1,0 @@
-"""Per-frame Parquet shards: schema derived from the records, atomic writes, readers."""
-
-from te_label.shards.schema import FRAME_SCHEMA, SCHEMA_VERSION, frame_schema_json
-from te_label.shards.writer import write_shard
-from te_label.shards.reader import read_frames, read_shard_metadata, shard_files
-
-__all__ = ["FRAME_SCHEMA", "SCHEMA_VERSION", "frame_schema_json", "write_shard", "read_frames", "read_shard_metadata", "shard_files"]

@@ -1,0 +1,110 @@
+"""Project a LiDAR sweep into a camera image, culling to the camera frustum first.
+
+A 360-degree sweep has most of its points outside a camera's view (about 5/6 for a front
+camera). Before anything is transformed in double precision, the points are tested against the
+view frustum, expressed in the LiDAR frame: the near plane ``z_cam = min_depth_m`` and the four
+planes through the camera center and the image (or ``region_px``) borders. The test is five
+linear functions of the points' float32 coordinates, with a safety margin (0.01 m on the near
+plane, 2 px on the sides, far above float32 rounding), so it only ever keeps too many points;
+the survivors then go through exactly the same double-precision transform, near test,
+projection and image test as without the cull. The selected points are therefore the same, and their pixels and depths equal
+to the last bit but for BLAS rounding differences of order 1e-15.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from te_label.foundation.geometry import SE3, PinholeCamera
+
+NEAR_MARGIN_M = 0.01
+SIDE_MARGIN_PX = 2.0
+
+
+@dataclass(frozen=True, eq=False)
+class ProjectedPoints:
+    """LiDAR points that land in the image (or the region asked for) in front of the camera."""
+
+    uv_px: np.ndarray  # (M, 2)
+    depth_m: np.ndarray  # (M,) z in the camera frame
+    index: np.ndarray  # (M,) row in the sweep
+    points_cam_m: Optional[np.ndarray] = None  # (M, 3) in the camera frame
+
+    def __len__(self) -> int:
+        return len(self.depth_m)
+
+    def in_box(self, x_min: float, y_min: float, x_max: float, y_max: float) -> np.ndarray:
+        u, v = self.uv_px[:, 0], self.uv_px[:, 1]
+        return (u >= x_min) & (u <= x_max) & (v >= y_min) & (v <= y_max)
+
+
+def frustum_planes_lidar(cam_SE3_lidar: SE3, camera: PinholeCamera, min_depth_m: float,
+                         region_px: Optional[tuple[float, float, float, float]] = None) -> tuple[np.ndarray, np.ndarray]:
+    """(3, 5) normals and (5,) offsets: a LiDAR point p is inside when ``p @ G + g > 0`` for all 5.
+
+    Planes, in the camera frame (q = R p + t), with the margins: near ``q_z - (min_depth_m - m)``,
+    left ``fx q_x + (cx - u0 + s) q_z``, right ``(u1 - cx + s) q_z - fx q_x``, likewise top and bottom.
+    """
+    u0, v0, u1, v1 = region_px if region_px is not None else (0.0, 0.0, float(camera.width_px), float(camera.height_px))
+    fx, fy, cx, cy, s = camera.fx_px, camera.fy_px, camera.cx_px, camera.cy_px, SIDE_MARGIN_PX
+    a_cam = np.array([
+        [0.0, 0.0, 1.0],
+        [fx, 0.0, cx - u0 + s],
+        [-fx, 0.0, u1 - cx + s],
+        [0.0, fy, cy - v0 + s],
+        [0.0, -fy, v1 - cy + s],
+    ])
+    d_cam = np.array([-(min_depth_m - NEAR_MARGIN_M), 0.0, 0.0, 0.0, 0.0])
+    R, t = cam_SE3_lidar.rotation, cam_SE3_lidar.translation
+    G = (a_cam @ R).T  # a . (R p + t) = (R^T a) . p + a . t
+    g = a_cam @ t + d_cam
+    return G, g
+
+
+def frustum_cull(points_lidar: np.ndarray, cam_SE3_lidar: SE3, camera: PinholeCamera, min_depth_m: float,
+                 region_px: Optional[tuple[float, float, float, float]] = None) -> np.ndarray:
+    """Rows of the sweep that may project into the image (or region) in front of the camera (a superset)."""
+    G, g = frustum_planes_lidar(cam_SE3_lidar, camera, min_depth_m, region_px)
+    dtype = np.float32 if points_lidar.dtype == np.float32 else np.float64
+    G, g = G.astype(dtype), g.astype(dtype)
+
+    def inside(cols: np.ndarray, plane: int) -> np.ndarray:
+        # column arithmetic, not a BLAS product: thin products are slow and thread-hungry on a busy machine
+        f = cols[:, 0] * G[0, plane]
+        f += cols[:, 1] * G[1, plane]
+        f += cols[:, 2] * G[2, plane]
+        return f > -g[plane]
+
+    rows = np.flatnonzero(inside(points_lidar, 0))  # the near plane first: it drops the half behind the camera
+    sub = points_lidar[rows, :3]
+    keep = inside(sub, 1)
+    for plane in (2, 3, 4):
+        keep &= inside(sub, plane)
+    return rows[keep]
+
+
+def project_to_camera(points_lidar: np.ndarray, cam_SE3_lidar: SE3, camera: PinholeCamera, min_depth_m: float = 1.0,
+                      region_px: Optional[tuple[float, float, float, float]] = None, keep_points_cam: bool = False,
+                      cull: bool = True) -> ProjectedPoints:
+    """Points in front of the camera (z > min_depth_m) that land in the image.
+
+    ``region_px`` (x_min, y_min, x_max, y_max) culls further to a window of the image (e.g. the union
+    of the boxes): points outside it may be dropped, points inside are all kept. ``cull=False`` skips
+    the frustum cull (the plain path; same result, slower).
+    """
+    if cull and len(points_lidar):
+        rows = frustum_cull(points_lidar, cam_SE3_lidar, camera, min_depth_m, region_px)
+        xyz = np.asarray(points_lidar[rows, :3], dtype=np.float64)
+    else:
+        rows = None
+        xyz = np.asarray(points_lidar[:, :3], dtype=np.float64)
+    points_cam = cam_SE3_lidar.transform_points(xyz).reshape(-1, 3)
+    front = points_cam[:, 2] > min_depth_m
+    idx = np.flatnonzero(front)
+    uv, z = camera.project_cam(points_cam[idx])
+    keep = camera.in_image(uv)
+    index = idx[keep] if rows is None else rows[idx[keep]]
+    return ProjectedPoints(uv[keep], z[keep], index, points_cam[idx[keep]] if keep_points_cam else None)

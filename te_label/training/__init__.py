@@ -1,0 +1,1 @@
+"""Detector training: the Ultralytics dataset builder and the reference recipe (``train-detector``)."""

@@ -1,0 +1,392 @@
+"""TE annotations -> an Ultralytics detection dataset (images, YOLO label files, data yaml).
+
+Sources: OpenLane-V2 per-frame info JSON (subset_A or subset_B layout,
+``{split}/{segment}/info/{timestamp}.json`` with the front image at
+``{split}/{segment}/image/{camera}/{timestamp}.jpg``) or the built-in sample (its
+``truth.parquet`` joined to its nuScenes dataroot, so frames without an OpenLane-V2 file count
+too). Class ids are the OpenLane-V2 attributes, 0-12, so the data yaml lists the 13 TE names in
+that order and a trained model maps back by name.
+
+The held-out split follows the source's own ``val`` split when it has one, else whole
+segments/scenes are held out (never frames of a scene seen in training).
+
+Class balance (REFERENCE section 3) is by repeat factors, per image: ``r_c = clip(sqrt(t / f_c),
+1, max_repeat)`` for a class present in a fraction ``f_c`` of the labelled training images, a
+fixed factor below 1 for ``unknown`` lights, and ``r_image = max_c r_c`` over its classes. The
+image is written ``floor(r) + [u < frac(r)]`` times (``u`` seeded), so an image of only
+``unknown`` lights is kept with probability ``r_unknown``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import shutil
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
+
+from te_label.foundation.errors import ConfigError, DatasetError
+from te_label.foundation.records.classes import NUM_CLASSES, TE_CLASSES, te_class
+
+FRONT_CAMERAS = ("CAM_FRONT", "ring_front_center")  # subset_B, subset_A
+
+
+@dataclass(frozen=True)
+class LabelledImage:
+    """One annotated front image: boxes are ``(class_id, x_min, y_min, x_max, y_max)`` in pixels."""
+
+    key: str  # unique, file-name safe
+    image_path: Path
+    group: str  # segment / scene: the unit of the held-out split
+    boxes: tuple[tuple[int, float, float, float, float], ...]
+    split: Optional[str] = None  # the source's own split ("train", "val"), if any
+    source: str = ""  # the annotation file (for error messages)
+
+
+# --- sources ---------------------------------------------------------------------------------
+
+
+def _front_camera(info: dict, camera: Optional[str], path: Path) -> str:
+    sensors = info.get("sensor") or {}
+    if camera:
+        return camera
+    for cam in FRONT_CAMERAS:
+        if cam in sensors:
+            return cam
+    raise DatasetError(f"OpenLane-V2 info file {path}: no front camera among {list(FRONT_CAMERAS)} in 'sensor' (has {sorted(sensors)})")
+
+
+def _olv2_image(root: Path, info_path: Path, info: dict, camera: str) -> Path:
+    seg_dir = info_path.parent.parent
+    candidates = [seg_dir / "image" / camera / f"{info_path.stem}.jpg"]
+    rel = ((info.get("sensor") or {}).get(camera) or {}).get("image_path")
+    if rel:
+        candidates += [root / rel, root.parent / rel]
+    for c in candidates:
+        if c.is_file():
+            return c
+    return candidates[0]
+
+
+def from_openlanev2(root: str | Path, camera: Optional[str] = None) -> list[LabelledImage]:
+    """Every OpenLane-V2 info file under ``root`` with its front image and TE boxes."""
+    root = Path(root).expanduser().resolve()
+    if not root.is_dir():
+        raise DatasetError(f"OpenLane-V2 folder does not exist: {root}")
+    out = []
+    for path in sorted(root.rglob("info/*.json")):
+        try:
+            info = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise DatasetError(f"OpenLane-V2 info file {path} cannot be read: {exc}") from None
+        if not isinstance(info, dict):
+            raise DatasetError(f"OpenLane-V2 info file {path} is not a JSON object")
+        cam = _front_camera(info, camera, path)
+        boxes = []
+        for i, te in enumerate((info.get("annotation") or {}).get("traffic_element") or []):
+            try:
+                (x1, y1), (x2, y2) = te["points"]
+                cls = te_class(te["attribute"]).class_id
+            except Exception as exc:  # noqa: BLE001 - any malformed element is named
+                raise DatasetError(f"OpenLane-V2 info file {path}: traffic_element {i} (id {te.get('id')!r}) is malformed: {exc}") from None
+            boxes.append((cls, float(min(x1, x2)), float(min(y1, y2)), float(max(x1, x2)), float(max(y1, y2))))
+        rel = path.relative_to(root).parts
+        segment = str(info.get("segment_id") or path.parent.parent.name)
+        split = rel[0] if len(rel) >= 4 else None
+        out.append(LabelledImage(f"{segment}_{path.stem}", _olv2_image(root, path, info, cam), segment, tuple(boxes), split, str(path)))
+    if not out:
+        raise DatasetError(f"no OpenLane-V2 info files (<split>/<segment>/info/<timestamp>.json) under {root}")
+    return out
+
+
+def from_sample(sample_dir: str | Path, camera: str = "CAM_FRONT") -> list[LabelledImage]:
+    """The built-in sample: every frame of its nuScenes dataroot, boxes from its truth.parquet."""
+    import pyarrow.parquet as pq
+
+    from te_label.io.datasets.nuscenes import NuScenesAdapter
+
+    sample_dir = Path(sample_dir).expanduser().resolve()
+    truth_path = sample_dir / "truth.parquet"
+    if not truth_path.is_file() or not (sample_dir / "nuscenes").is_dir():
+        raise DatasetError(f"{sample_dir} is not a te-label sample (needs truth.parquet and nuscenes/)")
+    by_frame: dict[str, list] = {}
+    for row in pq.read_table(truth_path).to_pylist():
+        if row.get("camera", camera) != camera:
+            continue
+        by_frame.setdefault(row["frame_token"], []).append(
+            (int(row["class_id"]), float(row["x_min_px"]), float(row["y_min_px"]), float(row["x_max_px"]), float(row["y_max_px"]))
+        )
+    adapter = NuScenesAdapter(sample_dir / "nuscenes", cameras=(camera,))
+    out = []
+    for key in adapter.frame_keys():
+        view = adapter.load_frame(key).camera(camera)
+        out.append(LabelledImage(key.frame_token, view.image_path, key.scene_token, tuple(by_frame.get(key.frame_token, ())), None, str(truth_path)))
+    return out
+
+
+def split_items(items: Sequence[LabelledImage], val_fraction: float) -> tuple[list[LabelledImage], list[LabelledImage]]:
+    """(train, val): the source's ``val`` split when present, else the last whole groups."""
+    if any(it.split == "val" for it in items) and any(it.split == "train" for it in items):
+        return [it for it in items if it.split == "train"], [it for it in items if it.split == "val"]
+    groups = sorted({it.group for it in items})
+    if val_fraction <= 0 or len(groups) < 2:
+        if val_fraction > 0:
+            raise ConfigError(f"a held-out split needs at least two segments/scenes; the source has {len(groups)} (use --val-fraction 0)")
+        return list(items), []
+    n_val = min(len(groups) - 1, max(1, round(val_fraction * len(groups))))
+    val_groups = set(groups[-n_val:])
+    return [it for it in items if it.group not in val_groups], [it for it in items if it.group in val_groups]
+
+
+# --- repeat factors --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RepeatConfig:
+    threshold: float = 0.3  # t: classes in fewer than this fraction of images are repeated
+    max_repeat: float = 4.0
+    unknown_factor: float = 0.5  # `unknown` lights carry no planning information (about half of real labels)
+    enabled: bool = True
+
+
+def class_repeat_factors(items: Sequence[LabelledImage], cfg: RepeatConfig) -> dict[int, float]:
+    labelled = [it for it in items if it.boxes]
+    factors = {}
+    for c in TE_CLASSES:
+        if c.name == "unknown":
+            factors[c.class_id] = cfg.unknown_factor
+            continue
+        n = sum(1 for it in labelled if any(b[0] == c.class_id for b in it.boxes))
+        if n == 0:
+            factors[c.class_id] = 1.0
+            continue
+        f = n / len(labelled)
+        factors[c.class_id] = float(min(cfg.max_repeat, max(1.0, math.sqrt(cfg.threshold / f))))
+    return factors
+
+
+def image_repeat(item: LabelledImage, factors: dict[int, float]) -> float:
+    if not item.boxes:
+        return 1.0
+    return max(factors[b[0]] for b in item.boxes)
+
+
+def repeat_counts(items: Sequence[LabelledImage], factors: dict[int, float], seed: int) -> list[int]:
+    rng = random.Random(seed)
+    counts = []
+    for it in items:
+        r = image_repeat(it, factors)
+        counts.append(int(math.floor(r)) + (1 if rng.random() < r - math.floor(r) else 0))
+    return counts
+
+
+# --- writing ---------------------------------------------------------------------------------
+
+
+@dataclass
+class YoloDataset:
+    root: Path
+    data_yaml: Path
+    train_base: list[tuple[Path, Path, list[Path]]] = field(default_factory=list)  # (image, label, duplicate labels)
+    class_factors: dict[int, float] = field(default_factory=dict)
+    counts: dict = field(default_factory=dict)
+    skipped: list[str] = field(default_factory=list)
+
+
+def _label_lines(boxes: Iterable[tuple], width: int, height: int) -> list[str]:
+    lines = []
+    for cls, x1, y1, x2, y2 in boxes:
+        x1, x2 = max(0.0, x1), min(float(width), x2)
+        y1, y2 = max(0.0, y1), min(float(height), y2)
+        if x2 - x1 < 1 or y2 - y1 < 1:
+            continue
+        cx, cy = (x1 + x2) / 2 / width, (y1 + y2) / 2 / height
+        lines.append(f"{int(cls)} {cx:.6f} {cy:.6f} {(x2 - x1) / width:.6f} {(y2 - y1) / height:.6f}")
+    return lines
+
+
+def write_label(path: Path, boxes: Iterable[tuple], width: int, height: int) -> None:
+    lines = _label_lines(boxes, width, height)
+    path.write_text("\n".join(lines) + ("\n" if lines else ""))
+
+
+def read_label(path: Path, width: int, height: int) -> list[tuple[int, float, float, float, float]]:
+    out = []
+    for line in path.read_text().splitlines():
+        if not line.strip():
+            continue
+        c, cx, cy, w, h = line.split()
+        cx, cy, w, h = float(cx) * width, float(cy) * height, float(w) * width, float(h) * height
+        out.append((int(c), cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2))
+    return out
+
+
+def _link(src: Path, dst: Path) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copyfile(src, dst)
+
+
+def _crops(item: LabelledImage, size: int, rng: random.Random, backgrounds: int, min_visible: float):
+    """Windows of ``size`` px around each TE (random offset) plus background windows.
+
+    Yields ``(window, boxes)``: boxes visible at least ``min_visible`` inside the window are
+    clipped to it; the part of a box visible less than that is painted over by the caller
+    (an unlabelled half-element would teach the model that it is background).
+    """
+    from PIL import Image
+
+    with Image.open(item.image_path) as im:
+        width, height = im.size
+    sw, sh = min(size, width), min(size, height)
+    windows = []
+
+    def place(lo: float, hi: float, size: int, limit: int, margin: float) -> int:
+        # a window start in [hi + margin - size, lo - margin] (the box inside, away from the edges), within the image
+        a, b = max(0, math.ceil(hi + margin) - size), min(int(lo - margin), limit - size)
+        if a > b:  # the box (with margin) is larger than the window: center it
+            return int(min(max(0, (lo + hi) / 2 - size / 2), limit - size))
+        return rng.randint(a, b)
+
+    for _, x1, y1, x2, y2 in item.boxes:
+        # TEs cut by a window edge teach the model that edges are objects: keep them inside, with a margin
+        m = max(4.0, 0.15 * max(x2 - x1, y2 - y1))
+        if any(wx + m <= x1 and x2 + m <= wx + sw and wy + m <= y1 and y2 + m <= wy + sh for wx, wy in windows):
+            continue  # already well inside an earlier window
+        windows.append((place(x1, x2, sw, width, m), place(y1, y2, sh, height, m)))
+    def touches_te(wx: int, wy: int) -> bool:
+        return any(x1 < wx + sw and wx < x2 and y1 < wy + sh and wy < y2 for _, x1, y1, x2, y2 in item.boxes)
+
+    for k in range(backgrounds):
+        # pure background (no TE in the window) where one can be found: sky, facades, vehicles, road
+        for _ in range(30):
+            wx, wy = rng.randint(0, width - sw), rng.randint(0, height - sh)
+            if k % 2 == 0:  # every other one on an image edge: at detection time the edges meet the letterbox padding
+                edge = rng.randrange(4)
+                wx, wy = (wx, 0) if edge == 0 else (wx, height - sh) if edge == 1 else (0, wy) if edge == 2 else (width - sw, wy)
+            if not touches_te(wx, wy):
+                break
+        windows.append((wx, wy))
+    for wx, wy in windows:
+        keep, hide = [], []
+        for cls, x1, y1, x2, y2 in item.boxes:
+            ix1, iy1, ix2, iy2 = max(x1, wx), max(y1, wy), min(x2, wx + sw), min(y2, wy + sh)
+            inter = max(0.0, ix2 - ix1) * max(0.0, iy2 - iy1)
+            area = max(1e-9, (x2 - x1) * (y2 - y1))
+            if inter <= 0:
+                continue
+            shifted = (cls, ix1 - wx, iy1 - wy, ix2 - wx, iy2 - wy)
+            (keep if inter / area >= min_visible else hide).append(shifted)
+        yield (wx, wy, wx + sw, wy + sh), keep, hide
+
+
+def build_yolo_dataset(
+    train: Sequence[LabelledImage],
+    val: Sequence[LabelledImage],
+    out_dir: str | Path,
+    crop: Optional[int] = None,
+    repeat: RepeatConfig = RepeatConfig(),
+    seed: int = 0,
+    background_crops: int = 1,
+    min_visible: float = 0.9,
+    log=print,
+) -> YoloDataset:
+    """Write ``out_dir/{images,labels}/{train,val}`` and ``out_dir/data.yaml``.
+
+    ``crop``: write windows of ``crop`` px around the TEs (one per TE not already well inside an
+    earlier window, and ``background_crops`` more per image, every other one on an image edge)
+    instead of whole images: a small training input then sees the TEs at ``imgsz / crop`` of
+    their pixel size, which detection reproduces with ``imgsz = image width * imgsz / crop``.
+    """
+    from PIL import Image, ImageDraw, UnidentifiedImageError
+
+    root = Path(out_dir).expanduser().resolve()
+    if root.exists():
+        shutil.rmtree(root)
+    ds = YoloDataset(root, root / "data.yaml")
+    rng = random.Random(seed)
+
+    def emit(items: Sequence[LabelledImage], split: str) -> list[LabelledImage]:
+        img_dir, lbl_dir = root / "images" / split, root / "labels" / split
+        img_dir.mkdir(parents=True)
+        lbl_dir.mkdir(parents=True)
+        written: list[LabelledImage] = []
+        for it in items:
+            if not it.image_path.is_file():
+                ds.skipped.append(f"{it.source}: image {it.image_path} is missing")
+                continue
+            try:
+                if crop is None:
+                    with Image.open(it.image_path) as im:
+                        w, h = im.size
+                        im.verify()
+                    img = img_dir / f"{it.key}{it.image_path.suffix.lower()}"
+                    _link(it.image_path, img)
+                    write_label(lbl_dir / f"{it.key}.txt", it.boxes, w, h)
+                    written.append(LabelledImage(it.key, img, it.group, it.boxes, split, it.source))
+                    continue
+                with Image.open(it.image_path) as im:
+                    full = im.convert("RGB")
+                for j, (window, keep, hide) in enumerate(_crops(it, crop, rng, background_crops, min_visible)):
+                    tile = full.crop(window)
+                    if hide:
+                        draw = ImageDraw.Draw(tile)
+                        fill = tuple(int(v) for v in tile.resize((1, 1)).getpixel((0, 0)))
+                        for _, x1, y1, x2, y2 in hide:
+                            draw.rectangle([x1 - 1, y1 - 1, x2 + 1, y2 + 1], fill=fill)
+                    key = f"{it.key}_c{j:02d}"
+                    img = img_dir / f"{key}.jpg"
+                    tile.save(img, quality=95)
+                    write_label(lbl_dir / f"{key}.txt", keep, tile.width, tile.height)
+                    written.append(LabelledImage(key, img, it.group, tuple(keep), split, it.source))
+            except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+                ds.skipped.append(f"{it.source}: image {it.image_path} cannot be decoded: {exc}")
+        return written
+
+    base_train = emit(train, "train")
+    base_val = emit(val, "val")
+    if not base_train:
+        raise DatasetError(f"no usable training image ({len(train)} annotated, {len(ds.skipped)} skipped: {ds.skipped[:3]})")
+    factors = class_repeat_factors(base_train, repeat) if repeat.enabled else {c.class_id: 1.0 for c in TE_CLASSES}
+    counts = repeat_counts(base_train, factors, seed) if repeat.enabled else [1] * len(base_train)
+    img_dir, lbl_dir = root / "images" / "train", root / "labels" / "train"
+    inst_before, inst_after = Counter(), Counter()
+    for it, n in zip(base_train, counts):
+        label = lbl_dir / f"{it.key}.txt"
+        dups = []
+        for b in it.boxes:
+            inst_before[b[0]] += 1
+            inst_after[b[0]] += n
+        for k in range(1, n):
+            _link(it.image_path, img_dir / f"{it.key}__r{k}{it.image_path.suffix}")
+            dup = lbl_dir / f"{it.key}__r{k}.txt"
+            shutil.copyfile(label, dup)
+            dups.append(dup)
+        if n == 0:  # dropped by down-sampling: not part of this training set
+            it.image_path.unlink()
+            label.unlink()
+            continue
+        ds.train_base.append((it.image_path, label, dups))
+    ds.class_factors = factors
+    ds.counts = {
+        "train_images_before": len(base_train),
+        "train_images_after": int(sum(counts)),
+        "val_images": len(base_val),
+        "instances_before": {TE_CLASSES[c].name: inst_before[c] for c in range(NUM_CLASSES)},
+        "instances_after": {TE_CLASSES[c].name: inst_after[c] for c in range(NUM_CLASSES)},
+        "val_instances": {TE_CLASSES[c].name: sum(1 for it in base_val for b in it.boxes if b[0] == c) for c in range(NUM_CLASSES)},
+    }
+    val_rel = "images/val" if base_val else "images/train"
+    ds.data_yaml.write_text(
+        "# written by te-label train-detector: the 13 OpenLane-V2 TE attributes, in id order\n"
+        f"path: {json.dumps(str(root))}\ntrain: images/train\nval: {val_rel}\n"
+        f"nc: {NUM_CLASSES}\nnames:\n" + "".join(f"  {c.class_id}: {c.name}\n" for c in TE_CLASSES)
+    )
+    for msg in ds.skipped:
+        log(f"skipped: {msg}")
+    return ds
