@@ -45,16 +45,18 @@ def main() -> int:
     ap.add_argument("--batch", type=int, default=None)
     ap.add_argument("--decode-workers", default="default,2", help="comma-separated: decode threads per pipelined variant")
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--letterbox-ab", action="store_true", help="also run the default detector with the letterbox on the other side")
+    ap.add_argument(
+        "--letterbox-ab", action="store_true", help="also run the default detector with the letterbox on the other side"
+    )
     ap.add_argument("--work", type=Path, default=None, help="folder for the sample (default: a temporary one)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
 
     from te_label.io.datasets.nuscenes import NuScenesAdapter
+    from te_label.sample import generate_sample
     from te_label.stages.detect.boxes_file import BoxesWriter
     from te_label.stages.detect.stream import detect_frames
     from te_label.stages.detect.yolo import YoloDetector, decode_bgr, te_model_yaml
-    from te_label.sample import generate_sample
 
     work = a.work or Path(tempfile.mkdtemp(prefix="te-bench-detect-"))
     sample = work / "sample"
@@ -62,13 +64,17 @@ def main() -> int:
         generate_sample(sample, frames=a.frames, seed=0, frames_per_scene=a.frames)
     model = a.model or str(te_model_yaml("yolo26n.yaml", work))
     workers = [None if w.strip() == "default" else int(w) for w in a.decode_workers.split(",")]
-    detectors = {w: YoloDetector(model, imgsz=a.imgsz, conf=0.25, device=a.device, batch=a.batch, decode_workers=w) for w in workers}
+    detectors = {
+        w: YoloDetector(model, imgsz=a.imgsz, conf=0.25, device=a.device, batch=a.batch, decode_workers=w) for w in workers
+    }
     det = next(iter(detectors.values()))
     adapter = NuScenesAdapter(sample / "nuscenes")
     keys = adapter.frame_keys()[: a.frames]
     views = [adapter.load_frame(k).camera("CAM_FRONT") for k in keys]
     yolo = det.model
-    predict_kw = dict(imgsz=det.imgsz, conf=det.conf, iou=det.iou, max_det=det.max_det, device=det.device, verbose=False, save=False)
+    predict_kw = dict(
+        imgsz=det.imgsz, conf=det.conf, iou=det.iou, max_det=det.max_det, device=det.device, verbose=False, save=False
+    )
     if det.half:
         predict_kw["quantize"] = 16
     yolo.predict(decode_bgr(views[0], keys[0].frame_token), **predict_kw)  # warm-up: fuse, first-call costs
@@ -102,7 +108,7 @@ def main() -> int:
 
     variants = {"bare": bare, "model_only": model_only, "decode_only": decode_only}
     for w, d in detectors.items():
-        variants[f"pipelined_decode_workers_{d.decode_workers}" + ("_default" if w is None else "")] = (lambda d=d: pipelined(d))
+        variants[f"pipelined_decode_workers_{d.decode_workers}" + ("_default" if w is None else "")] = lambda d=d: pipelined(d)
     if a.letterbox_ab:  # the default detector with the letterbox moved back into the model's thread
         import copy
 
@@ -120,20 +126,31 @@ def main() -> int:
     best = {k: min(v) for k, v in times.items()}
     median = {k: statistics.median(v) for k, v in times.items()}
     result = {
-        "frames": n, "imgsz": a.imgsz, "device": det.device, "batch": det.batch, "model": model,
-        "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "machine": platform.machine(), "repeats": a.repeats,
+        "frames": n,
+        "imgsz": a.imgsz,
+        "device": det.device,
+        "batch": det.batch,
+        "model": model,
+        "torch_threads": torch.get_num_threads(),
+        "cpus": os.cpu_count(),
+        "machine": platform.machine(),
+        "repeats": a.repeats,
         "seconds": {k: [round(x, 3) for x in v] for k, v in times.items()},
         "images_per_s_best": {k: round(n / v, 3) for k, v in best.items()},
         "ms_per_image_best": {k: round(1e3 * v / n, 1) for k, v in best.items()},
         "overlap_bound": round((best["decode_only"] + best["model_only"]) / best["model_only"], 3),
         "ratio_pipelined_over_bare": {k: round(best["bare"] / v, 3) for k, v in best.items() if k.startswith("pipelined")},
-        "ratio_pipelined_over_bare_median": {k: round(median["bare"] / v, 3) for k, v in median.items() if k.startswith("pipelined")},
+        "ratio_pipelined_over_bare_median": {
+            k: round(median["bare"] / v, 3) for k, v in median.items() if k.startswith("pipelined")
+        },
     }
     print(json.dumps(result, indent=2))
     ms = result["ms_per_image_best"]
-    print(f"detect at {a.imgsz} px, {n} frames, best of {a.repeats}: bare loop {ms['bare']} ms/image "
-          f"(model alone {ms['model_only']}, decode alone {ms['decode_only']}; overlap could gain at most "
-          f"{result['overlap_bound']}x)")
+    print(
+        f"detect at {a.imgsz} px, {n} frames, best of {a.repeats}: bare loop {ms['bare']} ms/image "
+        f"(model alone {ms['model_only']}, decode alone {ms['decode_only']}; overlap could gain at most "
+        f"{result['overlap_bound']}x)"
+    )
     for k, r in result["ratio_pipelined_over_bare"].items():
         print(f"  {k}: {ms[k]} ms/image, ratio pipelined / bare {r} (medians: {result['ratio_pipelined_over_bare_median'][k]})")
     if a.json:

@@ -44,14 +44,14 @@ import numpy as np  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from te_label.stages.depth.size_prior import SizePriorDepth  # noqa: E402
 from te_label.foundation.geometry import SE3, PinholeCamera  # noqa: E402
 from te_label.foundation.geometry.se3 import rotation_from_rpy  # noqa: E402
+from te_label.foundation.records import CameraView, Detection2D, Frame, FrameKey, LidarSweep  # noqa: E402
+from te_label.foundation.records.boxes import Box2D  # noqa: E402
+from te_label.stages.depth.size_prior import SizePriorDepth  # noqa: E402
 from te_label.stages.lift import FusionParams, lift_frame  # noqa: E402
 from te_label.stages.lift import lifter as lifter_mod  # noqa: E402
 from te_label.stages.lift import project as project_mod  # noqa: E402
-from te_label.foundation.records import CameraView, Detection2D, Frame, FrameKey, LidarSweep  # noqa: E402
-from te_label.foundation.records.boxes import Box2D  # noqa: E402
 
 # nuScenes CAM_FRONT / LIDAR_TOP calibration (ego <- sensor)
 NUS_CAM = dict(fx=1266.417, cx=816.267, cy=491.507, w=1600, h=900)
@@ -63,7 +63,10 @@ CAM_SE3_FORWARD = SE3(np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0
 NAV_EGO_SE3_CAM = SE3(CAM_SE3_FORWARD.rotation.T, [1.5, 0.0, 1.6])
 NAV_EGO_SE3_LIDAR = SE3.identity()
 
-SIZES = {"nuscenes": (35_000, NUS_CAM, NUS_EGO_SE3_CAM, NUS_EGO_SE3_LIDAR), "navsim": (200_000, NAV_CAM, NAV_EGO_SE3_CAM, NAV_EGO_SE3_LIDAR)}
+SIZES = {
+    "nuscenes": (35_000, NUS_CAM, NUS_EGO_SE3_CAM, NUS_EGO_SE3_LIDAR),
+    "navsim": (200_000, NAV_CAM, NAV_EGO_SE3_CAM, NAV_EGO_SE3_LIDAR),
+}
 NUM_BOXES = 20
 
 
@@ -71,7 +74,9 @@ def make_frame(kind: str, seed: int) -> tuple[Frame, list[Detection2D], np.ndarr
     n_points, c, ego_SE3_cam, ego_SE3_lidar = SIZES[kind]
     rng = np.random.default_rng([seed, n_points])
     cam = PinholeCamera(f"{kind}_front", c["fx"], c["fx"], c["cx"], c["cy"], c["w"], c["h"], ego_SE3_cam)
-    world_SE3_ego_lidar = SE3(rotation_from_rpy(0.0, 0.0, rng.uniform(-np.pi, np.pi)), [rng.uniform(-500, 500), rng.uniform(-500, 500), 0.0])
+    world_SE3_ego_lidar = SE3(
+        rotation_from_rpy(0.0, 0.0, rng.uniform(-np.pi, np.pi)), [rng.uniform(-500, 500), rng.uniform(-500, 500), 0.0]
+    )
     ego_motion = SE3(rotation_from_rpy(0.0, 0.0, 0.002), [0.4, 0.01, 0.0])  # the ego moves ~0.4 m between LiDAR and camera time
     world_SE3_ego_cam = world_SE3_ego_lidar.compose(ego_motion)
     cam_SE3_lidar = world_SE3_ego_cam.compose(ego_SE3_cam).inverse().compose(world_SE3_ego_lidar.compose(ego_SE3_lidar))
@@ -102,7 +107,9 @@ def make_frame(kind: str, seed: int) -> tuple[Frame, list[Detection2D], np.ndarr
         v = c["fx"] * p[1] / p[2] + c["cy"]
         h_px = max(c["fx"] * 0.9 / p[2], 6.0)
         w_px = h_px * 0.4
-        box = Box2D(max(u - w_px / 2, 0.0), max(v - h_px / 2, 0.0), min(u + w_px / 2, c["w"] - 1.0), min(v + h_px / 2, c["h"] - 1.0))
+        box = Box2D(
+            max(u - w_px / 2, 0.0), max(v - h_px / 2, 0.0), min(u + w_px / 2, c["w"] - 1.0), min(v + h_px / 2, c["h"] - 1.0)
+        )
         if box.width_px > 1 and box.height_px > 1:
             dets.append(Detection2D(cam.name, box, int(rng.integers(0, 4)), 1.0, str(i)))
     key = FrameKey("bench", "log", "scene", "st", f"{kind}-{seed}", 0)
@@ -113,7 +120,10 @@ def make_frame(kind: str, seed: int) -> tuple[Frame, list[Detection2D], np.ndarr
 
 # -- the plain reference implementation ------------------------------------------------------------
 
-def plain_lift(frame: Frame, dets: list[Detection2D], points: np.ndarray, params: FusionParams, prior: SizePriorDepth) -> list[dict]:
+
+def plain_lift(
+    frame: Frame, dets: list[Detection2D], points: np.ndarray, params: FusionParams, prior: SizePriorDepth
+) -> list[dict]:
     view = frame.cameras[0]
     cam = view.camera
     lidar = frame.lidar
@@ -145,11 +155,14 @@ def plain_lift(frame: Frame, dets: list[Detection2D], points: np.ndarray, params
         cu, cv = b.center_px
         p = np.array([(cu - cam.cx_px) / cam.fx_px * z, (cv - cam.cy_px) / cam.fy_px * z, z])
         p_ego = cam.ego_SE3_cam.rotation @ p + cam.ego_SE3_cam.translation
-        out.append({"te_id": det.te_id, "depth_m": z, "source": source, "support": support, "n": int(depths.size), "center_ego_m": p_ego})
+        out.append(
+            {"te_id": det.te_id, "depth_m": z, "source": source, "support": support, "n": int(depths.size), "center_ego_m": p_ego}
+        )
     return out
 
 
 # -- timing ------------------------------------------------------------------------------------------
+
 
 def project_lift(frame, dets, points, params, prior):
     return lift_frame(frame, dets, prior, params, points)
@@ -192,10 +205,19 @@ def main(argv=None) -> int:
     ap.add_argument("--min-ratio", type=float, default=5.0, help="fail (exit 1) when the NAVSIM-size ratio is below this")
     args = ap.parse_args(argv)
     params, prior = FusionParams(), SizePriorDepth()
-    results = {"python": platform.python_version(), "numpy": np.__version__, "machine": platform.machine(),
-               "cpu_count": os.cpu_count(), "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
-               "boxes_per_frame": NUM_BOXES, "frames_per_size": args.frames, "sizes": {}}
-    print(f"{'size':<10}{'points':>8}{'boxes':>7}{'plain f/s':>11}{'nocull f/s':>12}{'project f/s':>13}{'ratio':>8}{'cull gain':>11}")
+    results = {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+        "boxes_per_frame": NUM_BOXES,
+        "frames_per_size": args.frames,
+        "sizes": {},
+    }
+    print(
+        f"{'size':<10}{'points':>8}{'boxes':>7}{'plain f/s':>11}{'nocull f/s':>12}{'project f/s':>13}{'ratio':>8}{'cull gain':>11}"
+    )
     for kind in SIZES:
         frames = [make_frame(kind, s) for s in range(args.frames)]
         for frame, dets, points in frames:
@@ -207,12 +229,23 @@ def main(argv=None) -> int:
         t_proj = time_frames(project_lift, frames, params, prior, args.repeat)
         n_points = int(np.mean([len(p) for _, _, p in frames]))
         n_boxes = float(np.mean([len(d) for _, d, _ in frames]))
-        row = {"points": n_points, "boxes": n_boxes, "plain_frames_per_s": 1 / t_plain, "project_nocull_frames_per_s": 1 / t_nocull,
-               "project_frames_per_s": 1 / t_proj, "ratio_vs_plain": t_plain / t_proj, "cull_gain": t_nocull / t_proj,
-               "plain_ms": 1e3 * t_plain, "project_ms": 1e3 * t_proj, "project_nocull_ms": 1e3 * t_nocull}
+        row = {
+            "points": n_points,
+            "boxes": n_boxes,
+            "plain_frames_per_s": 1 / t_plain,
+            "project_nocull_frames_per_s": 1 / t_nocull,
+            "project_frames_per_s": 1 / t_proj,
+            "ratio_vs_plain": t_plain / t_proj,
+            "cull_gain": t_nocull / t_proj,
+            "plain_ms": 1e3 * t_plain,
+            "project_ms": 1e3 * t_proj,
+            "project_nocull_ms": 1e3 * t_nocull,
+        }
         results["sizes"][kind] = row
-        print(f"{kind:<10}{n_points:>8}{n_boxes:>7.1f}{row['plain_frames_per_s']:>11.1f}{row['project_nocull_frames_per_s']:>12.1f}"
-              f"{row['project_frames_per_s']:>13.1f}{row['ratio_vs_plain']:>7.1f}x{row['cull_gain']:>10.2f}x")
+        print(
+            f"{kind:<10}{n_points:>8}{n_boxes:>7.1f}{row['plain_frames_per_s']:>11.1f}{row['project_nocull_frames_per_s']:>12.1f}"
+            f"{row['project_frames_per_s']:>13.1f}{row['ratio_vs_plain']:>7.1f}x{row['cull_gain']:>10.2f}x"
+        )
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=2) + "\n")
     print(f"results: {args.json}")

@@ -17,7 +17,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import shutil
 import subprocess
 import sys
@@ -39,8 +38,10 @@ def tile_dataset(base: Path, dst: Path, frames: int) -> tuple[Path, Path]:
 
     src_root = base / "nuscenes"
     version = next(p.name for p in src_root.glob("v1.0-*"))
-    tables = {n: json.loads((src_root / version / f"{n}.json").read_text()) for n in
-              ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log")}
+    tables = {
+        n: json.loads((src_root / version / f"{n}.json").read_text())
+        for n in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "log")
+    }
     truth = pq.read_table(base / "truth.parquet").to_pylist()
     boxes_by_token: dict[str, list[dict]] = {}
     for t in truth:
@@ -64,20 +65,43 @@ def tile_dataset(base: Path, dst: Path, frames: int) -> tuple[Path, Path]:
         scene_i = i // per_scene
         token = f"{i:032x}"
         if i % per_scene == 0:
-            out["scene"].append({"token": f"s{scene_i:031x}", "log_token": tables["log"][0]["token"], "nbr_samples": per_scene,
-                                 "first_sample_token": token, "last_sample_token": token, "name": f"scene-{scene_i:05d}", "description": "tiled"})
+            out["scene"].append(
+                {
+                    "token": f"s{scene_i:031x}",
+                    "log_token": tables["log"][0]["token"],
+                    "nbr_samples": per_scene,
+                    "first_sample_token": token,
+                    "last_sample_token": token,
+                    "name": f"scene-{scene_i:05d}",
+                    "description": "tiled",
+                }
+            )
         t_us = 1_600_000_000_000_000 + i * 500_000
         out["sample"].append({"token": token, "timestamp": t_us, "prev": "", "next": "", "scene_token": f"s{scene_i:031x}"})
         for j, sd in enumerate(sd_by_sample[s["token"]]):
-            pose = dict(poses[sd["ego_pose_token"]], token=f"p{i:027x}{j:04x}", timestamp=t_us + (sd["timestamp"] - s["timestamp"]))
+            pose = dict(
+                poses[sd["ego_pose_token"]], token=f"p{i:027x}{j:04x}", timestamp=t_us + (sd["timestamp"] - s["timestamp"])
+            )
             out["ego_pose"].append(pose)
-            out["sample_data"].append(dict(sd, token=f"d{i:027x}{j:04x}", sample_token=token, ego_pose_token=pose["token"], timestamp=pose["timestamp"]))
+            out["sample_data"].append(
+                dict(sd, token=f"d{i:027x}{j:04x}", sample_token=token, ego_pose_token=pose["token"], timestamp=pose["timestamp"])
+            )
         rows = boxes_by_token.get(s["token"], [])
         if not rows:
             boxes_rows.append({"frame_token": token, "x_min": None, "y_min": None, "x_max": None, "y_max": None})
         for t in rows:
-            boxes_rows.append({"frame_token": token, "camera": "CAM_FRONT", "x_min": t["x_min_px"], "y_min": t["y_min_px"],
-                               "x_max": t["x_max_px"], "y_max": t["y_max_px"], "class_id": t["class_id"], "te_id": t["te_id"]})
+            boxes_rows.append(
+                {
+                    "frame_token": token,
+                    "camera": "CAM_FRONT",
+                    "x_min": t["x_min_px"],
+                    "y_min": t["y_min_px"],
+                    "x_max": t["x_max_px"],
+                    "y_max": t["y_max_px"],
+                    "class_id": t["class_id"],
+                    "te_id": t["te_id"],
+                }
+            )
     for name in ("calibrated_sensor", "sensor", "log"):
         out[name] = tables[name]
     for name in ("category", "attribute", "visibility", "instance", "sample_annotation", "map"):
@@ -92,8 +116,10 @@ def tile_dataset(base: Path, dst: Path, frames: int) -> tuple[Path, Path]:
 def plain_loop(dataroot: Path, boxes_path: Path, out: Path) -> int:
     """The obvious sequential implementation of the same job, step by step, box by box."""
     version = next(p.name for p in dataroot.glob("v1.0-*"))
-    t = {n: json.loads((dataroot / version / f"{n}.json").read_text()) for n in
-         ("sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor")}
+    t = {
+        n: json.loads((dataroot / version / f"{n}.json").read_text())
+        for n in ("sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor")
+    }
     calib = {c["token"]: c for c in t["calibrated_sensor"]}
     chan = {s["token"]: s["channel"] for s in t["sensor"]}
     poses = {p["token"]: p for p in t["ego_pose"]}
@@ -108,9 +134,11 @@ def plain_loop(dataroot: Path, boxes_path: Path, out: Path) -> int:
     def mat(q, tr):
         w, x, y, z = np.asarray(q) / np.linalg.norm(q)
         m = np.eye(4)
-        m[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+        m[:3, :3] = [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
         m[:3, 3] = tr
         return m
 
@@ -159,9 +187,11 @@ def plain_loop(dataroot: Path, boxes_path: Path, out: Path) -> int:
 
 def time_cli(args: list[str]) -> tuple[float, int]:
     """Wall seconds and peak RSS (KiB) of a te-label run in a fresh child process."""
-    code = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
-            "subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL); "
-            "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
+    code = (
+        "import resource, subprocess, sys, time; t = time.perf_counter(); "
+        "subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL); "
+        "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)"
+    )
     res = subprocess.run([sys.executable, "-c", code, str(TE_LABEL), *args], check=True, capture_output=True, text=True)
     wall, rss = res.stdout.split()
     return float(wall), int(rss)
@@ -179,8 +209,10 @@ def main() -> None:
     base = a.out / "base"
     if not (base / "truth.parquet").exists():
         generate_sample(base, frames=40, seed=1, frames_per_scene=20, overwrite=True)
-    report: dict = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
-                    "frames": a.frames}
+    report: dict = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+        "frames": a.frames,
+    }
     root, boxes = tile_dataset(base, a.out / f"tiled{a.frames}", a.frames)
     t0 = time.perf_counter()
     n = plain_loop(root, boxes, a.out / "plain.parquet")
@@ -189,17 +221,53 @@ def main() -> None:
     print(f"plain sequential loop: {n} frames in {plain_s:.2f} s = {n / plain_s:.1f} frames/s")
     for workers in (1, 2):
         run_dir = a.out / f"te_label_w{workers}"
-        wall, rss = time_cli(["lift", "--dataroot", str(root), "--boxes", str(boxes), "--out", str(run_dir), "--force",
-                              "--no-progress", "--no-aggregate", "--frames-per-shard", "100", "--workers", str(workers)])
-        report[f"te_label_workers{workers}"] = {"seconds": round(wall, 3), "frames_per_s": round(a.frames / wall, 2),
-                                               "ratio_vs_plain": round(plain_s / wall, 3), "peak_rss_mib": round(rss / 1024, 1)}
-        print(f"te-label lift --workers {workers}: {wall:.2f} s = {a.frames / wall:.1f} frames/s, "
-              f"{plain_s / wall:.2f}x the plain loop (process start and imports included)")
+        wall, rss = time_cli(
+            [
+                "lift",
+                "--dataroot",
+                str(root),
+                "--boxes",
+                str(boxes),
+                "--out",
+                str(run_dir),
+                "--force",
+                "--no-progress",
+                "--no-aggregate",
+                "--frames-per-shard",
+                "100",
+                "--workers",
+                str(workers),
+            ]
+        )
+        report[f"te_label_workers{workers}"] = {
+            "seconds": round(wall, 3),
+            "frames_per_s": round(a.frames / wall, 2),
+            "ratio_vs_plain": round(plain_s / wall, 3),
+            "peak_rss_mib": round(rss / 1024, 1),
+        }
+        print(
+            f"te-label lift --workers {workers}: {wall:.2f} s = {a.frames / wall:.1f} frames/s, "
+            f"{plain_s / wall:.2f}x the plain loop (process start and imports included)"
+        )
     rss_report = {}
     for n_frames in (int(x) for x in a.rss_frames.split(",")):
         root_n, boxes_n = tile_dataset(base, a.out / f"tiled{n_frames}", n_frames)
-        wall, rss = time_cli(["lift", "--dataroot", str(root_n), "--boxes", str(boxes_n), "--out", str(a.out / f"rss{n_frames}"),
-                              "--force", "--no-progress", "--no-aggregate", "--frames-per-shard", "100"])
+        wall, rss = time_cli(
+            [
+                "lift",
+                "--dataroot",
+                str(root_n),
+                "--boxes",
+                str(boxes_n),
+                "--out",
+                str(a.out / f"rss{n_frames}"),
+                "--force",
+                "--no-progress",
+                "--no-aggregate",
+                "--frames-per-shard",
+                "100",
+            ]
+        )
         rss_report[n_frames] = {"peak_rss_mib": round(rss / 1024, 1), "seconds": round(wall, 2)}
         print(f"peak RSS at {n_frames} frames: {rss / 1024:.0f} MiB ({wall:.1f} s)")
     sizes = sorted(rss_report)

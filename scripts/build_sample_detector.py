@@ -30,8 +30,10 @@ sys.path.insert(0, str(REPO))
 TRAIN_SEED, TRAIN_FRAMES = 11, 160
 HELD_OUT_SEED, HELD_OUT_FRAMES = 21, 20
 NAME = "te-label-sample"
-NOTE = ("Trained only on te-label's generated sample (rendered scenes): it finds generated TEs and nothing else. "
-        "Real data needs weights trained on OpenLane-V2 with te-label train-detector.")
+NOTE = (
+    "Trained only on te-label's generated sample (rendered scenes): it finds generated TEs and nothing else. "
+    "Real data needs weights trained on OpenLane-V2 with te-label train-detector."
+)
 
 
 def te_label(*args: object) -> None:
@@ -48,23 +50,51 @@ def main() -> int:
     ap.add_argument("--install", action="store_true", help="copy the weights and card into te_label/stages/detect/weights/")
     a = ap.parse_args()
 
-    from te_label.training.train import image_width, model_card
     from te_label.stages.detect.yolo import BUILTIN_MODELS, builtin_model_path, card_path
+    from te_label.training.train import image_width, model_card
 
     work = (a.work or Path(tempfile.mkdtemp(prefix="te-sample-detector-"))).resolve()
     train, held, det = work / "train", work / "held-out", work / "det"
     if not (train / "truth.parquet").is_file():
         te_label("sample", train, "--frames", TRAIN_FRAMES, "--seed", TRAIN_SEED, "--overwrite")
-    recipe = ["--crop", 128, "--imgsz", 128, "--batch", 16, "--background-crops", 3, "--val-fraction", 0,
-              "--mixup", 0.1, "--workers", 0, "--preset", "cpu-tiny", "--seed", 0]
+    recipe = [
+        "--crop",
+        128,
+        "--imgsz",
+        128,
+        "--batch",
+        16,
+        "--background-crops",
+        3,
+        "--val-fraction",
+        0,
+        "--mixup",
+        0.1,
+        "--workers",
+        0,
+        "--preset",
+        "cpu-tiny",
+        "--seed",
+        0,
+    ]
     if not (det / "model.pt").is_file():
         te_label("train-detector", "--sample", train, "--out", det, "--model", "yolo26n.yaml", "--epochs", a.epochs, *recipe)
     epochs = a.epochs
     if a.finetune_epochs > 0:
         first, det = det, work / "det-finetuned"
         if not (det / "model.pt").is_file():
-            te_label("train-detector", "--sample", train, "--out", det, "--model", first / "model.pt",
-                     "--epochs", a.finetune_epochs, *recipe)
+            te_label(
+                "train-detector",
+                "--sample",
+                train,
+                "--out",
+                det,
+                "--model",
+                first / "model.pt",
+                "--epochs",
+                a.finetune_epochs,
+                *recipe,
+            )
         epochs += a.finetune_epochs
     if not (held / "truth.parquet").is_file():
         te_label("sample", held, "--frames", HELD_OUT_FRAMES, "--seed", HELD_OUT_SEED, "--overwrite")
@@ -78,14 +108,21 @@ def main() -> int:
     te_label("detect", "--dataroot", held / "nuscenes", "--model", det / "model.pt", "--out", boxes, "--no-progress")
     te_label("eval-detect", boxes, "--truth", held / "truth.parquet", "--json", work / "held-out-eval.json")
     overall = json.loads((work / "held-out-eval.json").read_text())["overall"]
-    card.update({
-        "note": NOTE,
-        "trained_on": {"sample_seed": TRAIN_SEED, "frames": TRAIN_FRAMES, "generator": "te-label sample"},
-        "rounds": {"from_yaml_epochs": a.epochs, "finetune_epochs": a.finetune_epochs},
-        "held_out": {"sample_seed": HELD_OUT_SEED, "frames": HELD_OUT_FRAMES, "imgsz": card["detect_imgsz"], "conf": 0.25,
-                     **{k: overall[k] for k in ("gt", "mAP50", "mAP50_95", "precision", "recall", "DET_t") if k in overall}},
-        "rebuild": "python scripts/build_sample_detector.py --install",
-    })
+    card.update(
+        {
+            "note": NOTE,
+            "trained_on": {"sample_seed": TRAIN_SEED, "frames": TRAIN_FRAMES, "generator": "te-label sample"},
+            "rounds": {"from_yaml_epochs": a.epochs, "finetune_epochs": a.finetune_epochs},
+            "held_out": {
+                "sample_seed": HELD_OUT_SEED,
+                "frames": HELD_OUT_FRAMES,
+                "imgsz": card["detect_imgsz"],
+                "conf": 0.25,
+                **{k: overall[k] for k in ("gt", "mAP50", "mAP50_95", "precision", "recall", "DET_t") if k in overall},
+            },
+            "rebuild": "python scripts/build_sample_detector.py --install",
+        }
+    )
     print(json.dumps(card["held_out"], indent=2))
     if a.install:
         target = builtin_model_path(NAME)

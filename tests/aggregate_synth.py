@@ -48,8 +48,10 @@ LIDAR = "LIDAR_TOP"
 WIDTH_PX, HEIGHT_PX = 1600, 900
 K = np.array([[1266.417, 0.0, 816.267], [0.0, 1266.417, 491.507], [0.0, 0.0, 1.0]])
 # camera: x right, y down, z forward; ego: x forward, y left, z up (columns: camera axes in the ego frame)
-EGO_SE3_CAM = SE3(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]) @ rotation_from_rpy(0.0, 0.0, 0.0),
-                  np.array([1.70079, 0.01595, 1.51096]))
+EGO_SE3_CAM = SE3(
+    np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]) @ rotation_from_rpy(0.0, 0.0, 0.0),
+    np.array([1.70079, 0.01595, 1.51096]),
+)
 # LiDAR: x right, y forward, z up
 EGO_SE3_LIDAR = SE3(np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), np.array([0.94371, 0.0, 1.84023]))
 VERSION = "v1.0-mini"
@@ -122,7 +124,11 @@ def _outline_road(e: SynthElement) -> np.ndarray:
     c = np.asarray(e.position_road_m, dtype=np.float64)
     if e.kind == LIGHT:
         s = np.array([[-1, 1], [1, 1], [1, -1], [-1, -1]], dtype=np.float64)
-        return c + s[:, :1] * 0.5 * HOUSING_W_M * np.array([0.0, 1.0, 0.0]) + s[:, 1:] * 0.5 * HOUSING_H_M * np.array([0.0, 0.0, 1.0])
+        return (
+            c
+            + s[:, :1] * 0.5 * HOUSING_W_M * np.array([0.0, 1.0, 0.0])
+            + s[:, 1:] * 0.5 * HOUSING_H_M * np.array([0.0, 0.0, 1.0])
+        )
     a = np.linspace(0, 2 * np.pi, 24, endpoint=False)[:, None]
     return c + 0.5 * SIGN_D_M * (np.cos(a) * np.array([0.0, 1.0, 0.0]) + np.sin(a) * np.array([0.0, 0.0, 1.0]))
 
@@ -132,50 +138,115 @@ def _mono_sigma_rel(range_m: float) -> float:
 
 
 def _write_tables(root: Path, scenes: list[dict], seed: int) -> None:
-    tables: dict[str, list] = {k: [] for k in ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "log")}
+    tables: dict[str, list] = {
+        k: [] for k in ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "log")
+    }
     cam_sensor, lidar_sensor = _token(seed, "sensor", CAMERA), _token(seed, "sensor", LIDAR)
-    tables["sensor"] = [{"token": cam_sensor, "channel": CAMERA, "modality": "camera"},
-                        {"token": lidar_sensor, "channel": LIDAR, "modality": "lidar"}]
+    tables["sensor"] = [
+        {"token": cam_sensor, "channel": CAMERA, "modality": "camera"},
+        {"token": lidar_sensor, "channel": LIDAR, "modality": "lidar"},
+    ]
     cam_calib, lidar_calib = _token(seed, "calib", CAMERA), _token(seed, "calib", LIDAR)
     tables["calibrated_sensor"] = [
-        {"token": cam_calib, "sensor_token": cam_sensor, "translation": EGO_SE3_CAM.translation.tolist(),
-         "rotation": rotation_to_quat_wxyz(EGO_SE3_CAM.rotation).tolist(), "camera_intrinsic": K.tolist()},
-        {"token": lidar_calib, "sensor_token": lidar_sensor, "translation": EGO_SE3_LIDAR.translation.tolist(),
-         "rotation": rotation_to_quat_wxyz(EGO_SE3_LIDAR.rotation).tolist(), "camera_intrinsic": []},
+        {
+            "token": cam_calib,
+            "sensor_token": cam_sensor,
+            "translation": EGO_SE3_CAM.translation.tolist(),
+            "rotation": rotation_to_quat_wxyz(EGO_SE3_CAM.rotation).tolist(),
+            "camera_intrinsic": K.tolist(),
+        },
+        {
+            "token": lidar_calib,
+            "sensor_token": lidar_sensor,
+            "translation": EGO_SE3_LIDAR.translation.tolist(),
+            "rotation": rotation_to_quat_wxyz(EGO_SE3_LIDAR.rotation).tolist(),
+            "camera_intrinsic": [],
+        },
     ]
     for sc in scenes:
-        tables["log"].append({"token": sc["log_token"], "logfile": sc["log"], "vehicle": "synth", "date_captured": "2020-09-13",
-                              "location": "synth"})
+        tables["log"].append(
+            {
+                "token": sc["log_token"],
+                "logfile": sc["log"],
+                "vehicle": "synth",
+                "date_captured": "2020-09-13",
+                "location": "synth",
+            }
+        )
         tokens = [f["token"] for f in sc["frames"]]
-        tables["scene"].append({"token": sc["token"], "log_token": sc["log_token"], "nbr_samples": len(tokens),
-                                "first_sample_token": tokens[0], "last_sample_token": tokens[-1], "name": sc["name"],
-                                "description": "synthetic"})
+        tables["scene"].append(
+            {
+                "token": sc["token"],
+                "log_token": sc["log_token"],
+                "nbr_samples": len(tokens),
+                "first_sample_token": tokens[0],
+                "last_sample_token": tokens[-1],
+                "name": sc["name"],
+                "description": "synthetic",
+            }
+        )
         for i, f in enumerate(sc["frames"]):
-            tables["sample"].append({"token": f["token"], "timestamp": f["t_lidar_us"], "scene_token": sc["token"],
-                                     "prev": tokens[i - 1] if i else "", "next": tokens[i + 1] if i + 1 < len(tokens) else ""})
+            tables["sample"].append(
+                {
+                    "token": f["token"],
+                    "timestamp": f["t_lidar_us"],
+                    "scene_token": sc["token"],
+                    "prev": tokens[i - 1] if i else "",
+                    "next": tokens[i + 1] if i + 1 < len(tokens) else "",
+                }
+            )
             for channel, calib, t_us, pose, filename in (
                 (CAMERA, cam_calib, f["t_cam_us"], f["world_SE3_ego_cam"], f["image_path"]),
                 (LIDAR, lidar_calib, f["t_lidar_us"], f["world_SE3_ego_lidar"], f["lidar_path"]),
             ):
                 pose_token = _token(seed, "pose", f["token"], channel)
-                tables["ego_pose"].append({"token": pose_token, "timestamp": t_us, "translation": pose.translation.tolist(),
-                                           "rotation": rotation_to_quat_wxyz(pose.rotation).tolist()})
-                tables["sample_data"].append({
-                    "token": _token(seed, "sd", f["token"], channel), "sample_token": f["token"], "ego_pose_token": pose_token,
-                    "calibrated_sensor_token": calib, "timestamp": t_us, "fileformat": "jpg" if channel == CAMERA else "pcd",
-                    "is_key_frame": True, "height": HEIGHT_PX if channel == CAMERA else 0, "width": WIDTH_PX if channel == CAMERA else 0,
-                    "filename": filename, "prev": "", "next": ""})
+                tables["ego_pose"].append(
+                    {
+                        "token": pose_token,
+                        "timestamp": t_us,
+                        "translation": pose.translation.tolist(),
+                        "rotation": rotation_to_quat_wxyz(pose.rotation).tolist(),
+                    }
+                )
+                tables["sample_data"].append(
+                    {
+                        "token": _token(seed, "sd", f["token"], channel),
+                        "sample_token": f["token"],
+                        "ego_pose_token": pose_token,
+                        "calibrated_sensor_token": calib,
+                        "timestamp": t_us,
+                        "fileformat": "jpg" if channel == CAMERA else "pcd",
+                        "is_key_frame": True,
+                        "height": HEIGHT_PX if channel == CAMERA else 0,
+                        "width": WIDTH_PX if channel == CAMERA else 0,
+                        "filename": filename,
+                        "prev": "",
+                        "next": "",
+                    }
+                )
     folder = root / VERSION
     folder.mkdir(parents=True, exist_ok=True)
     for name, rows in tables.items():
         (folder / f"{name}.json").write_text(json.dumps(rows, indent=1))
 
 
-def synth_log(out_dir: Path, *, seed: int = 0, frames: int = 24, speed_mps: float = 10.0,
-              elements: Optional[Sequence[SynthElement]] = None, frames_per_shard: int = 10,
-              min_range_m: float = 20.0, max_range_m: float = 80.0, lidar_max_range_m: float = 35.0,
-              pixel_noise_px: float = 0.4, drop_rate: float = 0.03, no_pose_frame: Optional[int] = 14,
-              one_frame_scene: bool = True, stable_ids: bool = False) -> SynthLog:
+def synth_log(
+    out_dir: Path,
+    *,
+    seed: int = 0,
+    frames: int = 24,
+    speed_mps: float = 10.0,
+    elements: Optional[Sequence[SynthElement]] = None,
+    frames_per_shard: int = 10,
+    min_range_m: float = 20.0,
+    max_range_m: float = 80.0,
+    lidar_max_range_m: float = 35.0,
+    pixel_noise_px: float = 0.4,
+    drop_rate: float = 0.03,
+    no_pose_frame: Optional[int] = 14,
+    one_frame_scene: bool = True,
+    stable_ids: bool = False,
+) -> SynthLog:
     """Write the synthetic log (see the module docstring); returns where everything is."""
     out_dir = Path(out_dir)
     elements = tuple(elements) if elements is not None else default_elements()
@@ -185,7 +256,9 @@ def synth_log(out_dir: Path, *, seed: int = 0, frames: int = 24, speed_mps: floa
     bias: dict[int, float] = {}
     events = {(e.element_id, ev[0]) for e in elements for ev in (e.switch, e.flicker) if ev is not None}
 
-    def frame_obs(frame_i: int, t_cam_s: float, t_lidar_s: float, elems: Sequence[SynthElement], drop: float) -> tuple[dict, list, list]:
+    def frame_obs(
+        frame_i: int, t_cam_s: float, t_lidar_s: float, elems: Sequence[SynthElement], drop: float
+    ) -> tuple[dict, list, list]:
         world_SE3_ego_cam = world_SE3_road.compose(_road_SE3_ego(t_cam_s, speed_mps))
         world_SE3_ego_lidar = world_SE3_road.compose(_road_SE3_ego(t_lidar_s, speed_mps))
         world_SE3_cam = world_SE3_ego_cam.compose(EGO_SE3_CAM)
@@ -223,17 +296,44 @@ def synth_log(out_dir: Path, *, seed: int = 0, frames: int = 24, speed_mps: floa
             cls = e.observed_class(frame_i)
             info = te_class(cls)
             te_id = f"e{e.element_id}" if stable_ids else str(len(tes))
-            tes.append(TrafficElement3D(
-                te_id=te_id, camera=CAMERA, class_id=cls, class_name=info.name, kind=info.kind, score=1.0,
-                box=Box2D(*(float(b) for b in box)), center_u_px=float(uc), center_v_px=float(vc), depth_m=float(depth),
-                depth_source=source, reference_depth_m=float(ref), reference_source="synthetic-mono",
-                lidar_depth_m=None if lidar_depth is None else float(lidar_depth), num_lidar_points=n_lidar,
-                num_support_points=n_support, center_cam_m=tuple(float(x) for x in p_cam),
-                center_lidar_m=tuple(float(x) for x in p_lidar), center_ego_m=tuple(float(x) for x in p_ego)))
-            truth.append({"te_id": te_id, "element_id": e.element_id, "class_id": cls, "true_class_id": e.true_class(frame_i),
-                          "kind": e.kind, "center_world_m": c_world.tolist(),
-                          "center_ego_m": EGO_SE3_CAM.transform_points(c_cam).tolist(), "center_cam_m": c_cam.tolist(),
-                          "depth_m": z_true, "range_m": r, "depth_source": source})
+            tes.append(
+                TrafficElement3D(
+                    te_id=te_id,
+                    camera=CAMERA,
+                    class_id=cls,
+                    class_name=info.name,
+                    kind=info.kind,
+                    score=1.0,
+                    box=Box2D(*(float(b) for b in box)),
+                    center_u_px=float(uc),
+                    center_v_px=float(vc),
+                    depth_m=float(depth),
+                    depth_source=source,
+                    reference_depth_m=float(ref),
+                    reference_source="synthetic-mono",
+                    lidar_depth_m=None if lidar_depth is None else float(lidar_depth),
+                    num_lidar_points=n_lidar,
+                    num_support_points=n_support,
+                    center_cam_m=tuple(float(x) for x in p_cam),
+                    center_lidar_m=tuple(float(x) for x in p_lidar),
+                    center_ego_m=tuple(float(x) for x in p_ego),
+                )
+            )
+            truth.append(
+                {
+                    "te_id": te_id,
+                    "element_id": e.element_id,
+                    "class_id": cls,
+                    "true_class_id": e.true_class(frame_i),
+                    "kind": e.kind,
+                    "center_world_m": c_world.tolist(),
+                    "center_ego_m": EGO_SE3_CAM.transform_points(c_cam).tolist(),
+                    "center_cam_m": c_cam.tolist(),
+                    "depth_m": z_true,
+                    "range_m": r,
+                    "depth_source": source,
+                }
+            )
         poses = {"world_SE3_ego_cam": world_SE3_ego_cam, "world_SE3_ego_lidar": world_SE3_ego_lidar}
         return poses, tes, truth
 
@@ -242,17 +342,33 @@ def synth_log(out_dir: Path, *, seed: int = 0, frames: int = 24, speed_mps: floa
     if one_frame_scene:
         specs.append(("scene-0002", 1, (SynthElement(100, 2, (32.0, -3.0, 5.0)), SynthElement(101, 9, (28.0, 4.5, 2.4))), 0.0))
     for s, (name, n_frames, elems, drop) in enumerate(specs):
-        sc = {"name": name, "token": _token(seed, "scene", s), "log_token": _token(seed, "log", s),
-              "log": f"synth-log-{seed}-{s}", "frames": []}
+        sc = {
+            "name": name,
+            "token": _token(seed, "scene", s),
+            "log_token": _token(seed, "log", s),
+            "log": f"synth-log-{seed}-{s}",
+            "frames": [],
+        }
         for i in range(n_frames):
             t_lidar_us = T0_US + s * 60_000_000 + i * FRAME_INTERVAL_US
             t_cam_us = t_lidar_us - CAMERA_LEAD_US
-            poses, tes, truth = frame_obs(i, (t_cam_us - T0_US - s * 60_000_000) / 1e6, (t_lidar_us - T0_US - s * 60_000_000) / 1e6, elems, drop)
+            poses, tes, truth = frame_obs(
+                i, (t_cam_us - T0_US - s * 60_000_000) / 1e6, (t_lidar_us - T0_US - s * 60_000_000) / 1e6, elems, drop
+            )
             token = _token(seed, "sample", s, i)
-            sc["frames"].append({"token": token, "t_lidar_us": t_lidar_us, "t_cam_us": t_cam_us, "tes": tes, "truth": truth,
-                                 "image_path": f"samples/{CAMERA}/{sc['log']}__{CAMERA}__{t_cam_us}.jpg",
-                                 "lidar_path": f"samples/{LIDAR}/{sc['log']}__{LIDAR}__{t_lidar_us}.pcd.bin",
-                                 "no_pose": s == 0 and no_pose_frame == i, **poses})
+            sc["frames"].append(
+                {
+                    "token": token,
+                    "t_lidar_us": t_lidar_us,
+                    "t_cam_us": t_cam_us,
+                    "tes": tes,
+                    "truth": truth,
+                    "image_path": f"samples/{CAMERA}/{sc['log']}__{CAMERA}__{t_cam_us}.jpg",
+                    "lidar_path": f"samples/{LIDAR}/{sc['log']}__{LIDAR}__{t_lidar_us}.pcd.bin",
+                    "no_pose": s == 0 and no_pose_frame == i,
+                    **poses,
+                }
+            )
         scenes.append(sc)
 
     dataroot = out_dir / "nuscenes"
@@ -261,31 +377,70 @@ def synth_log(out_dir: Path, *, seed: int = 0, frames: int = 24, speed_mps: floa
     for sc in scenes:
         for f in sc["frames"]:
             pose = None if f["no_pose"] else tuple(float(x) for x in f["world_SE3_ego_cam"].matrix.reshape(-1))
-            records.append(FrameRecord(
-                dataset="nuscenes", log=sc["log"], scene=sc["name"], scene_token=sc["token"], frame_token=f["token"],
-                timestamp_us=f["t_lidar_us"], status="ok", error=None,
-                cameras=(CameraRef(CAMERA, f["image_path"], f["t_cam_us"]),), lidar_path=f["lidar_path"],
-                lidar_timestamp_us=f["t_lidar_us"], world_SE3_ego=pose, num_tes=len(f["tes"]), tes=tuple(f["tes"])))
+            records.append(
+                FrameRecord(
+                    dataset="nuscenes",
+                    log=sc["log"],
+                    scene=sc["name"],
+                    scene_token=sc["token"],
+                    frame_token=f["token"],
+                    timestamp_us=f["t_lidar_us"],
+                    status="ok",
+                    error=None,
+                    cameras=(CameraRef(CAMERA, f["image_path"], f["t_cam_us"]),),
+                    lidar_path=f["lidar_path"],
+                    lidar_timestamp_us=f["t_lidar_us"],
+                    world_SE3_ego=pose,
+                    num_tes=len(f["tes"]),
+                    tes=tuple(f["tes"]),
+                )
+            )
             for t in f["truth"]:
-                truth_rows.append({"frame_token": f["token"], "scene_token": sc["token"], "frame_index": sc["frames"].index(f), **t})
+                truth_rows.append(
+                    {"frame_token": f["token"], "scene_token": sc["token"], "frame_index": sc["frames"].index(f), **t}
+                )
     run_dir = out_dir / "run"
-    config = {"dataset": "nuscenes", "dataroot": str(dataroot), "version": None, "cameras": [CAMERA], "scenes": None,
-              "frames_per_shard": frames_per_shard, "box_source": "synthetic"}
+    config = {
+        "dataset": "nuscenes",
+        "dataroot": str(dataroot),
+        "version": None,
+        "cameras": [CAMERA],
+        "scenes": None,
+        "frames_per_shard": frames_per_shard,
+        "box_source": "synthetic",
+    }
     config_hash = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
     paths = []
     for index, start in enumerate(range(0, len(records), frames_per_shard)):
-        chunk = records[start:start + frames_per_shard]
+        chunk = records[start : start + frames_per_shard]
         digest = hashlib.sha1((config_hash + "\n" + "\n".join(r.frame_token for r in chunk)).encode()).hexdigest()[:10]
         shard_id = f"nuscenes-{index:05d}-{digest}"
-        paths.append(write_records(run_dir / "shards" / f"{shard_id}.parquet", chunk, FRAME_SCHEMA, config_hash, shard_id,
-                                   {"config": config}))
+        paths.append(
+            write_records(
+                run_dir / "shards" / f"{shard_id}.parquet", chunk, FRAME_SCHEMA, config_hash, shard_id, {"config": config}
+            )
+        )
     (run_dir / "config.json").write_text(json.dumps({"config_hash": config_hash, "config": config}, indent=2) + "\n")
     (run_dir / "run.json").write_text(json.dumps({"config_hash": config_hash, "frames_planned": len(records)}, indent=2) + "\n")
     vec3 = pa.list_(pa.field("item", pa.float64(), nullable=False), 3)
-    schema = pa.schema([("frame_token", pa.string()), ("scene_token", pa.string()), ("frame_index", pa.int64()),
-                        ("te_id", pa.string()), ("element_id", pa.int64()), ("class_id", pa.int64()), ("true_class_id", pa.int64()),
-                        ("kind", pa.string()), ("center_world_m", vec3), ("center_ego_m", vec3), ("center_cam_m", vec3),
-                        ("depth_m", pa.float64()), ("range_m", pa.float64()), ("depth_source", pa.string())])
+    schema = pa.schema(
+        [
+            ("frame_token", pa.string()),
+            ("scene_token", pa.string()),
+            ("frame_index", pa.int64()),
+            ("te_id", pa.string()),
+            ("element_id", pa.int64()),
+            ("class_id", pa.int64()),
+            ("true_class_id", pa.int64()),
+            ("kind", pa.string()),
+            ("center_world_m", vec3),
+            ("center_ego_m", vec3),
+            ("center_cam_m", vec3),
+            ("depth_m", pa.float64()),
+            ("range_m", pa.float64()),
+            ("depth_source", pa.string()),
+        ]
+    )
     truth_path = out_dir / "truth.parquet"
     pq.write_table(pa.Table.from_pylist(truth_rows, schema=schema), truth_path)
     return SynthLog(out_dir, run_dir, dataroot, truth_path, len(records), len(truth_rows), tuple(paths))

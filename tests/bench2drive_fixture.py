@@ -52,9 +52,11 @@ def carla_matrix(location, rotation_pyr_deg) -> np.ndarray:
     pitch, roll, yaw = (math.radians(v) for v in rotation_pyr_deg)
     cy, sy, cp, sp, cr, sr = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
     m = np.eye(4)
-    m[:3, :3] = [[cp * cy, cy * sp * sr - sy * cr, -cy * sp * cr - sy * sr],
-                 [cp * sy, sy * sp * sr + cy * cr, -sy * sp * cr + cy * sr],
-                 [sp, -cp * sr, cp * cr]]
+    m[:3, :3] = [
+        [cp * cy, cy * sp * sr - sy * cr, -cy * sp * cr - sy * sr],
+        [cp * sy, sy * sp * sr + cy * cr, -sy * sp * cr + cy * sr],
+        [sp, -cp * sr, cp * cr],
+    ]
     m[:3, 3] = location
     return m
 
@@ -75,30 +77,83 @@ def _frame(index: int) -> dict:
     def world(p_ego0):
         return (world_T_ego0 @ np.array([*p_ego0, 1.0]))[:3]
 
-    boxes = [{"class": "ego_vehicle", "id": "1", "type_id": "vehicle.lincoln.mkz_2020", "location": list(world_T_ego[:3, 3]),
-              "rotation": [0.0, 0.0, EGO_YAW_DEG], "center": list(world_T_ego[:3, 3] + [0, 0, 0.7]), "extent": [2.4, 1.0, 0.75],
-              "world2ego": np.linalg.inv(world_T_ego).tolist(), "road_id": 12, "section_id": 0, "lane_id": -1}]
+    boxes = [
+        {
+            "class": "ego_vehicle",
+            "id": "1",
+            "type_id": "vehicle.lincoln.mkz_2020",
+            "location": list(world_T_ego[:3, 3]),
+            "rotation": [0.0, 0.0, EGO_YAW_DEG],
+            "center": list(world_T_ego[:3, 3] + [0, 0, 0.7]),
+            "extent": [2.4, 1.0, 0.75],
+            "world2ego": np.linalg.inv(world_T_ego).tolist(),
+            "road_id": 12,
+            "section_id": 0,
+            "lane_id": -1,
+        }
+    ]
     for te_id, (p, state, affects, facing) in LIGHTS.items():
         loc = world(p)
         trig_ego0 = (p[0] - 12.0, p[1], 0.0) if facing else (p[0] + 12.0, p[1], 0.0)
-        boxes.append({"class": "traffic_light", "id": te_id, "type_id": "traffic.traffic_light", "location": list(loc),
-                      "rotation": [0.0, 0.0, EGO_YAW_DEG + 180.0], "center": list(loc), "extent": LIGHT_HALF_SIZE, "state": state,
-                      "affects_ego": affects, "distance": float(np.linalg.norm(p[:2])),
-                      "trigger_volume_location": list(world(trig_ego0)), "trigger_volume_rotation": [0.0, 0.0, EGO_YAW_DEG],
-                      "trigger_volume_extent": [2.0, 1.5, 2.0], "road_id": 12, "lane_id": -1, "section_id": 0})
+        boxes.append(
+            {
+                "class": "traffic_light",
+                "id": te_id,
+                "type_id": "traffic.traffic_light",
+                "location": list(loc),
+                "rotation": [0.0, 0.0, EGO_YAW_DEG + 180.0],
+                "center": list(loc),
+                "extent": LIGHT_HALF_SIZE,
+                "state": state,
+                "affects_ego": affects,
+                "distance": float(np.linalg.norm(p[:2])),
+                "trigger_volume_location": list(world(trig_ego0)),
+                "trigger_volume_rotation": [0.0, 0.0, EGO_YAW_DEG],
+                "trigger_volume_extent": [2.0, 1.5, 2.0],
+                "road_id": 12,
+                "lane_id": -1,
+                "section_id": 0,
+            }
+        )
     sid, sp = SIGN
-    boxes.append({"class": "traffic_sign", "id": sid, "type_id": "traffic.stop", "location": list(world(sp)),
-                  "rotation": [0.0, 0.0, EGO_YAW_DEG + 180.0], "center": list(world(sp)), "extent": [0.05, 0.4, 0.4],
-                  "affects_ego": True, "trigger_volume_location": list(world((sp[0] - 5, sp[1], 0.0))), "road_id": 12, "lane_id": -1})
+    boxes.append(
+        {
+            "class": "traffic_sign",
+            "id": sid,
+            "type_id": "traffic.stop",
+            "location": list(world(sp)),
+            "rotation": [0.0, 0.0, EGO_YAW_DEG + 180.0],
+            "center": list(world(sp)),
+            "extent": [0.05, 0.4, 0.4],
+            "affects_ego": True,
+            "trigger_volume_location": list(world((sp[0] - 5, sp[1], 0.0))),
+            "road_id": 12,
+            "lane_id": -1,
+        }
+    )
     return {
-        "x": float(world_T_ego[0, 3]), "y": float(world_T_ego[1, 3]), "theta": math.radians(EGO_YAW_DEG), "speed": 4.0,
+        "x": float(world_T_ego[0, 3]),
+        "y": float(world_T_ego[1, 3]),
+        "theta": math.radians(EGO_YAW_DEG),
+        "speed": 4.0,
         "bounding_boxes": boxes,
         "sensors": {
-            "CAM_FRONT": {"location": list((world_T_ego @ cam2ego)[:3, 3]), "rotation": [0.0, 0.0, EGO_YAW_DEG], "intrinsic": intrinsic(),
-                          "world2cam": world2cam.tolist(), "cam2ego": cam2ego.tolist(), "fov": FOV_DEG,
-                          "image_size_x": IMAGE_W, "image_size_y": IMAGE_H},
-            "LIDAR_TOP": {"location": list((world_T_ego @ lidar2ego)[:3, 3]), "rotation": [0.0, 0.0, EGO_YAW_DEG],
-                          "world2lidar": np.linalg.inv(world_T_ego @ lidar2ego).tolist(), "lidar2ego": lidar2ego.tolist()},
+            "CAM_FRONT": {
+                "location": list((world_T_ego @ cam2ego)[:3, 3]),
+                "rotation": [0.0, 0.0, EGO_YAW_DEG],
+                "intrinsic": intrinsic(),
+                "world2cam": world2cam.tolist(),
+                "cam2ego": cam2ego.tolist(),
+                "fov": FOV_DEG,
+                "image_size_x": IMAGE_W,
+                "image_size_y": IMAGE_H,
+            },
+            "LIDAR_TOP": {
+                "location": list((world_T_ego @ lidar2ego)[:3, 3]),
+                "rotation": [0.0, 0.0, EGO_YAW_DEG],
+                "world2lidar": np.linalg.inv(world_T_ego @ lidar2ego).tolist(),
+                "lidar2ego": lidar2ego.tolist(),
+            },
         },
     }
 

@@ -69,8 +69,17 @@ def sample_config(sample: Path, out: Path, frames_per_shard: int, **over):
     """The RunConfig that labels a generated sample (its nuscenes/ and openlanev2/) into ``out``, no progress bar."""
     from te_label.pipeline import load_config
 
-    return load_config(None, {"out": str(out), "dataroot": str(sample / "nuscenes"), "openlanev2": str(sample / "openlanev2"),
-                              "frames_per_shard": frames_per_shard, "progress": False, **over})
+    return load_config(
+        None,
+        {
+            "out": str(out),
+            "dataroot": str(sample / "nuscenes"),
+            "openlanev2": str(sample / "openlanev2"),
+            "frames_per_shard": frames_per_shard,
+            "progress": False,
+            **over,
+        },
+    )
 
 
 def shard_tables(out: Path) -> dict:

@@ -18,7 +18,20 @@ def labelled_sample20(sample20: Path, tmp_path_factory) -> Path:
     key = str(sample20)
     if key not in _RUNS:
         out = tmp_path_factory.mktemp("consume_run") / "run"
-        run_cli("run", "--pipeline", "pipelines/nuscenes.yaml", "--dataroot", sample20 / "nuscenes",
-                "--openlanev2", sample20 / "openlanev2", "--out", out, "--frames-per-shard", "8", "--no-progress", check=True)
+        run_cli(
+            "run",
+            "--pipeline",
+            "pipelines/nuscenes.yaml",
+            "--dataroot",
+            sample20 / "nuscenes",
+            "--openlanev2",
+            sample20 / "openlanev2",
+            "--out",
+            out,
+            "--frames-per-shard",
+            "8",
+            "--no-progress",
+            check=True,
+        )
         _RUNS[key] = out
     return _RUNS[key]

@@ -64,17 +64,27 @@ def _rot_z(yaw: float) -> np.ndarray:
 
 def _quat_to_rot(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q / np.linalg.norm(q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def camera_poses() -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """(R_ego_cam, t_ego_cam) of the eight cameras (yaw of each about ego z)."""
-    yaws = {"CAM_F0": 0.0, "CAM_L0": 0.96, "CAM_L1": 1.92, "CAM_L2": 2.6, "CAM_R0": -0.96, "CAM_R1": -1.92,
-            "CAM_R2": -2.6, "CAM_B0": np.pi}
+    yaws = {
+        "CAM_F0": 0.0,
+        "CAM_L0": 0.96,
+        "CAM_L1": 1.92,
+        "CAM_L2": 2.6,
+        "CAM_R0": -0.96,
+        "CAM_R1": -1.92,
+        "CAM_R2": -2.6,
+        "CAM_B0": np.pi,
+    }
     out = {}
     for name, yaw in yaws.items():
         r = _rot_z(yaw) @ R_EGO_CAM_FORWARD
@@ -106,15 +116,39 @@ class NavsimFixture:
             if f.log == list(LOGS)[1] and f.index == LOGS[f.log] - 1:
                 continue
             if not (f.has_light or f.has_sign):
-                rows.append({"frame_token": f.token, "camera": "CAM_F0", "x_min": None, "y_min": None, "x_max": None, "y_max": None})
+                rows.append(
+                    {"frame_token": f.token, "camera": "CAM_F0", "x_min": None, "y_min": None, "x_max": None, "y_max": None}
+                )
             if f.has_light:
                 x0, y0, x1, y1 = LIGHT_BOX
-                rows.append({"frame_token": f.token, "camera": "CAM_F0", "x_min": x0, "y_min": y0, "x_max": x1, "y_max": y1,
-                             "class_id": 1, "score": 0.9, "te_id": f"{f.token}-light"})
+                rows.append(
+                    {
+                        "frame_token": f.token,
+                        "camera": "CAM_F0",
+                        "x_min": x0,
+                        "y_min": y0,
+                        "x_max": x1,
+                        "y_max": y1,
+                        "class_id": 1,
+                        "score": 0.9,
+                        "te_id": f"{f.token}-light",
+                    }
+                )
             if f.has_sign:
                 x0, y0, x1, y1 = SIGN_BOX
-                rows.append({"frame_token": f.token, "camera": "CAM_F0", "x_min": x0, "y_min": y0, "x_max": x1, "y_max": y1,
-                             "class_name": "turn_left", "score": 0.8, "te_id": f"{f.token}-sign"})
+                rows.append(
+                    {
+                        "frame_token": f.token,
+                        "camera": "CAM_F0",
+                        "x_min": x0,
+                        "y_min": y0,
+                        "x_max": x1,
+                        "y_max": y1,
+                        "class_name": "turn_left",
+                        "score": 0.8,
+                        "te_id": f"{f.token}-sign",
+                    }
+                )
         return rows
 
     def write_boxes(self, path: Path) -> Path:
@@ -129,8 +163,9 @@ def _cloud(rng: np.random.Generator, has_light: bool) -> np.ndarray:
     parts = [ground, wall]
     if has_light:
         # a 0.3 x 0.8 m patch on the housing's face: camera z = 20 exactly, i.e. ego x = 21.5
-        face = np.column_stack([np.full(40, LIGHT_EGO[0]), LIGHT_EGO[1] + rng.uniform(-0.1, 0.1, 40),
-                                LIGHT_EGO[2] + rng.uniform(-0.3, 0.3, 40)])
+        face = np.column_stack(
+            [np.full(40, LIGHT_EGO[0]), LIGHT_EGO[1] + rng.uniform(-0.1, 0.1, 40), LIGHT_EGO[2] + rng.uniform(-0.3, 0.3, 40)]
+        )
         parts.append(face)
     xyz = np.concatenate(parts).astype(np.float32)
     n = len(xyz)
@@ -183,8 +218,13 @@ def write_navsim_fixture(root: Path, seed: int = 0) -> NavsimFixture:
                 s2l_t = r_ego_lidar.T @ (t_ego_cam - LIDAR2EGO_T)
                 rel = f"{log}/{cam}/{token}.jpg"
                 _image(root / "sensor_blobs" / SPLIT / rel, log_i * 10 + i, cam == "CAM_F0" and has_light)
-                cams[cam] = {"data_path": rel, "sensor2lidar_rotation": s2l_r, "sensor2lidar_translation": s2l_t,
-                             "cam_intrinsic": K.copy(), "distortion": np.array([-0.356, 0.172, -0.00213, 0.000464, -0.0509])}
+                cams[cam] = {
+                    "data_path": rel,
+                    "sensor2lidar_rotation": s2l_r,
+                    "sensor2lidar_translation": s2l_t,
+                    "cam_intrinsic": K.copy(),
+                    "distortion": np.array([-0.356, 0.172, -0.00213, 0.000464, -0.0509]),
+                }
             lidar_rel = f"{log}/MergedPointCloud/{token}.pcd"
             pcd_path = root / "sensor_blobs" / SPLIT / lidar_rel
             pcd_path.parent.mkdir(parents=True, exist_ok=True)
@@ -192,42 +232,44 @@ def write_navsim_fixture(root: Path, seed: int = 0) -> NavsimFixture:
             PointCloud.from_points(cloud, ("x", "y", "z", "intensity", "ring", "lidar_id"), (np.float32,) * 6).save(pcd_path)
             lights = [(int(1000 + 17 * i + log_i), bool(i % 2 == 0)), (int(2000 + i), False)]
             lights_by_token[token] = lights
-            frame_dicts.append({
-                "token": token,
-                "frame_idx": i,
-                "timestamp": ts,
-                "log_name": log,
-                "log_token": _tok(seed, log, "log"),
-                "scene_name": f"{log}-scene-0",
-                "scene_token": scene_token,
-                "map_location": "us-nv-las-vegas-strip",
-                "roadblock_ids": ["16124", "16125"],
-                "vehicle_name": "veh-35",
-                "can_bus": np.zeros(18),
-                "lidar_path": lidar_rel,
-                "lidar2ego_translation": LIDAR2EGO_T.copy(),
-                "lidar2ego_rotation": LIDAR2EGO_Q_WXYZ.copy(),
-                "ego2global_translation": ego2global_t,
-                "ego2global_rotation": ego2global_q,
-                "ego_dynamic_state": [4.0, 0.0, 0.1, 0.0],
-                "traffic_lights": lights,
-                "driving_command": np.array([0, 1, 0, 0]),
-                "cams": cams,
-                "sample_prev": None if i == 0 else _tok(seed, log, i - 1),
-                "sample_next": None if i == n - 1 else _tok(seed, log, i + 1),
-                "ego2global": ego2global,
-                "lidar2ego": lidar2ego.copy(),
-                "lidar2global": ego2global @ lidar2ego,
-                "anns": {
-                    "gt_boxes": rng.normal(size=(3, 7)),
-                    "gt_names": np.array(["vehicle", "pedestrian", "traffic_cone"]),
-                    "gt_velocity_3d": np.zeros((3, 3)),
-                    "instance_tokens": [_tok(seed, log, i, "inst", k) for k in range(3)],
-                    "track_tokens": [_tok(seed, log, "track", k) for k in range(3)],
-                },
-                "occ_gt_final_path": None,
-                "flow_gt_final_path": None,
-            })
+            frame_dicts.append(
+                {
+                    "token": token,
+                    "frame_idx": i,
+                    "timestamp": ts,
+                    "log_name": log,
+                    "log_token": _tok(seed, log, "log"),
+                    "scene_name": f"{log}-scene-0",
+                    "scene_token": scene_token,
+                    "map_location": "us-nv-las-vegas-strip",
+                    "roadblock_ids": ["16124", "16125"],
+                    "vehicle_name": "veh-35",
+                    "can_bus": np.zeros(18),
+                    "lidar_path": lidar_rel,
+                    "lidar2ego_translation": LIDAR2EGO_T.copy(),
+                    "lidar2ego_rotation": LIDAR2EGO_Q_WXYZ.copy(),
+                    "ego2global_translation": ego2global_t,
+                    "ego2global_rotation": ego2global_q,
+                    "ego_dynamic_state": [4.0, 0.0, 0.1, 0.0],
+                    "traffic_lights": lights,
+                    "driving_command": np.array([0, 1, 0, 0]),
+                    "cams": cams,
+                    "sample_prev": None if i == 0 else _tok(seed, log, i - 1),
+                    "sample_next": None if i == n - 1 else _tok(seed, log, i + 1),
+                    "ego2global": ego2global,
+                    "lidar2ego": lidar2ego.copy(),
+                    "lidar2global": ego2global @ lidar2ego,
+                    "anns": {
+                        "gt_boxes": rng.normal(size=(3, 7)),
+                        "gt_names": np.array(["vehicle", "pedestrian", "traffic_cone"]),
+                        "gt_velocity_3d": np.zeros((3, 3)),
+                        "instance_tokens": [_tok(seed, log, i, "inst", k) for k in range(3)],
+                        "track_tokens": [_tok(seed, log, "track", k) for k in range(3)],
+                    },
+                    "occ_gt_final_path": None,
+                    "flow_gt_final_path": None,
+                }
+            )
             frames_out.append(FixtureFrame(log, token, i, has_light, has_sign))
         pkl = root / "navsim_logs" / SPLIT / f"{log}.pkl"
         pkl.parent.mkdir(parents=True, exist_ok=True)

@@ -17,15 +17,29 @@ def _obs(index, origin, depth_along_m=None, lidar=False, sigma_perp_m=0.02, mono
     d = (TARGET - origin) / true_range
     if ray_offset_m:
         side = np.cross(d, [0.0, 0.0, 1.0])
-        d = (TARGET + ray_offset_m * side / np.linalg.norm(side) - origin)
+        d = TARGET + ray_offset_m * side / np.linalg.norm(side) - origin
         d /= np.linalg.norm(d)
     rng = depth_along_m if depth_along_m is not None else true_range
     p = origin + d * rng
     sigma_mono = mono_rel * rng
     return Observation(
-        index=index, step=index, frame_index=index, te_index=0, time_s=0.5 * index, kind="traffic_light", class_id=1,
-        te_id="0", p_world=p, p_mono_world=p, origin_world=origin, dir_world=d, range_m=rng, is_lidar=lidar,
-        sigma_perp_m=sigma_perp_m, sigma_along_m=0.05 if lidar else sigma_mono, sigma_mono_m=sigma_mono,
+        index=index,
+        step=index,
+        frame_index=index,
+        te_index=0,
+        time_s=0.5 * index,
+        kind="traffic_light",
+        class_id=1,
+        te_id="0",
+        p_world=p,
+        p_mono_world=p,
+        origin_world=origin,
+        dir_world=d,
+        range_m=rng,
+        is_lidar=lidar,
+        sigma_perp_m=sigma_perp_m,
+        sigma_along_m=0.05 if lidar else sigma_mono,
+        sigma_mono_m=sigma_mono,
         sigma_assoc_along_m=max(0.3 * rng, sigma_mono),
     )
 
@@ -52,8 +66,10 @@ def test_triangulation_beats_biased_monocular_depths():
 
 def test_a_degenerate_baseline_is_mono_fused_not_triangulated():
     origin = np.array([30.0, 0.0, 1.5])
-    obs = [_obs(k, origin + [0.01 * k, 0, 0], depth_along_m=np.linalg.norm(TARGET - origin) * f)
-           for k, f in enumerate([0.9, 1.1, 1.05, 0.95])]
+    obs = [
+        _obs(k, origin + [0.01 * k, 0, 0], depth_along_m=np.linalg.norm(TARGET - origin) * f)
+        for k, f in enumerate([0.9, 1.1, 1.05, 0.95])
+    ]
     e = estimate_track(obs, CFG)
     assert e.method == METHOD_MONO
     assert e.baseline_m < CFG.min_baseline_m
@@ -63,10 +79,12 @@ def test_a_degenerate_baseline_is_mono_fused_not_triangulated():
 
 
 def test_lidar_fusion_rejects_a_wrong_surface_and_ignores_mono():
-    obs = [_obs(0, [70, 0, 1.5], depth_along_m=35.0),  # mono, far off
-           _obs(1, [75, 0, 1.5], lidar=True),
-           _obs(2, [78, 0, 1.5], lidar=True),
-           _obs(3, [80, 0, 1.5], depth_along_m=np.linalg.norm(TARGET - [80, 0, 1.5]) + 5.0, lidar=True)]  # building behind
+    obs = [
+        _obs(0, [70, 0, 1.5], depth_along_m=35.0),  # mono, far off
+        _obs(1, [75, 0, 1.5], lidar=True),
+        _obs(2, [78, 0, 1.5], lidar=True),
+        _obs(3, [80, 0, 1.5], depth_along_m=np.linalg.norm(TARGET - [80, 0, 1.5]) + 5.0, lidar=True),
+    ]  # building behind
     e = estimate_track(obs, CFG)
     assert e.method == METHOD_LIDAR
     assert set(e.supporting) == {1, 2} and e.outliers == (3,)

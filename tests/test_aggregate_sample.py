@@ -4,8 +4,8 @@ import json
 
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import run_cli
+
 from te_label.consumers.evaluation.aggregate import evaluate_aggregate
 from te_label.io.shards.reader import shard_files
 
@@ -13,8 +13,22 @@ from te_label.io.shards.reader import shard_files
 @pytest.fixture(scope="module")
 def sample_run(sample20, tmp_path_factory):
     out = tmp_path_factory.mktemp("agg") / "run"
-    run_cli("run", "--pipeline", "pipelines/nuscenes.yaml", "--dataroot", sample20 / "nuscenes",
-            "--openlanev2", sample20 / "openlanev2", "--out", out, "--frames-per-shard", "8", "--no-progress", "--no-aggregate", check=True)
+    run_cli(
+        "run",
+        "--pipeline",
+        "pipelines/nuscenes.yaml",
+        "--dataroot",
+        sample20 / "nuscenes",
+        "--openlanev2",
+        sample20 / "openlanev2",
+        "--out",
+        out,
+        "--frames-per-shard",
+        "8",
+        "--no-progress",
+        "--no-aggregate",
+        check=True,
+    )
     proc = run_cli("aggregate", out, check=True)
     return out, proc
 
@@ -73,4 +87,6 @@ def test_eval_3d_shows_the_aggregated_errors_beside_the_single_frame_ones(sample
     report = json.loads((tmp_path / "e.json").read_text())
     from te_label.consumers.evaluation.aggregate import evaluate_aggregate
 
-    assert report["matched"] > 0 and report["aggregated"] == json.loads(json.dumps(evaluate_aggregate(out, sample20 / "truth.parquet")))
+    assert report["matched"] > 0 and report["aggregated"] == json.loads(
+        json.dumps(evaluate_aggregate(out, sample20 / "truth.parquet"))
+    )

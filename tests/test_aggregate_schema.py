@@ -5,6 +5,9 @@ from pathlib import Path
 
 import pyarrow as pa
 
+from te_label.foundation.records.arrow import from_row, schema_of, to_row
+from te_label.io.shards.reader import read_shard_metadata
+from te_label.io.shards.writer import write_records
 from te_label.runs.aggregate.records import (
     AGGREGATE_SCHEMA,
     AGGREGATE_SCHEMA_FILE,
@@ -12,9 +15,6 @@ from te_label.runs.aggregate.records import (
     AggregateFrame,
     aggregate_schema_json,
 )
-from te_label.foundation.records.arrow import from_row, schema_of, to_row
-from te_label.io.shards.reader import read_shard_metadata
-from te_label.io.shards.writer import write_records
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -40,12 +40,33 @@ def test_schema_types_follow_the_records():
 
 def _frame():
     te = AggregatedTE(
-        te_id="0", camera="CAM_FRONT", class_id=1, kind="traffic_light", track_id=3, method="lidar-fused", fallback=None,
-        role="supporting", center_cam_m=(1.0, 2.0, 30.0), center_ego_m=(31.0, -1.0, 0.5), center_lidar_m=None,
-        agg_center_cam_m=(1.0, 2.0, 30.1), agg_center_ego_m=(31.1, -1.0, 0.5), agg_center_lidar_m=(1.0, 31.0, -0.2),
-        agg_center_world_m=(100.0, 200.0, 5.0), uncertainty_m=0.05, spread_m=0.02, residual_m=0.01, baseline_m=12.0,
-        parallax_deg=3.0, num_observations=7, num_supporting=3, num_lidar_supporting=3, raw_state="red",
-        smoothed_state="red", smoothed_class_id=1)
+        te_id="0",
+        camera="CAM_FRONT",
+        class_id=1,
+        kind="traffic_light",
+        track_id=3,
+        method="lidar-fused",
+        fallback=None,
+        role="supporting",
+        center_cam_m=(1.0, 2.0, 30.0),
+        center_ego_m=(31.0, -1.0, 0.5),
+        center_lidar_m=None,
+        agg_center_cam_m=(1.0, 2.0, 30.1),
+        agg_center_ego_m=(31.1, -1.0, 0.5),
+        agg_center_lidar_m=(1.0, 31.0, -0.2),
+        agg_center_world_m=(100.0, 200.0, 5.0),
+        uncertainty_m=0.05,
+        spread_m=0.02,
+        residual_m=0.01,
+        baseline_m=12.0,
+        parallax_deg=3.0,
+        num_observations=7,
+        num_supporting=3,
+        num_lidar_supporting=3,
+        raw_state="red",
+        smoothed_state="red",
+        smoothed_class_id=1,
+    )
     return AggregateFrame("f0", "nuscenes", "log", "scene-1", "st", 123, "ok", None, "adapter", 1, (te,))
 
 

@@ -20,7 +20,9 @@ def test_a_switch_confirmed_by_two_frames_is_kept():
     assert LightHMM().viterbi(obs, _times(len(obs))) == obs
 
 
-@pytest.mark.parametrize("run, flicker", [(RED, GREEN), (RED, YELLOW), (GREEN, RED), (GREEN, YELLOW), (RED, UNKNOWN), (GREEN, UNKNOWN)])
+@pytest.mark.parametrize(
+    "run, flicker", [(RED, GREEN), (RED, YELLOW), (GREEN, RED), (GREEN, YELLOW), (RED, UNKNOWN), (GREEN, UNKNOWN)]
+)
 def test_a_single_frame_flicker_inside_a_constant_run_is_corrected(run, flicker):
     obs = [run] * 6 + [flicker] + [run] * 6
     path = LightHMM().viterbi(obs, _times(len(obs)))

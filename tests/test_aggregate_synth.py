@@ -7,12 +7,12 @@ from dataclasses import replace
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
-from te_label.runs.aggregate import AGGREGATE_SCHEMA, aggregate_run
-from te_label.consumers.evaluation.aggregate import evaluate_aggregate
 from aggregate_synth import default_elements, synth_log
+
+from te_label.consumers.evaluation.aggregate import evaluate_aggregate
 from te_label.foundation.errors import OutputError
 from te_label.io.shards.reader import read_shard_metadata
+from te_label.runs.aggregate import AGGREGATE_SCHEMA, aggregate_run
 
 
 def _quiet(_msg):
@@ -62,7 +62,7 @@ def test_far_elements_are_placed_far_better_and_near_ones_no_worse(synth):
 def test_aggregated_centers_agree_across_frames(synth):
     log, _ = synth
     by_track = {}
-    for row, te, t in _joined(log):
+    for row, te, _t in _joined(log):
         if te["track_id"] is not None and row["fallback"] is None:
             by_track.setdefault(te["track_id"], []).append(te)
     for tid, tes in by_track.items():
@@ -71,7 +71,13 @@ def test_aggregated_centers_agree_across_frames(synth):
     # the camera, ego and LiDAR versions are the same point
     row, te, t = next((r, te, t) for r, te, t in _joined(log) if te["method"] == "lidar-fused")
     assert te["agg_center_cam_m"] is not None and te["agg_center_lidar_m"] is not None
-    assert abs(np.linalg.norm(te["agg_center_cam_m"]) - np.linalg.norm(np.subtract(te["agg_center_ego_m"], [1.70079, 0.01595, 1.51096]))) < 1e-6
+    assert (
+        abs(
+            np.linalg.norm(te["agg_center_cam_m"])
+            - np.linalg.norm(np.subtract(te["agg_center_ego_m"], [1.70079, 0.01595, 1.51096]))
+        )
+        < 1e-6
+    )
 
 
 def test_tracks_follow_the_elements_and_the_two_arm_lights_stay_apart(synth):
@@ -97,7 +103,9 @@ def test_light_states_switch_once_and_flickers_are_corrected(synth):
     seq = {}
     for row, te, t in _joined(log):
         if row["fallback"] is None and te["kind"] == "traffic_light":
-            seq.setdefault(t["element_id"], []).append((t["frame_index"], te["raw_state"], te["smoothed_state"], t["true_class_id"]))
+            seq.setdefault(t["element_id"], []).append(
+                (t["frame_index"], te["raw_state"], te["smoothed_state"], t["true_class_id"])
+            )
     names = {0: "unknown", 1: "red", 2: "green", 3: "yellow"}
     for eid, items in seq.items():
         items.sort()
@@ -134,16 +142,25 @@ def test_output_files_mirror_the_frames_shards(synth):
     for shard in log.shard_paths:
         out = log.run_dir / "aggregate" / shard.name
         assert pq.read_schema(out).remove_metadata() == AGGREGATE_SCHEMA
-        assert pq.read_table(out, columns=["frame_token"]).column(0).to_pylist() == \
-            pq.read_table(shard, columns=["frame_token"]).column(0).to_pylist()
+        assert (
+            pq.read_table(out, columns=["frame_token"]).column(0).to_pylist()
+            == pq.read_table(shard, columns=["frame_token"]).column(0).to_pylist()
+        )
         meta, src = read_shard_metadata(out), read_shard_metadata(shard)
         assert meta["config_hash"] == src["config_hash"] and meta["shard_id"] == src["shard_id"]
         assert meta["schema_version"] == "1" and meta["aggregate_hash"] == summary["aggregate_hash"]
         assert json.loads(meta["aggregate"])["gate_chi2"] > 0
     assert json.loads((log.run_dir / "aggregate.json").read_text())["tracks"] == summary["tracks"]
     # the main scene straddles the three files and keeps its track ids across them
-    tids = [{te["track_id"] for r in pq.read_table(log.run_dir / "aggregate" / p.name).to_pylist() for te in r["tes"]
-             if r["scene"] == "scene-0001" and te["track_id"] is not None} for p in log.shard_paths]
+    tids = [
+        {
+            te["track_id"]
+            for r in pq.read_table(log.run_dir / "aggregate" / p.name).to_pylist()
+            for te in r["tes"]
+            if r["scene"] == "scene-0001" and te["track_id"] is not None
+        }
+        for p in log.shard_paths
+    ]
     assert tids[0] & tids[1] and tids[1] & tids[2]
 
 

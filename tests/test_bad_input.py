@@ -5,17 +5,25 @@ import shutil
 
 import numpy as np
 import pytest
-
 from conftest import run_cli
+
 from te_label.io.datasets.nuscenes import NuScenesAdapter
+from te_label.io.shards.reader import read_table
 from te_label.pipeline import load_config
 from te_label.runs.job import run_job
-from te_label.io.shards.reader import read_table
 
 
 def _run(sample, out, **over):
-    cfg = load_config(None, {"out": str(out), "dataroot": str(sample / "nuscenes"), "openlanev2": str(sample / "openlanev2"),
-                             "progress": False, **over})
+    cfg = load_config(
+        None,
+        {
+            "out": str(out),
+            "dataroot": str(sample / "nuscenes"),
+            "openlanev2": str(sample / "openlanev2"),
+            "progress": False,
+            **over,
+        },
+    )
     summary = run_job(cfg, log=lambda m: None)
     return summary, {r["frame_token"]: r for r in read_table(out).to_pylist()}
 
@@ -151,12 +159,29 @@ def test_bad_boxes(sample6_copy, tmp_path, points, attribute, needle):
 def test_strict_fails_with_exit_code(sample6_copy, tmp_path):
     f = _victim(sample6_copy)
     f.lidar.path.unlink()
-    proc = run_cli("run", "--dataroot", sample6_copy / "nuscenes", "--openlanev2", sample6_copy / "openlanev2",
-                   "--out", tmp_path / "o", "--strict", "--no-progress")
+    proc = run_cli(
+        "run",
+        "--dataroot",
+        sample6_copy / "nuscenes",
+        "--openlanev2",
+        sample6_copy / "openlanev2",
+        "--out",
+        tmp_path / "o",
+        "--strict",
+        "--no-progress",
+    )
     assert proc.returncode == 5, proc.stderr
     assert f.key.frame_token in proc.stderr and "LiDAR file is missing" in proc.stderr
-    proc = run_cli("run", "--dataroot", sample6_copy / "nuscenes", "--openlanev2", sample6_copy / "openlanev2",
-                   "--out", tmp_path / "o2", "--no-progress")
+    proc = run_cli(
+        "run",
+        "--dataroot",
+        sample6_copy / "nuscenes",
+        "--openlanev2",
+        sample6_copy / "openlanev2",
+        "--out",
+        tmp_path / "o2",
+        "--no-progress",
+    )
     assert proc.returncode == 0 and "errors (1)" in proc.stdout
 
 
@@ -175,5 +200,15 @@ def test_dataroot_that_is_not_nuscenes(tmp_path, sample6):
 def test_bad_config_exit_code(tmp_path, sample6):
     p = tmp_path / "p.yaml"
     p.write_text("fusion: {tolerence_rel: 0.3}\n")
-    proc = run_cli("run", "--pipeline", p, "--dataroot", sample6 / "nuscenes", "--openlanev2", sample6 / "openlanev2", "--out", tmp_path / "o")
+    proc = run_cli(
+        "run",
+        "--pipeline",
+        p,
+        "--dataroot",
+        sample6 / "nuscenes",
+        "--openlanev2",
+        sample6 / "openlanev2",
+        "--out",
+        tmp_path / "o",
+    )
     assert proc.returncode == 2 and "tolerence_rel" in proc.stderr

@@ -7,9 +7,11 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from bench2drive_fixture import GOLDEN_PIXEL_101, LIGHTS, ROUTE, write_route
 from conftest import run_cli
+
+from te_label.foundation.errors import DatasetError, FrameError
+from te_label.foundation.records import te_class
 from te_label.io.datasets import open_adapter
 from te_label.io.datasets.bench2drive import (
     LIGHT_STATE_CLASS,
@@ -18,8 +20,6 @@ from te_label.io.datasets.bench2drive import (
     light_state,
     project_native,
 )
-from te_label.foundation.errors import DatasetError, FrameError
-from te_label.foundation.records import te_class
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +53,9 @@ def test_golden_light_projects_onto_its_pixel(frames):
     # CARLA ego (20 ahead, 3 right, 5 up) is (20, -3, 5) in the right-handed ego frame (y left)
     np.testing.assert_allclose(te.center_ego_m, (20.0, -3.0, 5.0), atol=1e-9)
     view = f0.camera("CAM_FRONT")
-    p_cam = view.camera.ego_SE3_cam.inverse().transform_points(view.world_SE3_ego.inverse().transform_points(np.array(te.center_world_m)))
+    p_cam = view.camera.ego_SE3_cam.inverse().transform_points(
+        view.world_SE3_ego.inverse().transform_points(np.array(te.center_world_m))
+    )
     np.testing.assert_allclose(p_cam, (3.0, -3.4, 19.2), atol=1e-9)  # OpenCV: right, down, forward
     uv, _ = view.camera.project_cam(p_cam[None, :])
     np.testing.assert_allclose(uv[0], GOLDEN_PIXEL_101, atol=1e-3)
@@ -77,7 +79,12 @@ def test_light_states_map_to_the_13_classes(frames):
     with pytest.raises(ValueError):
         light_state(7)
     assert {s: te_class(c).name for s, c in LIGHT_STATE_CLASS.items()} == {
-        "red": "red", "yellow": "yellow", "green": "green", "off": "unknown", "unknown": "unknown"}
+        "red": "red",
+        "yellow": "yellow",
+        "green": "green",
+        "off": "unknown",
+        "unknown": "unknown",
+    }
     _, fs = frames
     tes = {t.te_id: t for t in fs[0].metadata["bench2drive.traffic_elements"]}
     assert {k: tes[k].class_id for k in LIGHTS} == {"101": 1, "102": 2, "103": 3, "104": 0}
@@ -136,13 +143,22 @@ def test_native_boxes_lift_and_evaluate_against_native_truth(b2d_root, tmp_path)
     assert t0["depth_m"] == pytest.approx(19.2) and t0["state"] == "red" and t0["affects_ego"]
 
     from te_label.consumers.evaluation.lift3d import evaluate
+    from te_label.io.shards.reader import read_table
     from te_label.pipeline import load_config
     from te_label.runs.job import run_job
-    from te_label.io.shards.reader import read_table
 
     out = tmp_path / "run"
-    cfg = load_config(None, {"out": str(out), "dataset": "bench2drive", "dataroot": str(b2d_root), "boxes": str(boxes / "boxes.jsonl"),
-                             "stages": ["lift", "topo"], "progress": False})
+    cfg = load_config(
+        None,
+        {
+            "out": str(out),
+            "dataset": "bench2drive",
+            "dataroot": str(b2d_root),
+            "boxes": str(boxes / "boxes.jsonl"),
+            "stages": ["lift", "topo"],
+            "progress": False,
+        },
+    )
     run_job(cfg, log=lambda m: None)
     rows = read_table(out).to_pylist()
     assert [r["num_tes"] for r in rows] == [2, 2]

@@ -4,9 +4,8 @@ import json
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-import pytest
-
 from conftest import run_cli
+
 from te_label.io.shards.reader import read_table
 
 
@@ -16,11 +15,34 @@ def _truth_rows(sample):
 
 def test_boxes_jsonl_equals_openlanev2_source(sample6, tmp_path):
     truth = [t for t in _truth_rows(sample6) if t["in_openlanev2"]]
-    lines = [json.dumps({"frame_token": t["frame_token"], "camera": "CAM_FRONT", "x_min": t["x_min_px"], "y_min": t["y_min_px"],
-                         "x_max": t["x_max_px"], "y_max": t["y_max_px"], "class_id": t["class_id"], "score": 0.5, "te_id": t["te_id"]})
-             for t in truth]
+    lines = [
+        json.dumps(
+            {
+                "frame_token": t["frame_token"],
+                "camera": "CAM_FRONT",
+                "x_min": t["x_min_px"],
+                "y_min": t["y_min_px"],
+                "x_max": t["x_max_px"],
+                "y_max": t["y_max_px"],
+                "class_id": t["class_id"],
+                "score": 0.5,
+                "te_id": t["te_id"],
+            }
+        )
+        for t in truth
+    ]
     olv2 = tmp_path / "olv2"
-    run_cli("run", "--dataroot", sample6 / "nuscenes", "--openlanev2", sample6 / "openlanev2", "--out", olv2, "--no-progress", check=True)
+    run_cli(
+        "run",
+        "--dataroot",
+        sample6 / "nuscenes",
+        "--openlanev2",
+        sample6 / "openlanev2",
+        "--out",
+        olv2,
+        "--no-progress",
+        check=True,
+    )
     ok_frames = [r["frame_token"] for r in read_table(olv2).to_pylist() if r["status"] == "ok"]
     # annotated frames with no TE are declared with a null box
     for token in ok_frames:
@@ -43,12 +65,45 @@ def test_boxes_jsonl_equals_openlanev2_source(sample6, tmp_path):
 
 def test_boxes_parquet_with_class_names_and_errors(sample6, tmp_path):
     truth = [t for t in _truth_rows(sample6) if t["in_openlanev2"]]
-    names = ["unknown", "red", "green", "yellow", "go_straight", "turn_left", "turn_right", "no_left_turn",
-             "no_right_turn", "u_turn", "no_u_turn", "slight_left", "slight_right"]
-    rows = [{"frame_token": t["frame_token"], "camera": "CAM_FRONT", "x_min": float(t["x_min_px"]), "y_min": float(t["y_min_px"]),
-             "x_max": float(t["x_max_px"]), "y_max": float(t["y_max_px"]), "class_name": names[t["class_id"]]} for t in truth]
+    names = [
+        "unknown",
+        "red",
+        "green",
+        "yellow",
+        "go_straight",
+        "turn_left",
+        "turn_right",
+        "no_left_turn",
+        "no_right_turn",
+        "u_turn",
+        "no_u_turn",
+        "slight_left",
+        "slight_right",
+    ]
+    rows = [
+        {
+            "frame_token": t["frame_token"],
+            "camera": "CAM_FRONT",
+            "x_min": float(t["x_min_px"]),
+            "y_min": float(t["y_min_px"]),
+            "x_max": float(t["x_max_px"]),
+            "y_max": float(t["y_max_px"]),
+            "class_name": names[t["class_id"]],
+        }
+        for t in truth
+    ]
     bad_token = truth[0]["frame_token"]
-    rows.append({"frame_token": bad_token, "camera": "CAM_FRONT", "x_min": 1.0, "y_min": 1.0, "x_max": 5.0, "y_max": 9.0, "class_name": "purple"})
+    rows.append(
+        {
+            "frame_token": bad_token,
+            "camera": "CAM_FRONT",
+            "x_min": 1.0,
+            "y_min": 1.0,
+            "x_max": 5.0,
+            "y_max": 9.0,
+            "class_name": "purple",
+        }
+    )
     path = tmp_path / "b.parquet"
     pq.write_table(pa.Table.from_pylist(rows), path)
     out = tmp_path / "run"

@@ -5,12 +5,12 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import run_cli
 from consume_common import labelled_sample20
+
 from te_label.foundation.errors import OutputError
-from te_label.runs.corrupt import INJECTED_PREFIX, CorruptionSpec, CorruptionTable, corrupt_run, fit_rigid
 from te_label.io.shards.reader import read_shard_metadata, read_table, shard_files
+from te_label.runs.corrupt import INJECTED_PREFIX, CorruptionSpec, CorruptionTable, corrupt_run, fit_rigid
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +44,9 @@ def test_changed_fractions_match_the_severities(run_dir, tmp_path):
     src = _by_frame(run_dir)
     n = sum(r["num_tes"] for r in src.values())
     out = tmp_path / "c1"
-    proc = run_cli("corrupt", run_dir, out, "--drop", "0.25", "--false-positives", "0.2", "--depth-noise", "0.1", "--seed", "7",
-                   check=True)
+    proc = run_cli(
+        "corrupt", run_dir, out, "--drop", "0.25", "--false-positives", "0.2", "--depth-noise", "0.1", "--seed", "7", check=True
+    )
     got = _by_frame(out)
     assert got.keys() == src.keys()
     k_drop, k_fp = round(0.25 * n), round(0.2 * n)
@@ -151,6 +152,9 @@ def test_checked_in_corruption_schema_matches_the_record():
     from te_label.foundation.records.arrow import schema_of, schema_to_json
 
     path = Path(__file__).resolve().parents[1] / "schemas" / "corruption.v1.json"
-    expect = {"table": CorruptionTable.name, "schema_version": CorruptionTable.schema_version,
-              **schema_to_json(schema_of(CorruptionTable.record_type))}
+    expect = {
+        "table": CorruptionTable.name,
+        "schema_version": CorruptionTable.schema_version,
+        **schema_to_json(schema_of(CorruptionTable.record_type)),
+    }
     assert json.loads(path.read_text()) == expect, "the corruption record changed: rewrite schemas/corruption.v1.json"

@@ -5,10 +5,10 @@ from html.parser import HTMLParser
 
 import numpy as np
 import pytest
-from PIL import Image
-
 from conftest import run_cli
 from consume_common import labelled_sample20
+from PIL import Image
+
 from te_label.consumers.planner import bev_grid
 from te_label.consumers.render import CLASS_COLORS, FrameRenderer, frame_rows
 
@@ -54,7 +54,7 @@ def test_render_one_frame_draws_boxes_and_bev(run_dir, tmp_path):
             x0, y0 = lay.bev_origin_px
             assert not (x0 <= px < x0 + 540 and y0 <= py < y0 + 540)  # outside the grid: off the panel
     assert drawn >= 1
-    bev = im[26:26 + 540, 968:968 + 540]
+    bev = im[26 : 26 + 540, 968 : 968 + 540]
     assert (bev == (120, 128, 140)).all(axis=-1).sum() > 500  # LiDAR points
     assert (bev == (48, 52, 62)).all(axis=-1).sum() > 60 * 540  # the cell grid
     # the cell next to a drawn TE is tinted by the heatmap: background * (1 - v) + class colour * v
@@ -66,7 +66,7 @@ def test_render_one_frame_draws_boxes_and_bev(run_dir, tmp_path):
     assert 0.4 < v < 1
     expect = tuple(int(round(a)) for a in np.array((12, 14, 20)) * (1 - v) + np.array(CLASS_COLORS[ch]) * v)
     x0, y0, x1, y1 = lay.bev_cell_box(int(i) + 1, int(j))
-    colours, counts = np.unique(im[y0 + 1:y1, x0 + 1:x1].reshape(-1, 3), axis=0, return_counts=True)
+    colours, counts = np.unique(im[y0 + 1 : y1, x0 + 1 : x1].reshape(-1, 3), axis=0, return_counts=True)
     assert tuple(colours[counts.argmax()]) == expect
 
 

@@ -6,9 +6,9 @@ from collections import Counter
 
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import run_cli
 from consume_common import labelled_sample20
+
 from te_label.consumers.stats import compute_stats, format_stats
 from te_label.foundation.records import TE_CLASSES
 
@@ -38,8 +38,11 @@ def test_stats_equal_independent_counts(run_dir, sample20, tmp_path):
     import duckdb
 
     files = sorted(str(p) for p in (run_dir / "shards").glob("*.parquet"))
-    mix = dict(duckdb.connect().execute(
-        f"SELECT te.depth_source, count(*) FROM (SELECT unnest(tes) AS te FROM read_parquet({files!r})) GROUP BY 1").fetchall())
+    mix = dict(
+        duckdb.connect()
+        .execute(f"SELECT te.depth_source, count(*) FROM (SELECT unnest(tes) AS te FROM read_parquet({files!r})) GROUP BY 1")
+        .fetchall()
+    )
 
     proc = run_cli("stats", run_dir, "--json", "--json-out", tmp_path / "s.json", check=True)
     got = json.loads(proc.stdout)
@@ -65,8 +68,17 @@ def test_stats_counts_errors(sample6_copy, tmp_path):
     victim = sorted((sample6_copy / "nuscenes" / "samples" / "CAM_FRONT").glob("*.jpg"))[0]
     victim.write_bytes(b"not a jpeg")
     out = tmp_path / "run"
-    run_cli("run", "--dataroot", sample6_copy / "nuscenes", "--openlanev2", sample6_copy / "openlanev2", "--out", out,
-            "--no-progress", check=True)
+    run_cli(
+        "run",
+        "--dataroot",
+        sample6_copy / "nuscenes",
+        "--openlanev2",
+        sample6_copy / "openlanev2",
+        "--out",
+        out,
+        "--no-progress",
+        check=True,
+    )
     s = compute_stats(out)
     got = s.as_dict()
     assert got["num_errors"] == 1 and got["status"]["error"] == 1

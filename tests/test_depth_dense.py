@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from te_label.stages.depth.dense import DepthMap, DepthMapCache, sample_boxes
 from te_label.foundation.errors import ConfigError
 from te_label.foundation.geometry import SE3, PinholeCamera
 from te_label.foundation.geometry.se3 import rotation_from_rpy
-from te_label.stages.lift.project import project_to_camera
-from te_label.pipeline import load_config
 from te_label.foundation.records import Box2D, Detection2D
+from te_label.pipeline import load_config
+from te_label.stages.depth.dense import DepthMap, DepthMapCache, sample_boxes
+from te_label.stages.lift.project import project_to_camera
 
 CAM = PinholeCamera("CAM_FRONT", 1266.4, 1266.4, 816.3, 491.5, 1600, 900, SE3.identity())
 
@@ -74,7 +74,7 @@ def test_cache_round_trip_is_float16_and_keyed(tmp_path):
     back = cache.load("nuscenes", "tok1", "CAM_FRONT")
     assert back is not None and (back.source_width_px, back.source_height_px) == (1600, 900) and back.is_metric
     np.testing.assert_array_equal(back.depth_m, m.float16_rounded().depth_m)
-    assert np.abs(back.depth_m - m.depth_m).max() <= 90 * 2 ** -11  # float16: 11 significant bits
+    assert np.abs(back.depth_m - m.depth_m).max() <= 90 * 2**-11  # float16: 11 significant bits
     assert path.stat().st_size < m.depth_m.size * 2 + 1024  # no bigger than raw float16
     assert cache.load("nuscenes", "tok1", "CAM_FRONT_LEFT") is None
     path.write_bytes(b"truncated")
@@ -175,8 +175,10 @@ def test_cameras_with_boxes_go_through_the_network_together(tmp_path, max_batch,
 
     frame = _two_camera_frame(tmp_path)
     backend = _Gradient.make(max_batch)
-    dets = [Detection2D("CAM_FRONT", Box2D(70, 5, 90, 15), 1, te_id="top"),
-            Detection2D("CAM_FRONT_LEFT", Box2D(70, 75, 90, 85), 5, te_id="bottom")]  # CAM_BACK has no box
+    dets = [
+        Detection2D("CAM_FRONT", Box2D(70, 5, 90, 15), 1, te_id="top"),
+        Detection2D("CAM_FRONT_LEFT", Box2D(70, 75, 90, 85), 5, te_id="bottom"),
+    ]  # CAM_BACK has no box
     tes = lift_frame(frame, dets, backend, FusionParams(), None)
     assert backend.network_calls == calls and backend.images_predicted == 2  # CAM_BACK never ran
     top, bottom = tes

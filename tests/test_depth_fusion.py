@@ -1,21 +1,20 @@
 """Fusion variants (lidar-cluster, lidar-median, mono), the LiDAR-only backend, and the oracle-reference study."""
 
-import test_depth_support  # noqa: F401  (offline environment first)
-
 import json
 
 import numpy as np
 import pytest
-
+import test_depth_support  # noqa: F401  (offline environment first)
 from conftest import run_cli
-from te_label.stages.depth import BACKENDS
+from test_depth_support import element_errors, truth_rows
+
 from te_label.consumers.evaluation.lift3d import evaluate
-from te_label.stages.lift import FusionParams
-from te_label.stages.lift.fuse import dbscan, fuse_lidar_cluster, fuse_lidar_median, fuse_mono, fuse_reference
+from te_label.io.shards.reader import read_frames
 from te_label.pipeline import load_config
 from te_label.runs.job import run_job
-from te_label.io.shards.reader import read_frames
-from test_depth_support import element_errors, truth_rows
+from te_label.stages.depth import BACKENDS
+from te_label.stages.lift import FusionParams
+from te_label.stages.lift.fuse import dbscan, fuse_lidar_cluster, fuse_lidar_median, fuse_mono, fuse_reference
 
 P = FusionParams()
 
@@ -55,8 +54,10 @@ def test_lidar_cluster_takes_the_cluster_nearest_the_ego():
 def test_dbscan_matches_open3d():
     o3d = pytest.importorskip("open3d")
     rng = np.random.default_rng(4)
-    pts = np.concatenate([_cluster(c, n, rng, 0.15) for c, n in [((0, 0, 10), 30), ((3, 0, 10), 20), ((0, 0, 25), 40)]]
-                         + [rng.uniform(-10, 10, (15, 3)) + [0, 0, 40]])
+    pts = np.concatenate(
+        [_cluster(c, n, rng, 0.15) for c, n in [((0, 0, 10), 30), ((3, 0, 10), 20), ((0, 0, 25), 40)]]
+        + [rng.uniform(-10, 10, (15, 3)) + [0, 0, 40]]
+    )
     ours = dbscan(pts, 0.6, 3)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     theirs = np.asarray(pcd.cluster_dbscan(eps=0.6, min_points=3))
@@ -80,9 +81,17 @@ def test_ideal_reference_beats_lidar_median_on_boxes_with_background_points(samp
     errors = {}
     for method in ("reference", "lidar-median"):
         out = tmp_path / method
-        cfg = load_config(None, {"out": str(out), "dataroot": str(sample20 / "nuscenes"), "openlanev2": str(sample20 / "openlanev2"),
-                                 "depth": {"backend": "truth-oracle", "model": str(sample20 / "truth.parquet")},
-                                 "fusion": {"method": method}, "progress": False})
+        cfg = load_config(
+            None,
+            {
+                "out": str(out),
+                "dataroot": str(sample20 / "nuscenes"),
+                "openlanev2": str(sample20 / "openlanev2"),
+                "depth": {"backend": "truth-oracle", "model": str(sample20 / "truth.parquet")},
+                "fusion": {"method": method},
+                "progress": False,
+            },
+        )
         run_job(cfg, log=lambda m: None)
         errors[method] = element_errors(out, sample20)
     truth = truth_rows(sample20)
@@ -97,8 +106,17 @@ def test_ideal_reference_beats_lidar_median_on_boxes_with_background_points(samp
 
 def test_none_backend_reports_boxes_without_lidar_support(sample6, tmp_path):
     out = tmp_path / "lidar-only"
-    cfg = load_config(None, {"out": str(out), "dataroot": str(sample6 / "nuscenes"), "openlanev2": str(sample6 / "openlanev2"),
-                             "depth": {"backend": "none"}, "fusion": {"method": "lidar-median"}, "progress": False})
+    cfg = load_config(
+        None,
+        {
+            "out": str(out),
+            "dataroot": str(sample6 / "nuscenes"),
+            "openlanev2": str(sample6 / "openlanev2"),
+            "depth": {"backend": "none"},
+            "fusion": {"method": "lidar-median"},
+            "progress": False,
+        },
+    )
     run_job(cfg, log=lambda m: None)
     records = [r for r in read_frames(out) if r.status == "ok"]
     lifted = [te for r in records for te in r.tes]
@@ -114,21 +132,52 @@ def test_none_backend_reports_boxes_without_lidar_support(sample6, tmp_path):
     report = evaluate(out, sample6 / "truth.parquet")
     assert report["unlifted"] == len(unlifted) and report["matched"] == len(lifted)
     # the method's rule needs a reference: refused up front with a way out
-    proc = run_cli("lift", "--dataroot", sample6 / "nuscenes", "--openlanev2", sample6 / "openlanev2", "--out", tmp_path / "x",
-                   "--depth-backend", "none", "--no-progress")
+    proc = run_cli(
+        "lift",
+        "--dataroot",
+        sample6 / "nuscenes",
+        "--openlanev2",
+        sample6 / "openlanev2",
+        "--out",
+        tmp_path / "x",
+        "--depth-backend",
+        "none",
+        "--no-progress",
+    )
     assert proc.returncode == 2 and "lidar-median" in proc.stderr
 
 
 def test_fusion_option_on_the_command_line(sample6, tmp_path):
     out = tmp_path / "cluster"
-    proc = run_cli("lift", "--dataroot", sample6 / "nuscenes", "--openlanev2", sample6 / "openlanev2", "--out", out,
-                   "--fusion", "lidar-cluster", "--no-progress", check=True)
+    proc = run_cli(
+        "lift",
+        "--dataroot",
+        sample6 / "nuscenes",
+        "--openlanev2",
+        sample6 / "openlanev2",
+        "--out",
+        out,
+        "--fusion",
+        "lidar-cluster",
+        "--no-progress",
+        check=True,
+    )
     assert "labelled 6 frame(s)" in proc.stdout
     cfg = json.loads((out / "config.json").read_text())["config"]
     assert cfg["fusion"]["method"] == "lidar-cluster"
     tes = [te for r in read_frames(out) for te in r.tes]
     assert any(te.depth_source == "lidar" for te in tes) and any(te.depth_source == "mono" for te in tes)
     assert all(te.num_support_points <= te.num_lidar_points for te in tes)
-    bad = run_cli("lift", "--dataroot", sample6 / "nuscenes", "--openlanev2", sample6 / "openlanev2", "--out", tmp_path / "y",
-                  "--fusion", "nearest", "--no-progress")
+    bad = run_cli(
+        "lift",
+        "--dataroot",
+        sample6 / "nuscenes",
+        "--openlanev2",
+        sample6 / "openlanev2",
+        "--out",
+        tmp_path / "y",
+        "--fusion",
+        "nearest",
+        "--no-progress",
+    )
     assert bad.returncode == 2 and "unknown fusion method 'nearest'" in bad.stderr

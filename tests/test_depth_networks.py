@@ -3,25 +3,24 @@
 Models are built here with random weights and saved locally; nothing is downloaded.
 """
 
-import test_depth_support  # noqa: F401  (offline environment first)
-
 import importlib.util
 import json
 
 import numpy as np
 import pytest
-
+import test_depth_support  # noqa: F401  (offline environment first)
 from conftest import run_cli
+from test_depth_support import build_tiny_depth_anything, build_tiny_yolo_depth
+
+from te_label.consumers.evaluation.depth import evaluate_depth
+from te_label.foundation.errors import ConfigError
 from te_label.io.datasets.nuscenes import NuScenesAdapter
+from te_label.pipeline.labeller import FrameLabeller
+from te_label.pipeline.timers import StageTimers
 from te_label.stages.depth import open_depth_backend
 from te_label.stages.depth.dense import DenseDepthBackend, DepthMap, load_rgb
 from te_label.stages.detect import open_box_source
-from te_label.foundation.errors import ConfigError
-from te_label.consumers.evaluation.depth import evaluate_depth
 from te_label.stages.lift import FusionParams, lift_frame, project_to_camera
-from te_label.pipeline.labeller import FrameLabeller
-from te_label.pipeline.timers import StageTimers
-from test_depth_support import build_tiny_depth_anything, build_tiny_yolo_depth
 
 
 @pytest.fixture(scope="module")
@@ -140,8 +139,8 @@ def test_cached_maps_let_another_fusion_rule_skip_the_network(tiny_da, sample6, 
 
 
 def test_ultralytics_depth_from_yaml_and_weights(tiny_yolo_pt, sample6, tmp_path):
-    import torch.nn.functional as F
     import torch
+    import torch.nn.functional as F
     from ultralytics import YOLO
 
     with pytest.raises(ConfigError, match="not calibrated"):
@@ -166,8 +165,12 @@ def test_ultralytics_depth_from_yaml_and_weights(tiny_yolo_pt, sample6, tmp_path
     result = YOLO(str(tiny_yolo_pt)).predict([rgb[..., ::-1].copy()], imgsz=640, verbose=False)[0]
     theirs = result.depth.data.cpu().numpy()
     t = torch.from_numpy(m.depth_m)[None, None]
-    t = F.interpolate(F.interpolate(t, size=(640, 640), mode="bilinear", align_corners=True), size=theirs.shape,
-                      mode="bilinear", align_corners=True)[0, 0].numpy()
+    t = F.interpolate(
+        F.interpolate(t, size=(640, 640), mode="bilinear", align_corners=True),
+        size=theirs.shape,
+        mode="bilinear",
+        align_corners=True,
+    )[0, 0].numpy()
     np.testing.assert_allclose(t, theirs, rtol=1e-4)
     rng = np.random.default_rng(0)
     uv = np.floor(rng.uniform([50, 50], [1550, 850], (500, 2))) + 0.5
@@ -181,8 +184,20 @@ def test_unidepth_without_its_package_says_how_to_install_it(sample6, tmp_path):
         open_depth_backend("unidepth", model="lpiccinelli/unidepth-v2-vitl14")
     msg = str(exc.value)
     assert "unidepth" in msg and "pip install" in msg and "github.com/lpiccinelli-eth/UniDepth" in msg
-    proc = run_cli("lift", "--dataroot", sample6 / "nuscenes", "--openlanev2", sample6 / "openlanev2", "--out", tmp_path / "u",
-                   "--depth-backend", "unidepth", "--depth-model", "lpiccinelli/unidepth-v2-vitl14", "--no-progress")
+    proc = run_cli(
+        "lift",
+        "--dataroot",
+        sample6 / "nuscenes",
+        "--openlanev2",
+        sample6 / "openlanev2",
+        "--out",
+        tmp_path / "u",
+        "--depth-backend",
+        "unidepth",
+        "--depth-model",
+        "lpiccinelli/unidepth-v2-vitl14",
+        "--no-progress",
+    )
     assert proc.returncode == 2 and "pip install" in proc.stderr and not (tmp_path / "u" / "shards").exists()
 
 
@@ -230,13 +245,29 @@ def test_eval_depth_command_with_a_network(sample6, tmp_path):
     pipeline = tmp_path / "depth.yaml"
     pipeline.write_text("depth:\n  backend: ultralytics-depth\n  model: yolo26n-depth.yaml\n  metric: true\n  imgsz: 256\n")
     out = tmp_path / "eval-depth.json"
-    proc = run_cli("eval-depth", "--dataroot", sample6 / "nuscenes", "--pipeline", pipeline, "--limit", "2",
-                   "--split-by", "night", "--json", out, "--per-frame", check=True)
+    proc = run_cli(
+        "eval-depth",
+        "--dataroot",
+        sample6 / "nuscenes",
+        "--pipeline",
+        pipeline,
+        "--limit",
+        "2",
+        "--split-by",
+        "night",
+        "--json",
+        out,
+        "--per-frame",
+        check=True,
+    )
     report = json.loads(out.read_text())
     assert report["backend"] == "ultralytics-depth" and report["frames_evaluated"] == 2
     assert set(report["overall"]) == {"n_points", "abs_rel", "rmse_log", "delta1"} and 0 <= report["overall"]["delta1"] <= 1
     groups = report["by_attribute"]
-    assert set(groups) <= {"day", "night"} and sum(g["overall"]["n_points"] for g in groups.values()) == report["overall"]["n_points"]
+    assert (
+        set(groups) <= {"day", "night"}
+        and sum(g["overall"]["n_points"] for g in groups.values()) == report["overall"]["n_points"]
+    )
     assert all(f["night"] in groups for f in report["per_frame"])
     assert "AbsRel" in proc.stdout and f"night={next(iter(groups))}" in proc.stdout
     assert report["per_frame"][0]["frame_token"] in proc.stdout

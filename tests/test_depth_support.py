@@ -47,18 +47,34 @@ def build_tiny_depth_anything(folder: Path, seed: int = 0, metric: bool = True, 
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config, DPTImageProcessor
 
     torch.manual_seed(seed)
-    backbone = Dinov2Config(image_size=518, patch_size=14, hidden_size=32, num_hidden_layers=2, num_attention_heads=2,
-                            intermediate_size=64, out_indices=[1, 2], reshape_hidden_states=False)
-    config = DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=32, neck_hidden_sizes=[16, 32],
-                                 reassemble_factors=[2, 1], fusion_hidden_size=16, head_hidden_size=8,
-                                 depth_estimation_type="metric" if metric else "relative", max_depth=80)
+    backbone = Dinov2Config(
+        image_size=518,
+        patch_size=14,
+        hidden_size=32,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        intermediate_size=64,
+        out_indices=[1, 2],
+        reshape_hidden_states=False,
+    )
+    config = DepthAnythingConfig(
+        backbone_config=backbone,
+        reassemble_hidden_size=32,
+        neck_hidden_sizes=[16, 32],
+        reassemble_factors=[2, 1],
+        fusion_hidden_size=16,
+        head_hidden_size=8,
+        depth_estimation_type="metric" if metric else "relative",
+        max_depth=80,
+    )
     model = DepthAnythingForDepthEstimation(config).eval()
     with torch.no_grad():
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 0.1)
     model.save_pretrained(folder)
-    DPTImageProcessor(do_resize=True, size={"height": image_px, "width": image_px}, keep_aspect_ratio=True,
-                      ensure_multiple_of=14, do_pad=False).save_pretrained(folder)
+    DPTImageProcessor(
+        do_resize=True, size={"height": image_px, "width": image_px}, keep_aspect_ratio=True, ensure_multiple_of=14, do_pad=False
+    ).save_pretrained(folder)
     return Path(folder)
 
 

@@ -12,9 +12,9 @@ import shutil
 
 import pytest
 import yaml
-
 from conftest import REPO, run_cli
 from detect_common import boxes_rows, recall
+
 from te_label.foundation.errors import ConfigError
 from te_label.io.shards.reader import read_table
 
@@ -48,20 +48,26 @@ def test_detect_with_the_defaults_uses_the_builtin_model_and_finds_the_tes(sampl
 
     truth = pq.read_table(sample6 / "truth.parquet").to_pylist()
     out, summary_path = tmp_path / "boxes.jsonl", tmp_path / "summary.json"
-    proc = run_cli("detect", "--dataroot", sample6 / "nuscenes", "--out", out, "--no-progress",
-                   "--summary-json", summary_path, check=True)
+    proc = run_cli(
+        "detect", "--dataroot", sample6 / "nuscenes", "--out", out, "--no-progress", "--summary-json", summary_path, check=True
+    )
     assert "built-in te-label-sample" in proc.stderr and "only knows te-label's generated sample" in proc.stderr
     settings = json.loads(summary_path.read_text())["settings"]
     assert settings["model"] == "te-label-sample" and settings["model_card"] == "te-label-sample"
     assert settings["imgsz"] == 1600 and settings["conf"] == 0.25  # the card's size
     rows = boxes_rows(out)
-    preds = [(r["frame_token"], r["class_id"], (r["x_min"], r["y_min"], r["x_max"], r["y_max"]), r["score"])
-             for r in rows if r["x_min"] is not None]
+    preds = [
+        (r["frame_token"], r["class_id"], (r["x_min"], r["y_min"], r["x_max"], r["y_max"]), r["score"])
+        for r in rows
+        if r["x_min"] is not None
+    ]
     agnostic, aware = recall(truth, preds, class_aware=False), recall(truth, preds, class_aware=True)
     precision = agnostic * len(truth) / max(1, len(preds))
     with capsys.disabled():
-        print(f"\n[builtin] sample6 TEs {len(truth)}, boxes {len(preds)}: recall {agnostic:.3f}, class-aware {aware:.3f}, "
-              f"precision {precision:.3f}")
+        print(
+            f"\n[builtin] sample6 TEs {len(truth)}, boxes {len(preds)}: recall {agnostic:.3f}, class-aware {aware:.3f}, "
+            f"precision {precision:.3f}"
+        )
     assert agnostic >= RECALL_BOUND and aware >= CLASS_RECALL_BOUND and precision >= PRECISION_BOUND
 
 
@@ -69,8 +75,19 @@ def test_run_with_the_detect_stage_and_no_model_writes_shards(sample6, tmp_path)
     pipeline = yaml.safe_load((REPO / "pipelines" / "detect.yaml").read_text())
     assert pipeline["detect"]["model"] is None and pipeline["detect"]["imgsz"] is None
     run = tmp_path / "run"
-    proc = run_cli("run", "--pipeline", REPO / "pipelines" / "detect.yaml", "--dataroot", sample6 / "nuscenes",
-                   "--out", run, "--limit", "2", "--no-progress", "--no-aggregate")
+    proc = run_cli(
+        "run",
+        "--pipeline",
+        REPO / "pipelines" / "detect.yaml",
+        "--dataroot",
+        sample6 / "nuscenes",
+        "--out",
+        run,
+        "--limit",
+        "2",
+        "--no-progress",
+        "--no-aggregate",
+    )
     assert proc.returncode == 0, proc.stderr
     assert "built-in te-label-sample" in proc.stderr
     rows = read_table(run).to_pylist()
@@ -132,7 +149,9 @@ def test_letterboxing_in_the_decode_workers_gives_ultralytics_own_boxes(sample6,
         assert max(p[0].pixels.shape[:2]) == det.imgsz
     mine = det.detect_prepared(prepared)
     # one image per call, as the stage on the CPU (batch 1); a call with images of two shapes pads both square
-    theirs = [det.model.predict(im, imgsz=det.imgsz, conf=0.1, iou=det.iou, max_det=det.max_det, verbose=False)[0] for im in images]
+    theirs = [
+        det.model.predict(im, imgsz=det.imgsz, conf=0.1, iou=det.iou, max_det=det.max_det, verbose=False)[0] for im in images
+    ]
     # landscape: the same boxes; portrait: within half a pixel (te-label maps back with the exact
     # rounded resize and the padding it applied; Ultralytics recomputes them from the sizes)
     for m, r, tolerance_px in zip(mine, theirs, (0.01, 0.5)):

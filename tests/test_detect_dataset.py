@@ -25,16 +25,22 @@ def _olv2_frame(root, split, segment, ts, camera, tes, size=(320, 200)):
     (seg / "info").mkdir(parents=True, exist_ok=True)
     (seg / "image" / camera).mkdir(parents=True, exist_ok=True)
     Image.fromarray(np.full((size[1], size[0], 3), 90, np.uint8)).save(seg / "image" / camera / f"{ts}.jpg")
-    info = {"segment_id": segment, "timestamp": ts, "meta_data": {"source": "av2", "source_id": segment},
-            "sensor": {camera: {"image_path": f"{split}/{segment}/image/{camera}/{ts}.jpg"}},
-            "annotation": {"lane_centerline": [], "traffic_element": tes, "topology_lclc": [], "topology_lcte": []}}
+    info = {
+        "segment_id": segment,
+        "timestamp": ts,
+        "meta_data": {"source": "av2", "source_id": segment},
+        "sensor": {camera: {"image_path": f"{split}/{segment}/image/{camera}/{ts}.jpg"}},
+        "annotation": {"lane_centerline": [], "traffic_element": tes, "topology_lclc": [], "topology_lcte": []},
+    }
     (seg / "info" / f"{ts}.json").write_text(json.dumps(info))
 
 
 def test_subset_a_layout_with_its_val_split(tmp_path):
     root = tmp_path / "olv2"
     te = lambda i, attr, pts: {"id": f"t{i}", "category": 1 if attr < 4 else 2, "attribute": attr, "points": pts}  # noqa: E731
-    _olv2_frame(root, "train", "seg-a", 100, "ring_front_center", [te(0, 2, [[10, 20], [30, 60]]), te(1, 7, [[200, 50], [180, 30]])])
+    _olv2_frame(
+        root, "train", "seg-a", 100, "ring_front_center", [te(0, 2, [[10, 20], [30, 60]]), te(1, 7, [[200, 50], [180, 30]])]
+    )
     _olv2_frame(root, "train", "seg-a", 200, "ring_front_center", [])
     _olv2_frame(root, "val", "seg-b", 300, "ring_front_center", [te(0, 0, [[5, 5], [15, 25]])])
     items = from_openlanev2(root)

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import run_cli
+
 from te_label.consumers.evaluation.detect import Box, evaluate_boxes
 
 # three images, three classes: exact and loose matches, a duplicate, a wrong class, a miss,
@@ -45,13 +45,30 @@ def _pycocotools(truth, preds, images):
     gt.dataset = {
         "images": [{"id": i} for i in img_id.values()],
         "categories": [{"id": c + 1} for c in cats],
-        "annotations": [{"id": k + 1, "image_id": img_id[b.image], "category_id": b.class_id + 1, "iscrowd": 0,
-                         "area": (b.xyxy[2] - b.xyxy[0]) * (b.xyxy[3] - b.xyxy[1]),
-                         "bbox": [b.xyxy[0], b.xyxy[1], b.xyxy[2] - b.xyxy[0], b.xyxy[3] - b.xyxy[1]]} for k, b in enumerate(truth)],
+        "annotations": [
+            {
+                "id": k + 1,
+                "image_id": img_id[b.image],
+                "category_id": b.class_id + 1,
+                "iscrowd": 0,
+                "area": (b.xyxy[2] - b.xyxy[0]) * (b.xyxy[3] - b.xyxy[1]),
+                "bbox": [b.xyxy[0], b.xyxy[1], b.xyxy[2] - b.xyxy[0], b.xyxy[3] - b.xyxy[1]],
+            }
+            for k, b in enumerate(truth)
+        ],
     }
     gt.createIndex()
-    dt = gt.loadRes([{"image_id": img_id[b.image], "category_id": b.class_id + 1, "score": b.score,
-                      "bbox": [b.xyxy[0], b.xyxy[1], b.xyxy[2] - b.xyxy[0], b.xyxy[3] - b.xyxy[1]]} for b in preds])
+    dt = gt.loadRes(
+        [
+            {
+                "image_id": img_id[b.image],
+                "category_id": b.class_id + 1,
+                "score": b.score,
+                "bbox": [b.xyxy[0], b.xyxy[1], b.xyxy[2] - b.xyxy[0], b.xyxy[3] - b.xyxy[1]],
+            }
+            for b in preds
+        ]
+    )
     ev = COCOeval(gt, dt, "bbox")
     ev.evaluate()
     ev.accumulate()
@@ -91,8 +108,14 @@ def test_map_equals_pycocotools_on_random_cases():
                 truth.append(Box(im, c, (x, y, x + w, y + h)))
                 if rng.random() < 0.8:  # a jittered detection, sometimes of another class
                     j = rng.normal(0, 0.15 * min(w, h), 4)
-                    preds.append(Box(im, c if rng.random() < 0.85 else (c + 1) % 3,
-                                     (x + j[0], y + j[1], x + w + j[2], y + h + j[3]), float(rng.uniform(0.05, 1))))
+                    preds.append(
+                        Box(
+                            im,
+                            c if rng.random() < 0.85 else (c + 1) % 3,
+                            (x + j[0], y + j[1], x + w + j[2], y + h + j[3]),
+                            float(rng.uniform(0.05, 1)),
+                        )
+                    )
             for _ in range(rng.integers(0, 3)):  # false positives
                 x, y = rng.uniform(0, 500), rng.uniform(0, 300)
                 preds.append(Box(im, int(rng.integers(0, 3)), (x, y, x + 20, y + 30), float(rng.uniform(0.05, 1))))
@@ -138,11 +161,30 @@ def test_eval_detect_cli_on_the_sample_truth(sample6, tmp_path):
     for t in truth:
         if t["frame_token"] in (missed, failed):
             continue
-        rows.append({"frame_token": t["frame_token"], "camera": "CAM_FRONT", "x_min": t["x_min_px"], "y_min": t["y_min_px"],
-                     "x_max": t["x_max_px"], "y_max": t["y_max_px"], "class_id": t["class_id"], "score": 0.9})
+        rows.append(
+            {
+                "frame_token": t["frame_token"],
+                "camera": "CAM_FRONT",
+                "x_min": t["x_min_px"],
+                "y_min": t["y_min_px"],
+                "x_max": t["x_max_px"],
+                "y_max": t["y_max_px"],
+                "class_id": t["class_id"],
+                "score": 0.9,
+            }
+        )
     rows.append({"frame_token": missed, "camera": "CAM_FRONT", "x_min": None, "y_min": None, "x_max": None, "y_max": None})
-    rows.append({"frame_token": failed, "camera": "CAM_FRONT", "x_min": None, "y_min": None, "x_max": None, "y_max": None,
-                 "error": "CAM_FRONT image is missing [x.jpg]"})
+    rows.append(
+        {
+            "frame_token": failed,
+            "camera": "CAM_FRONT",
+            "x_min": None,
+            "y_min": None,
+            "x_max": None,
+            "y_max": None,
+            "error": "CAM_FRONT image is missing [x.jpg]",
+        }
+    )
     preds = tmp_path / "preds.jsonl"
     preds.write_text("".join(json.dumps(r) + "\n" for r in rows))
     out = tmp_path / "report.json"
@@ -170,10 +212,34 @@ def test_eval_detect_refuses_disjoint_frames(sample6, tmp_path):
 def test_boxes_writer_round_trips_and_keeps_a_partial_file_on_failure(tmp_path, suffix):
     from te_label.stages.detect.boxes_file import BoxesWriter, read_rows
 
-    rows = [{"frame_token": "a", "camera": "CAM_FRONT", "x_min": 1.0, "y_min": 2.0, "x_max": 5.0, "y_max": 9.0, "class_id": 3,
-             "class_name": "yellow", "score": 0.5, "te_id": "CAM_FRONT:0", "error": None},
-            {"frame_token": "b", "camera": "CAM_FRONT", "x_min": None, "y_min": None, "x_max": None, "y_max": None,
-             "class_id": None, "class_name": None, "score": None, "te_id": None, "error": "CAM_FRONT image is missing [b.jpg]"}]
+    rows = [
+        {
+            "frame_token": "a",
+            "camera": "CAM_FRONT",
+            "x_min": 1.0,
+            "y_min": 2.0,
+            "x_max": 5.0,
+            "y_max": 9.0,
+            "class_id": 3,
+            "class_name": "yellow",
+            "score": 0.5,
+            "te_id": "CAM_FRONT:0",
+            "error": None,
+        },
+        {
+            "frame_token": "b",
+            "camera": "CAM_FRONT",
+            "x_min": None,
+            "y_min": None,
+            "x_max": None,
+            "y_max": None,
+            "class_id": None,
+            "class_name": None,
+            "score": None,
+            "te_id": None,
+            "error": "CAM_FRONT image is missing [b.jpg]",
+        },
+    ]
     path = tmp_path / f"boxes{suffix}"
     with BoxesWriter(path, row_group=1) as w:
         w.write(rows[:1])

@@ -39,24 +39,73 @@ print("RESULT " + json.dumps({"events": events, "codes": codes}))
 def test_no_socket_during_train_detect_and_eval(sample6, tmp_path):
     train_out, boxes, report = tmp_path / "train", tmp_path / "boxes.jsonl", tmp_path / "eval.json"
     commands = [
-        ["train-detector", "--sample", str(sample6), "--out", str(train_out), "--model", "yolo26n.yaml", "--epochs", "1",
-         "--crop", "64", "--imgsz", "64", "--batch", "8", "--val-fraction", "0", "--workers", "0", "--background-crops", "0",
-         "--pseudo-epochs", "1", "--pseudo-conf", "0.5"],  # the dataset check asks for the font
-        ["detect", "--dataroot", str(sample6 / "nuscenes"), "--model", str(train_out / "model.pt"), "--out", str(boxes),
-         "--imgsz", "320", "--limit", "2", "--tta-scales", "0.7,1.0,1.4", "--no-progress"],
+        [
+            "train-detector",
+            "--sample",
+            str(sample6),
+            "--out",
+            str(train_out),
+            "--model",
+            "yolo26n.yaml",
+            "--epochs",
+            "1",
+            "--crop",
+            "64",
+            "--imgsz",
+            "64",
+            "--batch",
+            "8",
+            "--val-fraction",
+            "0",
+            "--workers",
+            "0",
+            "--background-crops",
+            "0",
+            "--pseudo-epochs",
+            "1",
+            "--pseudo-conf",
+            "0.5",
+        ],  # the dataset check asks for the font
+        [
+            "detect",
+            "--dataroot",
+            str(sample6 / "nuscenes"),
+            "--model",
+            str(train_out / "model.pt"),
+            "--out",
+            str(boxes),
+            "--imgsz",
+            "320",
+            "--limit",
+            "2",
+            "--tta-scales",
+            "0.7,1.0,1.4",
+            "--no-progress",
+        ],
         ["eval-detect", str(boxes), "--truth", str(sample6 / "truth.parquet"), "--json", str(report)],
         # the built-in detector (the default when no model is named)
-        ["detect", "--dataroot", str(sample6 / "nuscenes"), "--out", str(tmp_path / "builtin.jsonl"), "--imgsz", "320",
-         "--limit", "1", "--no-progress"],
+        [
+            "detect",
+            "--dataroot",
+            str(sample6 / "nuscenes"),
+            "--out",
+            str(tmp_path / "builtin.jsonl"),
+            "--imgsz",
+            "320",
+            "--limit",
+            "1",
+            "--no-progress",
+        ],
     ]
     env = {k: v for k, v in os.environ.items() if not k.startswith("YOLO_")}  # te-label must set them itself
     env["XDG_CACHE_HOME"] = str(tmp_path / "cache")
     env["HOME"] = str(tmp_path / "home")
-    proc = subprocess.run([sys.executable, "-c", HOOKED, json.dumps(commands)], capture_output=True, text=True,
-                          timeout=600, env=env, cwd=REPO)
+    proc = subprocess.run(
+        [sys.executable, "-c", HOOKED, json.dumps(commands)], capture_output=True, text=True, timeout=600, env=env, cwd=REPO
+    )
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     assert lines, proc.stdout[-3000:] + proc.stderr[-3000:]
-    result = json.loads(lines[-1][len("RESULT "):])
+    result = json.loads(lines[-1][len("RESULT ") :])
     assert result["events"] == [], result["events"]
     assert result["codes"] == [0, 0, 0, 0], proc.stderr[-3000:]
     assert (train_out / "model.pt").is_file() and boxes.is_file() and report.is_file() and (tmp_path / "builtin.jsonl").is_file()

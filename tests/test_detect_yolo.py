@@ -22,18 +22,36 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import yaml
-
 from conftest import REPO, run_cli
 from detect_common import boxes_rows as _rows
 from detect_common import recall as _recall
+
 from te_label.io.shards.reader import read_table
 
 RECALL_BOUND = 0.3  # class-agnostic, IoU >= 0.5, conf 0.25, on sample6 (measured 0.42)
 CLASS_RECALL_BOUND = 0.15  # class-aware, same matching (measured 0.24)
 BOXES_PER_TE_BOUND = 3.0  # the recall must not come from a carpet of boxes (measured 1.9)
 TRAIN_ARGS = [
-    "--model", "yolo26n.yaml", "--epochs", "8", "--crop", "128", "--imgsz", "128", "--batch", "8",
-    "--background-crops", "4", "--val-fraction", "0", "--mixup", "0.1", "--workers", "0", "--preset", "cpu-tiny",
+    "--model",
+    "yolo26n.yaml",
+    "--epochs",
+    "8",
+    "--crop",
+    "128",
+    "--imgsz",
+    "128",
+    "--batch",
+    "8",
+    "--background-crops",
+    "4",
+    "--val-fraction",
+    "0",
+    "--mixup",
+    "0.1",
+    "--workers",
+    "0",
+    "--preset",
+    "cpu-tiny",
 ]
 
 
@@ -61,8 +79,21 @@ def detected(trained, sample6, tmp_path_factory):
     out = tmp_path_factory.mktemp("detect") / "boxes.jsonl"
     summary = out.with_name("summary.json")
     # no --imgsz: the model card train-detector wrote beside the weights gives 1600 (native scale)
-    proc = run_cli("detect", "--dataroot", sample6 / "nuscenes", "--model", out_dir / "model.pt", "--out", out,
-                   "--conf", "0.25", "--no-progress", "--summary-json", summary, check=True)
+    proc = run_cli(
+        "detect",
+        "--dataroot",
+        sample6 / "nuscenes",
+        "--model",
+        out_dir / "model.pt",
+        "--out",
+        out,
+        "--conf",
+        "0.25",
+        "--no-progress",
+        "--summary-json",
+        summary,
+        check=True,
+    )
     return out, json.loads(summary.read_text()), proc
 
 
@@ -106,14 +137,19 @@ def test_detect_finds_the_held_out_tes(detected, held_out, capsys):
     rows = _rows(out)
     assert {r["frame_token"] for r in rows} == frames  # every frame seen, boxes or a null row
     assert not any(r["error"] for r in rows)
-    preds = [(r["frame_token"], r["class_id"], (r["x_min"], r["y_min"], r["x_max"], r["y_max"]), r["score"])
-             for r in rows if r["x_min"] is not None]
+    preds = [
+        (r["frame_token"], r["class_id"], (r["x_min"], r["y_min"], r["x_max"], r["y_max"]), r["score"])
+        for r in rows
+        if r["x_min"] is not None
+    ]
     assert all(0.25 <= p[3] <= 1.0 and 0 <= p[1] <= 12 for p in preds)
     agnostic = _recall(truth, preds, class_aware=False)
     aware = _recall(truth, preds, class_aware=True)
     with capsys.disabled():
-        print(f"\n[detect] sample6 TEs {len(truth)}, boxes {len(preds)}: class-agnostic recall {agnostic:.3f}, "
-              f"class-aware {aware:.3f}")
+        print(
+            f"\n[detect] sample6 TEs {len(truth)}, boxes {len(preds)}: class-agnostic recall {agnostic:.3f}, "
+            f"class-aware {aware:.3f}"
+        )
     assert agnostic >= RECALL_BOUND
     assert aware >= CLASS_RECALL_BOUND
     assert len(preds) <= BOXES_PER_TE_BOUND * len(truth)
@@ -129,8 +165,10 @@ def test_eval_detect_on_the_detections(detected, held_out, sample6, tmp_path, ca
     report = json.loads(report_path.read_text())
     o = report["overall"]
     with capsys.disabled():
-        print(f"\n[eval-detect] mAP50 {o['mAP50']:.3f} mAP50:95 {o['mAP50_95']:.3f} P {o['precision']:.3f} "
-              f"R {o['recall']:.3f} DET_t {o['DET_t']:.3f}")
+        print(
+            f"\n[eval-detect] mAP50 {o['mAP50']:.3f} mAP50:95 {o['mAP50_95']:.3f} P {o['precision']:.3f} "
+            f"R {o['recall']:.3f} DET_t {o['DET_t']:.3f}"
+        )
     assert report["images"] == 6 and o["gt"] == len(truth)
     assert 0.0 < o["mAP50"] <= 1.0 and o["mAP50_95"] <= o["mAP50"] and o["recall"] > 0
     assert 0.0 < o["DET_t"] <= 1.0
@@ -183,8 +221,22 @@ def test_a_bad_image_gives_an_error_row_and_the_rest_are_detected(trained, sampl
     corrupt.write_bytes(data[: len(data) // 3])  # truncated JPEG
     missing.unlink()
     boxes = tmp_path / "boxes.parquet"
-    proc = run_cli("detect", "--dataroot", sample / "nuscenes", "--model", out_dir / "model.pt", "--out", boxes,
-                   "--imgsz", "640", "--conf", "0.05", "--no-progress", "--decode-workers", "2")
+    proc = run_cli(
+        "detect",
+        "--dataroot",
+        sample / "nuscenes",
+        "--model",
+        out_dir / "model.pt",
+        "--out",
+        boxes,
+        "--imgsz",
+        "640",
+        "--conf",
+        "0.05",
+        "--no-progress",
+        "--decode-workers",
+        "2",
+    )
     assert proc.returncode == 0, proc.stderr
     rows = pq.read_table(boxes).to_pylist()
     by_frame = {}
@@ -232,13 +284,13 @@ def _held_out_images(sample6, held_out):
 
 
 def test_tta_fused_boxes_are_well_formed(trained, sample6, held_out):
-    from te_label.stages.detect.yolo import fuse_boxes, scaled_imgsz
     from te_label.consumers.evaluation.detect import iou_matrix
+    from te_label.stages.detect.yolo import fuse_boxes, scaled_imgsz
 
     scales = (0.7, 1.0, 1.4)
     det = _detector(trained, imgsz=960, conf=0.1, tta_scales=scales)
     assert [scaled_imgsz(960, s) for s in scales] == [672, 960, 1344]
-    (token, image), = _held_out_images(sample6, held_out)[:1]
+    ((token, image),) = _held_out_images(sample6, held_out)[:1]
     h, w = image.shape[:2]
     per_scale = det.predict_scales([image], scales)[0]
     assert sum(len(b) for b in per_scale) > 0
@@ -297,13 +349,26 @@ def test_tta_upscaling_recalls_small_tes_that_one_scale_misses(trained, sample6,
 
 
 def test_a_model_whose_names_are_not_te_classes_is_refused(trained, sample6, tmp_path):
-    from te_label.stages.detect.yolo import class_map, te_model_yaml
     from te_label.foundation.errors import ConfigError
+    from te_label.stages.detect.yolo import class_map, te_model_yaml
 
     path = te_model_yaml("yolo26n.yaml", tmp_path)
     d = yaml.safe_load(path.read_text())
-    d["names"] = ["unknown", "red", "green", "yellow", "car", "Turn-Left", "turn_right", "no_left_turn", "no_right_turn",
-                  "u_turn", "no_u_turn", "Person", "slight_right"]
+    d["names"] = [
+        "unknown",
+        "red",
+        "green",
+        "yellow",
+        "car",
+        "Turn-Left",
+        "turn_right",
+        "no_left_turn",
+        "no_right_turn",
+        "u_turn",
+        "no_u_turn",
+        "Person",
+        "slight_right",
+    ]
     bad = tmp_path / "te-bad-yolo26n.yaml"
     bad.write_text(yaml.safe_dump(d))
     out = tmp_path / "boxes.jsonl"
@@ -334,9 +399,9 @@ def test_pseudo_labels_add_confident_boxes_that_no_label_covers(trained, tmp_pat
     confident boxes come back as labels on the real TEs; boxes a label already covers are not added."""
     from PIL import Image
 
+    from te_label.consumers.evaluation.detect import iou_matrix
     from te_label.training.dataset import read_label
     from te_label.training.train import TrainSettings, pseudo_label
-    from te_label.consumers.evaluation.detect import iou_matrix
 
     out_dir, _ = trained
     src = out_dir / "dataset"
@@ -353,8 +418,21 @@ def test_pseudo_labels_add_confident_boxes_that_no_label_covers(trained, tmp_pat
         base.append((img, label, [dup]))
     s = TrainSettings(imgsz=128, crop=128, pseudo_conf=0.3, pseudo_iou=0.3)
     added = pseudo_label(out_dir / "model.pt", base, s, "cpu")
-    assert sum(added.values()) > 0 and set(added) <= {"unknown", "red", "green", "yellow", "go_straight", "turn_left", "turn_right",
-                                                      "no_left_turn", "no_right_turn", "u_turn", "no_u_turn", "slight_left", "slight_right"}
+    assert sum(added.values()) > 0 and set(added) <= {
+        "unknown",
+        "red",
+        "green",
+        "yellow",
+        "go_straight",
+        "turn_left",
+        "turn_right",
+        "no_left_turn",
+        "no_right_turn",
+        "u_turn",
+        "no_u_turn",
+        "slight_left",
+        "slight_right",
+    }
     on_real, total = 0, 0
     for img, label, (dup,) in base:
         w, h = Image.open(img).size

@@ -3,7 +3,6 @@
 import json
 
 import pyarrow.parquet as pq
-
 from conftest import run_cli
 
 
@@ -11,12 +10,33 @@ def test_detector_style_ids_are_matched_by_box(sample6, tmp_path):
     truth = pq.read_table(sample6 / "truth.parquet").to_pylist()
     rows = []
     for i, t in enumerate(truth):  # the truth boxes, 1 px off, under detector ids and in a shuffled order
-        rows.append({"frame_token": t["frame_token"], "camera": t["camera"], "x_min": t["x_min_px"] + 1, "y_min": t["y_min_px"],
-                     "x_max": t["x_max_px"] + 1, "y_max": t["y_max_px"], "class_id": t["class_id"],
-                     "score": 0.5 + 0.4 * ((i * 7) % 10) / 10, "te_id": f"CAM_FRONT:{(i * 5) % 97}"})
+        rows.append(
+            {
+                "frame_token": t["frame_token"],
+                "camera": t["camera"],
+                "x_min": t["x_min_px"] + 1,
+                "y_min": t["y_min_px"],
+                "x_max": t["x_max_px"] + 1,
+                "y_max": t["y_max_px"],
+                "class_id": t["class_id"],
+                "score": 0.5 + 0.4 * ((i * 7) % 10) / 10,
+                "te_id": f"CAM_FRONT:{(i * 5) % 97}",
+            }
+        )
     first = truth[0]
-    rows.append({"frame_token": first["frame_token"], "camera": "CAM_FRONT", "x_min": 2.0, "y_min": 2.0, "x_max": 12.0,
-                 "y_max": 12.0, "class_id": 1, "score": 0.99, "te_id": "CAM_FRONT:spurious"})  # overlaps no truth box
+    rows.append(
+        {
+            "frame_token": first["frame_token"],
+            "camera": "CAM_FRONT",
+            "x_min": 2.0,
+            "y_min": 2.0,
+            "x_max": 12.0,
+            "y_max": 12.0,
+            "class_id": 1,
+            "score": 0.99,
+            "te_id": "CAM_FRONT:spurious",
+        }
+    )  # overlaps no truth box
     seen, unique = set(), []
     for r in rows:  # te_ids are unique per frame
         key = (r["frame_token"], r["te_id"])

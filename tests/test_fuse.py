@@ -2,7 +2,6 @@ import numpy as np
 
 from te_label.stages.lift import FusionParams, fuse_reference
 
-
 P = FusionParams()
 
 

@@ -6,15 +6,15 @@ import pickle
 import shutil
 from pathlib import Path
 
+import navsim_fixture as nf
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
-import navsim_fixture as nf
 from conftest import run_cli
+
+from te_label.foundation.errors import DatasetError, FrameError
 from te_label.io.datasets import open_adapter
 from te_label.io.datasets.navsim import NAVSIM_CAMERAS, NavsimAdapter, load_frame_pickle
-from te_label.foundation.errors import DatasetError, FrameError
 from te_label.io.shards.reader import read_table
 
 REPO = Path(__file__).resolve().parents[1]
@@ -46,7 +46,12 @@ def test_frame_keys_order_and_metadata(fixture):
     assert [k.log for k in keys] == [LOG_A] * 3 + [LOG_B] * 2
     raw = _pickle_frames(fixture.root, LOG_A)[1]
     k = keys[1]
-    assert (k.dataset, k.timestamp_us, k.scene, k.scene_token) == ("navsim", raw["timestamp"], raw["scene_name"], raw["scene_token"])
+    assert (k.dataset, k.timestamp_us, k.scene, k.scene_token) == (
+        "navsim",
+        raw["timestamp"],
+        raw["scene_name"],
+        raw["scene_token"],
+    )
     frame = a.load_frame(k)
     assert frame.metadata["traffic_lights"] == raw["traffic_lights"] == fixture.traffic_lights[k.frame_token]
     assert frame.metadata["log_name"] == LOG_A and frame.metadata["map_location"] == "us-nv-las-vegas-strip"
@@ -174,7 +179,9 @@ def test_bad_sensor_files_are_frame_errors(fixture_copy):
         pickle.dump(frames, fh)
     a = NavsimAdapter(root, logs=[LOG_B])
     k0, k1 = a.frame_keys()
-    with pytest.raises(FrameError, match=f"frame {k0.frame_token}: CAM_F0 image path '../../../etc/passwd' leaves .*sensor_blobs/mini"):
+    with pytest.raises(
+        FrameError, match=f"frame {k0.frame_token}: CAM_F0 image path '../../../etc/passwd' leaves .*sensor_blobs/mini"
+    ):
         a.load_frame(k0)
     with pytest.raises(FrameError, match=f"frame {k1.frame_token}: CAM_F0 calibration .*not finite.*{LOG_B}.pkl"):
         a.load_frame(k1)
@@ -192,8 +199,21 @@ def test_bad_sensor_files_are_frame_errors(fixture_copy):
 def test_end_to_end_with_a_boxes_file(fixture, tmp_path):
     boxes = fixture.write_boxes(tmp_path / "boxes.jsonl")
     out = tmp_path / "run"
-    proc = run_cli("run", "--pipeline", REPO / "pipelines" / "navsim.yaml", "--dataroot", fixture.root, "--boxes", boxes,
-                   "--stages", "lift,navsim-meta", "--out", out, "--no-progress", check=True)
+    proc = run_cli(
+        "run",
+        "--pipeline",
+        REPO / "pipelines" / "navsim.yaml",
+        "--dataroot",
+        fixture.root,
+        "--boxes",
+        boxes,
+        "--stages",
+        "lift,navsim-meta",
+        "--out",
+        out,
+        "--no-progress",
+        check=True,
+    )
     assert "frames: 5" in proc.stdout
     rows = {r["frame_token"]: r for r in read_table(out).to_pylist()}
     assert list(rows) == [f.token for f in fixture.frames]
@@ -248,34 +268,119 @@ def test_end_to_end_with_a_boxes_file(fixture, tmp_path):
     toks = tmp_path / "t.txt"
     toks.write_text(f"{fixture.frames[0].token}\n{fixture.frames[4].token}\n")
     out2 = tmp_path / "run2"
-    run_cli("run", "--pipeline", REPO / "pipelines" / "navsim.yaml", "--dataroot", fixture.root, "--boxes", boxes,
-            "--stages", "lift", "--tokens", toks, "--out", out2, "--no-progress", check=True)
+    run_cli(
+        "run",
+        "--pipeline",
+        REPO / "pipelines" / "navsim.yaml",
+        "--dataroot",
+        fixture.root,
+        "--boxes",
+        boxes,
+        "--stages",
+        "lift",
+        "--tokens",
+        toks,
+        "--out",
+        out2,
+        "--no-progress",
+        check=True,
+    )
     assert read_table(out2).column("frame_token").to_pylist() == [fixture.frames[0].token, fixture.frames[4].token]
     out3 = tmp_path / "run3"
-    run_cli("run", "--pipeline", REPO / "pipelines" / "navsim.yaml", "--dataroot", fixture.root, "--boxes", boxes,
-            "--stages", "lift", "--log", LOG_B, "--out", out3, "--no-progress", check=True)
+    run_cli(
+        "run",
+        "--pipeline",
+        REPO / "pipelines" / "navsim.yaml",
+        "--dataroot",
+        fixture.root,
+        "--boxes",
+        boxes,
+        "--stages",
+        "lift",
+        "--log",
+        LOG_B,
+        "--out",
+        out3,
+        "--no-progress",
+        check=True,
+    )
     assert set(read_table(out3).column("log").to_pylist()) == {LOG_B}
     out4 = tmp_path / "run4"  # --log and --tokens together AND: the listed frames, each of which must lie in the logs
     toks_b = tmp_path / "tb.txt"
     toks_b.write_text(f"{fixture.frames[4].token}\n{fixture.frames[3].token}\n")
-    run_cli("run", "--pipeline", REPO / "pipelines" / "navsim.yaml", "--dataroot", fixture.root, "--boxes", boxes,
-            "--stages", "lift", "--log", LOG_B, "--tokens", toks_b, "--out", out4, "--no-progress", check=True)
+    run_cli(
+        "run",
+        "--pipeline",
+        REPO / "pipelines" / "navsim.yaml",
+        "--dataroot",
+        fixture.root,
+        "--boxes",
+        boxes,
+        "--stages",
+        "lift",
+        "--log",
+        LOG_B,
+        "--tokens",
+        toks_b,
+        "--out",
+        out4,
+        "--no-progress",
+        check=True,
+    )
     assert read_table(out4).column("frame_token").to_pylist() == [fixture.frames[3].token, fixture.frames[4].token]
     config = json.loads((out4 / "config.json").read_text())["config"]
     assert config["logs"] == [LOG_B] and config["tokens"] == [fixture.frames[4].token, fixture.frames[3].token]
     assert config["scenes"] is None
-    outside = run_cli("run", "--pipeline", REPO / "pipelines" / "navsim.yaml", "--dataroot", fixture.root, "--boxes", boxes,
-                      "--stages", "lift", "--log", LOG_B, "--tokens", toks, "--out", tmp_path / "run5", "--no-progress")
+    outside = run_cli(
+        "run",
+        "--pipeline",
+        REPO / "pipelines" / "navsim.yaml",
+        "--dataroot",
+        fixture.root,
+        "--boxes",
+        boxes,
+        "--stages",
+        "lift",
+        "--log",
+        LOG_B,
+        "--tokens",
+        toks,
+        "--out",
+        tmp_path / "run5",
+        "--no-progress",
+    )
     assert outside.returncode == 3 and fixture.frames[0].token in outside.stderr  # listed, but not in LOG_B
     bad = run_cli("run", "--dataroot", fixture.root, "--boxes", boxes, "--log", LOG_B, "--out", tmp_path / "x")
     assert bad.returncode == 2 and "--log and --tokens select NAVSIM" in bad.stderr
     # without --camera or the pipeline file, the dataset's own front camera is used
-    default_cam = run_cli("run", "--dataset", "navsim", "--dataroot", fixture.root, "--boxes", boxes, "--out", tmp_path / "y",
-                          "--no-progress", check=True)
+    default_cam = run_cli(
+        "run",
+        "--dataset",
+        "navsim",
+        "--dataroot",
+        fixture.root,
+        "--boxes",
+        boxes,
+        "--out",
+        tmp_path / "y",
+        "--no-progress",
+        check=True,
+    )
     assert default_cam.returncode == 0
     assert {c["camera"] for r in read_table(tmp_path / "y").to_pylist() for c in r["cameras"]} == {"CAM_F0"}
-    nocam = run_cli("run", "--dataset", "navsim", "--dataroot", fixture.root, "--boxes", boxes, "--camera", "CAM_FRONT",
-                    "--out", tmp_path / "z")
+    nocam = run_cli(
+        "run",
+        "--dataset",
+        "navsim",
+        "--dataroot",
+        fixture.root,
+        "--boxes",
+        boxes,
+        "--camera",
+        "CAM_FRONT",
+        "--out",
+        tmp_path / "z",
+    )
     assert nocam.returncode == 3 and "NAVSIM has no camera(s) ['CAM_FRONT']" in nocam.stderr
 
 
@@ -300,8 +405,21 @@ def test_end_to_end_with_a_detector_built_from_a_yaml(fixture, tmp_path):
     path = tmp_path / "navsim-detect.yaml"
     path.write_text(yaml.safe_dump(pipeline))
     out = tmp_path / "run"
-    proc = run_cli("run", "--pipeline", path, "--dataroot", fixture.root, "--stages", "detect,lift,navsim-meta", "--limit", "2",
-                   "--out", out, "--no-progress", check=True)
+    proc = run_cli(
+        "run",
+        "--pipeline",
+        path,
+        "--dataroot",
+        fixture.root,
+        "--stages",
+        "detect,lift,navsim-meta",
+        "--limit",
+        "2",
+        "--out",
+        out,
+        "--no-progress",
+        check=True,
+    )
     assert "frames: 2" in proc.stdout
     rows = read_table(out).to_pylist()
     assert [r["status"] for r in rows] == ["ok", "ok"]

@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import run_cli
+
 from te_label.io.datasets.nuscenes import NuScenesAdapter
-from te_label.stages.lift import project_to_camera
 from te_label.io.shards.reader import shard_files
+from te_label.stages.lift import project_to_camera
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +58,19 @@ def test_single_ego_pose_chain_would_be_wrong(frame):
 
 def test_run_on_real_keyframe(nuscenes_mini, nuscenes_mini_olv2, tmp_path):
     out = tmp_path / "run"
-    proc = run_cli("run", "--pipeline", "pipelines/nuscenes.yaml", "--dataroot", nuscenes_mini,
-                   "--openlanev2", nuscenes_mini_olv2, "--out", out, "--no-progress", check=True)
+    proc = run_cli(
+        "run",
+        "--pipeline",
+        "pipelines/nuscenes.yaml",
+        "--dataroot",
+        nuscenes_mini,
+        "--openlanev2",
+        nuscenes_mini_olv2,
+        "--out",
+        out,
+        "--no-progress",
+        check=True,
+    )
     assert "TEs: 5" in proc.stdout
     rows = pq.read_table(shard_files(out)[0]).to_pylist()
     assert len(rows) == 1 and rows[0]["status"] == "ok"

@@ -10,11 +10,11 @@ import pyarrow.parquet as pq
 import pytest
 from PIL import Image
 
+from te_label.foundation.errors import DatasetError, FrameError
 from te_label.io.datasets import open_adapter
 from te_label.io.datasets.nuscenes import NuScenesAdapter
 from te_label.io.datasets.openlanev2 import OpenLaneV2Adapter, timestamp_us
 from te_label.stages.detect.openlanev2 import OpenLaneV2Boxes
-from te_label.foundation.errors import DatasetError, FrameError
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,9 @@ def test_calibration_and_pose_match_the_nuscenes_tables(olv2, sample20):
         ref = by_cam_ts[key.timestamp_us]
         a, b = frame.camera("CAM_FRONT"), ref.camera("CAM_FRONT")
         np.testing.assert_allclose(a.camera.K, b.camera.K, atol=1e-9)
-        assert a.camera.ego_SE3_cam.allclose(b.camera.ego_SE3_cam, atol=1e-6) and a.world_SE3_ego.allclose(b.world_SE3_ego, atol=1e-6)
+        assert a.camera.ego_SE3_cam.allclose(b.camera.ego_SE3_cam, atol=1e-6) and a.world_SE3_ego.allclose(
+            b.world_SE3_ego, atol=1e-6
+        )
         assert (a.camera.width_px, a.camera.height_px) == (1600, 900) and a.image_path.is_file()
         assert a.image_relpath == f"train/{key.scene}/image/CAM_FRONT/{key.timestamp_us}.jpg"
         assert frame.lidar is None and frame.metadata["openlanev2.camera"] == "CAM_FRONT"
@@ -71,13 +73,21 @@ def test_the_openlanev2_box_source_joins_its_frames(olv2, sample20):
 
 
 def test_lifting_without_lidar_is_mono_and_says_so(sample20, tmp_path):
+    from te_label.io.shards.reader import read_table
     from te_label.pipeline import load_config
     from te_label.runs.job import run_job
-    from te_label.io.shards.reader import read_table
 
     out = tmp_path / "run"
-    cfg = load_config(None, {"out": str(out), "dataset": "openlanev2", "dataroot": str(sample20 / "openlanev2"),
-                             "openlanev2": str(sample20 / "openlanev2"), "progress": False})
+    cfg = load_config(
+        None,
+        {
+            "out": str(out),
+            "dataset": "openlanev2",
+            "dataroot": str(sample20 / "openlanev2"),
+            "openlanev2": str(sample20 / "openlanev2"),
+            "progress": False,
+        },
+    )
     run_job(cfg, log=lambda m: None)
     rows = read_table(out).to_pylist()
     assert len(rows) == 18 and {r["status"] for r in rows} == {"ok"}
@@ -89,8 +99,12 @@ def test_lifting_without_lidar_is_mono_and_says_so(sample20, tmp_path):
     nus = NuScenesAdapter(sample20 / "nuscenes")
     token_of_ts = {nus.load_frame(k).camera("CAM_FRONT").timestamp_us: k.frame_token for k in nus.frame_keys()}
     by_key = {(t["frame_token"], t["te_id"]): t for t in truth}
-    rel = [abs(t["depth_m"] - by_key[(token_of_ts[r["timestamp_us"]], t["te_id"])]["depth_m"]) / by_key[(token_of_ts[r["timestamp_us"]], t["te_id"])]["depth_m"]
-           for r in rows for t in r["tes"]]
+    rel = [
+        abs(t["depth_m"] - by_key[(token_of_ts[r["timestamp_us"]], t["te_id"])]["depth_m"])
+        / by_key[(token_of_ts[r["timestamp_us"]], t["te_id"])]["depth_m"]
+        for r in rows
+        for t in r["tes"]
+    ]
     assert len(rel) == len(tes) and np.median(rel) < 0.10
 
 
@@ -101,8 +115,12 @@ def _subset_a(sample20, root):
     ts_ns = 315967376899927209
     cam = d["sensor"].pop("CAM_FRONT")
     cam["image_path"] = f"val/00042/image/ring_front_center/{ts_ns}.jpg"
-    d.update(segment_id="00042", timestamp=ts_ns, sensor={"ring_front_center": cam},
-             meta_data={"source": "argoverse2", "source_id": "0a0a2bb7-c4f4-44cd-958a-9ee15cb34aca"})
+    d.update(
+        segment_id="00042",
+        timestamp=ts_ns,
+        sensor={"ring_front_center": cam},
+        meta_data={"source": "argoverse2", "source_id": "0a0a2bb7-c4f4-44cd-958a-9ee15cb34aca"},
+    )
     info = root / "val" / "00042" / "info" / f"{ts_ns}.json"
     info.parent.mkdir(parents=True)
     info.write_text(json.dumps(d))

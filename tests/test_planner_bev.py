@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from te_label.foundation.errors import ConfigError
 from te_label.consumers.planner import GROUPED, KIND, BevGrid, bev_grid, display_view
+from te_label.foundation.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 NUS = BevGrid()  # nuScenes preset: lateral [-15, 15), longitudinal [0, 30), 0.5 m, radius 2
@@ -44,8 +44,9 @@ def test_forward_is_rows_and_left_is_columns():
 
 
 def test_out_of_range_tes_are_dropped_and_borders_clip():
-    centers = np.array([[30.0, 0.0, 0.0], [-0.01, 0.0, 0.0], [5.0, 15.0, 0.0], [5.0, -15.01, 0.0], [np.nan, 0.0, 0.0],
-                        [0.0, -15.0, 1.0]])
+    centers = np.array(
+        [[30.0, 0.0, 0.0], [-0.01, 0.0, 0.0], [5.0, 15.0, 0.0], [5.0, -15.01, 0.0], [np.nan, 0.0, 0.0], [0.0, -15.0, 1.0]]
+    )
     t = NUS.targets(centers, np.array([0, 1, 2, 3, 4, 5]))
     assert t.drawn.tolist() == [False, False, False, False, False, True]
     assert t.cells[:5].tolist() == [[-1, -1]] * 5 and t.channels[:5].tolist() == [-1] * 5
@@ -112,8 +113,22 @@ def test_grids_from_the_pipeline_files(tmp_path):
         bev_grid(bad)
     run = tmp_path / "run"
     run.mkdir()
-    (run / "config.json").write_text(json.dumps({"config": {"dataset": "nuscenes", "bev": {
-        "lateral_range_m": [-10, 10], "longitudinal_range_m": [0, 20], "resolution_m": 1.0, "radius_cells": 2, "channels": "kind"}}}))
+    (run / "config.json").write_text(
+        json.dumps(
+            {
+                "config": {
+                    "dataset": "nuscenes",
+                    "bev": {
+                        "lateral_range_m": [-10, 10],
+                        "longitudinal_range_m": [0, 20],
+                        "resolution_m": 1.0,
+                        "radius_cells": 2,
+                        "channels": "kind",
+                    },
+                }
+            }
+        )
+    )
     assert bev_grid(run).shape == (2, 20, 20)
 
 

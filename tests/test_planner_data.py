@@ -8,8 +8,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-
 from consume_common import labelled_sample20
+
 from te_label.consumers.planner import bev_grid, read_te_arrays
 from te_label.io.shards.reader import read_table, shard_files
 
@@ -25,8 +25,11 @@ def _rows(run_dir):
 
 def test_arrays_equal_the_shard_rows(run_dir):
     rows = [r for r in _rows(run_dir) if r["status"] == "ok"]
-    frames = read_te_arrays(run_dir, te_fields=("te_id", "box", "center_lidar_m", "lidar_depth_m", "num_lidar_points"),
-                            frame_columns=("world_SE3_ego",))
+    frames = read_te_arrays(
+        run_dir,
+        te_fields=("te_id", "box", "center_lidar_m", "lidar_depth_m", "num_lidar_points"),
+        frame_columns=("world_SE3_ego",),
+    )
     assert [f.key.frame_token for f in frames] == [r["frame_token"] for r in rows]  # only ok frames, shard order
     for f, r in zip(frames, rows):
         assert f.status == "ok" and f.key.scene == r["scene"] and f.key.timestamp_us == r["timestamp_us"]
@@ -34,8 +37,10 @@ def test_arrays_equal_the_shard_rows(run_dir):
         assert f.num_tes == r["num_tes"] == len(f.tes["te_id"])
         assert f.centers_ego_m.shape == (r["num_tes"], 3) and f.centers_ego_m.dtype == np.float64
         np.testing.assert_array_equal(f.centers_ego_m, np.array([t["center_ego_m"] for t in r["tes"]]).reshape(-1, 3))
-        np.testing.assert_array_equal(f.tes["box"], np.array([[t["box"][k] for k in ("x_min_px", "y_min_px", "x_max_px", "y_max_px")]
-                                                               for t in r["tes"]]).reshape(-1, 4))
+        np.testing.assert_array_equal(
+            f.tes["box"],
+            np.array([[t["box"][k] for k in ("x_min_px", "y_min_px", "x_max_px", "y_max_px")] for t in r["tes"]]).reshape(-1, 4),
+        )
         assert f.class_ids.tolist() == [t["class_id"] for t in r["tes"]] and f.class_ids.dtype == np.int64
         assert f.depth_sources.tolist() == [t["depth_source"] for t in r["tes"]]
         lidar = [t["center_lidar_m"] for t in r["tes"]]
@@ -75,7 +80,7 @@ def test_dataloader_batches_of_4_with_2_workers(run_dir):
     tokens = [t for b in batches for t in b["frame_token"]]
     assert tokens == [f.key.frame_token for f in ds.frames]
     for b, start in zip(batches, range(0, 18, 4)):
-        frames = ds.frames[start:start + 4]
+        frames = ds.frames[start : start + 4]
         n = max(f.num_tes for f in frames)
         bsz = len(frames)
         assert b["heatmap"].shape == (bsz, 13, 60, 60) and b["heatmap"].dtype == torch.float32
@@ -103,8 +108,10 @@ def test_topology_table_is_joined_when_present(run_dir, tmp_path):
     with_topo = [f.key.frame_token for f in frames[:3]]
     emb = pa.array([[float(i), 1.0, 2.0, 3.0] for i in range(3)], pa.list_(pa.float32(), 4))
     (run / "topology").mkdir()
-    pq.write_table(pa.table({"frame_token": with_topo, "sentence": [f"There are {i} things." for i in range(3)], "embedding": emb}),
-                   run / "topology" / "part-0.parquet")
+    pq.write_table(
+        pa.table({"frame_token": with_topo, "sentence": [f"There are {i} things." for i in range(3)], "embedding": emb}),
+        run / "topology" / "part-0.parquet",
+    )
     ds = TEDataset(run)
     item = ds[1]
     assert item["topology_sentence"] == "There are 1 things." and item["topology_embedding"].tolist() == [1.0, 1.0, 2.0, 3.0]
@@ -119,6 +126,8 @@ def test_topology_table_is_joined_when_present(run_dir, tmp_path):
 
 
 def test_planner_imports_without_torch_or_the_cli():
-    code = ("import sys, te_label.consumers.planner as p; p.read_te_arrays; p.bev_grid; "
-            "assert 'torch' not in sys.modules and 'typer' not in sys.modules, sorted(m for m in sys.modules if m in ('torch', 'typer'))")
+    code = (
+        "import sys, te_label.consumers.planner as p; p.read_te_arrays; p.bev_grid; "
+        "assert 'torch' not in sys.modules and 'typer' not in sys.modules, sorted(m for m in sys.modules if m in ('torch', 'typer'))"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -7,12 +7,12 @@ import time
 
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import TE_LABEL, run_cli, sample_config, shard_tables
+
 from te_label.foundation.errors import OutputError
-from te_label.runs.job import run_job
-from te_label.pipeline import runner as runner_mod
 from te_label.io.shards.reader import shard_files
+from te_label.pipeline import runner as runner_mod
+from te_label.runs.job import run_job
 
 
 def _cfg(sample, out, **over):
@@ -64,11 +64,22 @@ def test_interrupt_inside_a_shard_then_resume(sample20, tmp_path, monkeypatch, r
 
 
 def test_sigkill_at_different_moments_then_resume(sample20, tmp_path, reference):
-    args = ["run", "--dataroot", sample20 / "nuscenes", "--openlanev2", sample20 / "openlanev2", "--frames-per-shard", "3", "--no-progress"]
+    args = [
+        "run",
+        "--dataroot",
+        sample20 / "nuscenes",
+        "--openlanev2",
+        sample20 / "openlanev2",
+        "--frames-per-shard",
+        "3",
+        "--no-progress",
+    ]
     killed_midway = 0
     for attempt, wait_for in enumerate((1, 3, 5)):
         out = tmp_path / f"run{attempt}"
-        proc = subprocess.Popen([str(TE_LABEL), *map(str, args), "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            [str(TE_LABEL), *map(str, args), "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
         deadline = time.time() + 120
         while time.time() < deadline and proc.poll() is None:
             if (out / "shards").is_dir() and len(list((out / "shards").glob("*.parquet"))) >= wait_for:
@@ -93,6 +104,18 @@ def test_other_configuration_is_refused_in_the_same_folder(sample20, tmp_path):
     run_job(_cfg(sample20, out, limit=4), log=lambda m: None)
     with pytest.raises(OutputError, match="another configuration"):
         run_job(_cfg(sample20, out, limit=4, fusion={"tolerance_rel": 0.5}), log=lambda m: None)
-    proc = run_cli("run", "--dataroot", sample20 / "nuscenes", "--openlanev2", sample20 / "openlanev2", "--out", out,
-                   "--frames-per-shard", "5", "--limit", "4", "--no-progress")
+    proc = run_cli(
+        "run",
+        "--dataroot",
+        sample20 / "nuscenes",
+        "--openlanev2",
+        sample20 / "openlanev2",
+        "--out",
+        out,
+        "--frames-per-shard",
+        "5",
+        "--limit",
+        "4",
+        "--no-progress",
+    )
     assert proc.returncode == 6 and "--force" in proc.stderr

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import run_cli
+
 from te_label.consumers.evaluation.lift3d import evaluate
 from te_label.io.shards.reader import read_shard_metadata, read_table, shard_files
 
@@ -14,9 +14,21 @@ from te_label.io.shards.reader import read_shard_metadata, read_table, shard_fil
 @pytest.fixture(scope="module")
 def sample_run(sample20, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "run"
-    proc = run_cli("run", "--pipeline", "pipelines/nuscenes.yaml", "--dataroot", sample20 / "nuscenes",
-                   "--openlanev2", sample20 / "openlanev2", "--out", out, "--frames-per-shard", "8",
-                   "--no-progress", check=True)
+    proc = run_cli(
+        "run",
+        "--pipeline",
+        "pipelines/nuscenes.yaml",
+        "--dataroot",
+        sample20 / "nuscenes",
+        "--openlanev2",
+        sample20 / "openlanev2",
+        "--out",
+        out,
+        "--frames-per-shard",
+        "8",
+        "--no-progress",
+        check=True,
+    )
     return out, proc
 
 
@@ -69,7 +81,9 @@ def test_every_element_reprojects_onto_its_box_center(sample_run, sample20):
         for te in row["tes"]:
             uv, _ = cam.project_cam(cam.ego_SE3_cam.inverse().transform_points(np.array(te["center_ego_m"])))
             b = te["box"]
-            np.testing.assert_allclose(uv[0], [(b["x_min_px"] + b["x_max_px"]) / 2, (b["y_min_px"] + b["y_max_px"]) / 2], atol=1e-6)
+            np.testing.assert_allclose(
+                uv[0], [(b["x_min_px"] + b["x_max_px"]) / 2, (b["y_min_px"] + b["y_max_px"]) / 2], atol=1e-6
+            )
 
 
 def test_shards_read_with_pandas_polars_duckdb(sample_run):
@@ -85,7 +99,9 @@ def test_shards_read_with_pandas_polars_duckdb(sample_run):
     pdf = pl.read_parquet(files)
     assert pdf.height == 20 and pdf.explode("tes").drop_nulls("tes").height == n_tes
     con = duckdb.connect()
-    got = con.execute(f"SELECT count(*) FROM (SELECT unnest(tes) AS te FROM read_parquet({files!r})) WHERE te.depth_source IN ('lidar','mono')").fetchone()[0]
+    got = con.execute(
+        f"SELECT count(*) FROM (SELECT unnest(tes) AS te FROM read_parquet({files!r})) WHERE te.depth_source IN ('lidar','mono')"
+    ).fetchone()[0]
     assert got == n_tes
 
 

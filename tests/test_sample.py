@@ -210,7 +210,8 @@ def test_lidar_support_and_background(sample, truth, index):
         if r["frame_token"] not in cache:
             pts = np.fromfile(sample.nuscenes_root / lid["filename"], dtype="<f4").reshape(-1, 5)[:, :3].astype(np.float64)
             cam_SE3_lidar = (
-                _se3(calib[cam["calibrated_sensor_token"]]).inverse()
+                _se3(calib[cam["calibrated_sensor_token"]])
+                .inverse()
                 .compose(_se3(poses[cam["ego_pose_token"]]).inverse())
                 .compose(_se3(poses[lid["ego_pose_token"]]))
                 .compose(_se3(calib[lid["calibrated_sensor_token"]]))
@@ -222,8 +223,10 @@ def test_lidar_support_and_background(sample, truth, index):
         uv = (pc[m] @ K.T)[:, :2] / pc[m, 2:3]
         e = 3
         near = (
-            (uv[:, 0] >= r["x_min_px"] - e) & (uv[:, 0] <= r["x_max_px"] + e)
-            & (uv[:, 1] >= r["y_min_px"] - e) & (uv[:, 1] <= r["y_max_px"] + e)
+            (uv[:, 0] >= r["x_min_px"] - e)
+            & (uv[:, 0] <= r["x_max_px"] + e)
+            & (uv[:, 1] >= r["y_min_px"] - e)
+            & (uv[:, 1] <= r["y_max_px"] + e)
             & (np.abs(pc[m, 2] - r["depth_m"]) < 0.6)
         )
         checked += 1
@@ -324,7 +327,7 @@ def test_openlanev2_lanes_and_topology_are_consistent(sample, tables):
             assert np.linalg.norm(np.array(lanes[i]["points"][-1]) - np.array(lanes[j]["points"][0])) < 1e-3
         assert np.all(lcte.sum(axis=0) <= 1)  # a TE governs at most one lane
         for i, k in zip(*np.nonzero(lcte)):
-            lane, te = lanes[i], tes[k]
+            lane, _te = lanes[i], tes[k]
             assert not lane["is_intersection_or_connector"]
             governed += 1
         succ = lclc.sum(axis=1)

@@ -3,12 +3,12 @@
 import os
 
 import pytest
-
 from conftest import run_cli, sample_config, shard_tables
-from te_label.runs.job import run_job
+
+from te_label.io.shards.reader import read_table
 from te_label.pipeline import labeller as labeller_mod
 from te_label.pipeline.runner import UnitsFailedError
-from te_label.io.shards.reader import read_table
+from te_label.runs.job import run_job
 
 
 def _cfg(sample, out, **over):
@@ -24,8 +24,21 @@ def local1(sample20, tmp_path_factory):
 
 def test_two_workers_write_identical_shards(sample20, tmp_path, local1):
     out = tmp_path / "run"
-    proc = run_cli("run", "--dataroot", sample20 / "nuscenes", "--openlanev2", sample20 / "openlanev2", "--out", out,
-                   "--frames-per-shard", "4", "--workers", "2", "--no-progress", check=True)
+    proc = run_cli(
+        "run",
+        "--dataroot",
+        sample20 / "nuscenes",
+        "--openlanev2",
+        sample20 / "openlanev2",
+        "--out",
+        out,
+        "--frames-per-shard",
+        "4",
+        "--workers",
+        "2",
+        "--no-progress",
+        check=True,
+    )
     assert "labelled 20 frame(s)" in proc.stdout
     a, b = shard_tables(local1), shard_tables(out)
     assert sorted(a) == sorted(b)
@@ -46,7 +59,17 @@ def test_shard_slices_cover_every_frame_once(sample20, tmp_path, local1):
 
 
 def test_bad_shard_option(sample20, tmp_path):
-    proc = run_cli("run", "--dataroot", sample20 / "nuscenes", "--openlanev2", sample20 / "openlanev2", "--out", tmp_path / "o", "--shard", "3/3")
+    proc = run_cli(
+        "run",
+        "--dataroot",
+        sample20 / "nuscenes",
+        "--openlanev2",
+        sample20 / "openlanev2",
+        "--out",
+        tmp_path / "o",
+        "--shard",
+        "3/3",
+    )
     assert proc.returncode == 2 and "0 <= i < N" in proc.stderr
 
 

@@ -35,16 +35,44 @@ def test_schema_types_follow_the_records():
 def _record(token="f0", n=2):
     tes = tuple(
         TrafficElement3D(
-            te_id=str(i), camera="CAM_FRONT", class_id=1, class_name="red", kind="traffic_light", score=0.9,
-            box=Box2D(10, 20, 30, 60), center_u_px=20, center_v_px=40, depth_m=25.0, depth_source="lidar",
-            reference_depth_m=24.0, reference_source="size-prior", lidar_depth_m=25.1, num_lidar_points=4,
-            num_support_points=3, center_cam_m=(1.0, 2.0, 25.0), center_lidar_m=None, center_ego_m=(26.0, -1.0, 0.5),
+            te_id=str(i),
+            camera="CAM_FRONT",
+            class_id=1,
+            class_name="red",
+            kind="traffic_light",
+            score=0.9,
+            box=Box2D(10, 20, 30, 60),
+            center_u_px=20,
+            center_v_px=40,
+            depth_m=25.0,
+            depth_source="lidar",
+            reference_depth_m=24.0,
+            reference_source="size-prior",
+            lidar_depth_m=25.1,
+            num_lidar_points=4,
+            num_support_points=3,
+            center_cam_m=(1.0, 2.0, 25.0),
+            center_lidar_m=None,
+            center_ego_m=(26.0, -1.0, 0.5),
         )
         for i in range(n)
     )
-    return FrameRecord("nuscenes", "log", "scene-1", "st", token, 123, "ok", None,
-                       (CameraRef("CAM_FRONT", "samples/x.jpg", 120),), "samples/l.bin", 123,
-                       tuple(float(x) for x in range(16)), n, tes)
+    return FrameRecord(
+        "nuscenes",
+        "log",
+        "scene-1",
+        "st",
+        token,
+        123,
+        "ok",
+        None,
+        (CameraRef("CAM_FRONT", "samples/x.jpg", 120),),
+        "samples/l.bin",
+        123,
+        tuple(float(x) for x in range(16)),
+        n,
+        tes,
+    )
 
 
 def test_rows_roundtrip_through_parquet(tmp_path):

@@ -12,8 +12,10 @@ from te_label.stages.topo.graph import Lane, LaneGraph, LCTEEdge, TEInfo, direct
 from te_label.stages.topo.sentence import NO_LANE, topology_sentence
 
 # REFERENCE section 1 / issue 5; the backticks there mark the filled slots.
-REFERENCE_EXAMPLE = ("There are a green traffic_light, a green traffic_light ahead controlling the current ego-lane, "
-                     "which connects 1 straight centerline.")
+REFERENCE_EXAMPLE = (
+    "There are a green traffic_light, a green traffic_light ahead controlling the current ego-lane, "
+    "which connects 1 straight centerline."
+)
 
 
 def straight(lane_id: str, x0: float, x1: float, y: float = 0.0, n: int = 11) -> Lane:
@@ -34,15 +36,24 @@ def ann(lane_id: str, te_id: str) -> LCTEEdge:
 
 
 def intersection_graph(tes=(), lcte=()) -> LaneGraph:
-    lanes = (straight("ego", -20.0, 0.0), straight("far", 10.0, 40.0), arc("L", 0.0, 6.0, left=True),
-             arc("R", 0.0, 3.0, left=False), Lane("S", np.array([[0.0, 0, 0], [10.0, 0, 0]]), True))
+    lanes = (
+        straight("ego", -20.0, 0.0),
+        straight("far", 10.0, 40.0),
+        arc("L", 0.0, 6.0, left=True),
+        arc("R", 0.0, 3.0, left=False),
+        Lane("S", np.array([[0.0, 0, 0], [10.0, 0, 0]]), True),
+    )
     lclc = (("ego", "S"), ("ego", "L"), ("ego", "R"), ("S", "far"))
     return LaneGraph(lanes, lclc, tuple(tes), tuple(lcte))
 
 
 def test_reference_example_byte_identical():
-    g = LaneGraph((straight("a", -15, 5), straight("b", 5, 40)), (("a", "b"),),
-                  (TEInfo("0", 2), TEInfo("1", 2)), (ann("a", "0"), ann("b", "1")))
+    g = LaneGraph(
+        (straight("a", -15, 5), straight("b", 5, 40)),
+        (("a", "b"),),
+        (TEInfo("0", 2), TEInfo("1", 2)),
+        (ann("a", "0"), ann("b", "1")),
+    )
     sub = extract(g)
     assert sub.ego_lane_id == "a" and [c.lane_id for c in sub.connected] == ["b"]
     assert [c.direction for c in sub.connected] == ["straight"]
@@ -58,19 +69,25 @@ def test_straight_left_right_at_an_intersection():
     assert by_id["L"].direction == "left" and by_id["L"].heading_change_deg == pytest.approx(90, abs=12)
     assert by_id["R"].direction == "right" and by_id["R"].heading_change_deg == pytest.approx(-90, abs=12)
     assert all(c.hops == 1 for c in sub.connected)
-    assert topology_sentence(sub) == ("There is no traffic element controlling the current ego-lane, "
-                                      "which connects 3 straight, left and right centerline.")
+    assert topology_sentence(sub) == (
+        "There is no traffic element controlling the current ego-lane, which connects 3 straight, left and right centerline."
+    )
     deeper = extract(intersection_graph(), max_depth=2)
     assert {c.lane_id: c.hops for c in deeper.connected} == {"S": 1, "L": 1, "R": 1, "far": 2}
 
 
 def test_lane_with_two_successors():
-    g = LaneGraph((straight("ego", -10, 0), straight("S", 0, 30), arc("L", 0.0, 8.0, left=True)),
-                  (("ego", "S"), ("ego", "L")), (TEInfo("t", 1),), (ann("ego", "t"),))
+    g = LaneGraph(
+        (straight("ego", -10, 0), straight("S", 0, 30), arc("L", 0.0, 8.0, left=True)),
+        (("ego", "S"), ("ego", "L")),
+        (TEInfo("t", 1),),
+        (ann("ego", "t"),),
+    )
     sub = extract(g)
     assert [c.lane_id for c in sub.connected] == ["S", "L"]
-    assert topology_sentence(sub) == ("There are a red traffic_light ahead controlling the current ego-lane, "
-                                      "which connects 2 straight and left centerline.")
+    assert topology_sentence(sub) == (
+        "There are a red traffic_light ahead controlling the current ego-lane, which connects 2 straight and left centerline."
+    )
 
 
 def test_several_lights_and_a_sign_in_frame_order():
@@ -81,18 +98,29 @@ def test_several_lights_and_a_sign_in_frame_order():
     assert {g.te_id: g.lane_id for g in sub.governing} == {"a": "ego", "b": "S", "c": "ego"}  # the ego lane first
     assert topology_sentence(sub) == (
         "There are a green traffic_light, a red traffic_light, a no_right_turn road_sign ahead controlling the current "
-        "ego-lane, which connects 3 straight, left and right centerline.")
+        "ego-lane, which connects 3 straight, left and right centerline."
+    )
     assert [g.te_id for g in extract(intersection_graph(tes, lcte), max_depth=2).governing] == ["a", "b", "c", "d"]
 
 
 def test_no_te_no_connected_no_lane_wordings():
     only = LaneGraph((straight("x", -5, 20),))
-    assert topology_sentence(extract(only)) == "There is no traffic element controlling the current ego-lane, which connects no centerline."
+    assert (
+        topology_sentence(extract(only))
+        == "There is no traffic element controlling the current ego-lane, which connects no centerline."
+    )
     lit = LaneGraph((straight("x", -5, 20),), (), (TEInfo("0", 0),), (ann("x", "0"),))
-    assert topology_sentence(extract(lit)) == "There are a unknown traffic_light ahead controlling the current ego-lane, which connects no centerline."
+    assert (
+        topology_sentence(extract(lit))
+        == "There are a unknown traffic_light ahead controlling the current ego-lane, which connects no centerline."
+    )
     nolane = LaneGraph((), (), (TEInfo("0", 2),), ())
     sub = extract(nolane)
-    assert sub.ego_lane_id is None and not sub.has_lanes and topology_sentence(sub) == NO_LANE == "There is no lane centerline around the ego vehicle."
+    assert (
+        sub.ego_lane_id is None
+        and not sub.has_lanes
+        and topology_sentence(sub) == NO_LANE == "There is no lane centerline around the ego vehicle."
+    )
     unknown = LaneGraph((), (), (TEInfo("7", 1),), (ann("12:-1", "7"),), lane_graph_known=False, ego_lane_hint="12:-1")
     sub = extract(unknown)
     assert sub.ego_lane_id == "12:-1" and sub.ego_lane_distance_m is None
@@ -112,8 +140,19 @@ def test_ego_lane_is_the_nearest_centerline():
     assert find_ego_lane((sparse, straight("dense_far", -5, 5, y=2.0)))[0] == "sparse"
 
 
-@pytest.mark.parametrize("change,word", [(0.0, "straight"), (29.9, "straight"), (-30.0, "straight"), (30.1, "left"),
-                                         (-31.0, "right"), (90.0, "left"), (-120.0, "right"), (180.0, "left")])
+@pytest.mark.parametrize(
+    "change,word",
+    [
+        (0.0, "straight"),
+        (29.9, "straight"),
+        (-30.0, "straight"),
+        (30.1, "left"),
+        (-31.0, "right"),
+        (90.0, "left"),
+        (-120.0, "right"),
+        (180.0, "left"),
+    ],
+)
 def test_direction_threshold(change, word):
     assert direction_word(change) == word
 
@@ -132,9 +171,11 @@ def test_geometric_association_rule():
     cross = Lane("cross_in", np.array([[24.0, 40.0, 0], [24.0, 5.0, 0]]))  # heading -y towards the intersection
     exit_lane = straight("exit", 28, 80)
     lanes = (upstream, approach, connector, cross, exit_lane)
-    tes = [TEPosition("far_side", (30.0, 5.0)),  # beyond the stop line at x=20, on the right kerb
-           TEPosition("too_wide", (30.0, 25.0)),  # 25 m to the side
-           TEPosition("mid_block", (10.0, -6.0))]  # the approach ends after it: governs the upstream lane
+    tes = [
+        TEPosition("far_side", (30.0, 5.0)),  # beyond the stop line at x=20, on the right kerb
+        TEPosition("too_wide", (30.0, 25.0)),  # 25 m to the side
+        TEPosition("mid_block", (10.0, -6.0)),
+    ]  # the approach ends after it: governs the upstream lane
     edges = associate(lanes, tes)
     got = {(e.lane_id, e.te_id) for e in edges}
     assert got == {("approach", "far_side"), ("upstream", "mid_block")}
@@ -144,8 +185,15 @@ def test_geometric_association_rule():
     assert {(e.lane_id, e.te_id) for e in facing} == {("cross_in", "cross_light")}
     with_conn = associate(lanes, tes[:1], AssociationParams(include_connectors=True))
     assert {e.lane_id for e in with_conn} == {"conn"}  # its end (x=28) is the stop position nearest before the TE
-    tp, fp, fn = agreement(edges, [LCTEEdge("approach", "far_side", "annotation"), LCTEEdge("exit", "mid_block", "annotation"),
-                                   LCTEEdge("exit", "unlifted", "annotation")], {"far_side", "too_wide", "mid_block"})
+    tp, fp, fn = agreement(
+        edges,
+        [
+            LCTEEdge("approach", "far_side", "annotation"),
+            LCTEEdge("exit", "mid_block", "annotation"),
+            LCTEEdge("exit", "unlifted", "annotation"),
+        ],
+        {"far_side", "too_wide", "mid_block"},
+    )
     assert (tp, fp, fn) == (1, 1, 1)
 
 

@@ -10,14 +10,27 @@ import shutil
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import REPO, run_cli
+
 from te_label.foundation.records.arrow import schema_of
 from te_label.runs.schemas import component_schema_json
 from te_label.stages.topo.records import topology_record_type
 
-NAMES = ["unknown", "red", "green", "yellow", "go_straight", "turn_left", "turn_right", "no_left_turn", "no_right_turn",
-         "u_turn", "no_u_turn", "slight_left", "slight_right"]
+NAMES = [
+    "unknown",
+    "red",
+    "green",
+    "yellow",
+    "go_straight",
+    "turn_left",
+    "turn_right",
+    "no_left_turn",
+    "no_right_turn",
+    "u_turn",
+    "no_u_turn",
+    "slight_left",
+    "slight_right",
+]
 TEMPLATE = "There are {tes} ahead controlling the current ego-lane, which connects {n} {dirs} centerline."
 
 
@@ -54,7 +67,11 @@ def expected_sentence(ann: dict) -> str:
         if tes:
             return TEMPLATE.format(tes=phrase, n=len(succ), dirs=dirs)
         return f"There is no traffic element controlling the current ego-lane, which connects {len(succ)} {dirs} centerline."
-    head = f"There are {phrase} ahead controlling the current ego-lane" if tes else "There is no traffic element controlling the current ego-lane"
+    head = (
+        f"There are {phrase} ahead controlling the current ego-lane"
+        if tes
+        else "There is no traffic element controlling the current ego-lane"
+    )
     return head + ", which connects no centerline."
 
 
@@ -62,8 +79,21 @@ def expected_sentence(ann: dict) -> str:
 def olv2_run(sample20, tmp_path_factory):
     """`te-label run` on the OpenLane-V2 side of the sample with stages [lift, topo] (pipelines/openlanev2.yaml)."""
     out = tmp_path_factory.mktemp("topo") / "run"
-    proc = run_cli("run", "--pipeline", REPO / "pipelines" / "openlanev2.yaml", "--dataroot", sample20 / "openlanev2",
-                   "--openlanev2", sample20 / "openlanev2", "--out", out, "--frames-per-shard", "10", "--no-progress", check=True)
+    proc = run_cli(
+        "run",
+        "--pipeline",
+        REPO / "pipelines" / "openlanev2.yaml",
+        "--dataroot",
+        sample20 / "openlanev2",
+        "--openlanev2",
+        sample20 / "openlanev2",
+        "--out",
+        out,
+        "--frames-per-shard",
+        "10",
+        "--no-progress",
+        check=True,
+    )
     return out, proc
 
 
@@ -97,15 +127,25 @@ def test_sentences_are_byte_identical_to_the_template(olv2_run, sample20):
     rows = _topology(out)
     seen_turn = seen_tes = 0
     for r in rows:
-        info = json.loads((sample20 / "openlanev2" / r["frame_token"].split("/")[0] / r["frame_token"].split("/")[1] / "info"
-                           / f"{r['frame_token'].split('/')[2]}.json").read_text())
+        info = json.loads(
+            (
+                sample20
+                / "openlanev2"
+                / r["frame_token"].split("/")[0]
+                / r["frame_token"].split("/")[1]
+                / "info"
+                / f"{r['frame_token'].split('/')[2]}.json"
+            ).read_text()
+        )
         assert r["sentence"].encode() == expected_sentence(info["annotation"]).encode(), r["frame_token"]
         seen_turn += any(c["direction"] != "straight" for c in r["connected"])
         seen_tes += bool(r["governing_te_ids"])
         assert r["governing_source"] == "annotation"
         lane_ids = {c["lane_id"] for c in r["centerlines"]}
         assert r["ego_lane_id"] in lane_ids and {c["lane_id"] for c in r["connected"]} <= lane_ids
-        assert {e["from_lane_id"] for e in r["lclc"]} <= lane_ids and {e["te_id"] for e in r["lcte"]} <= {str(t["id"]) for t in info["annotation"]["traffic_element"]}
+        assert {e["from_lane_id"] for e in r["lclc"]} <= lane_ids and {e["te_id"] for e in r["lcte"]} <= {
+            str(t["id"]) for t in info["annotation"]["traffic_element"]
+        }
     assert seen_turn and seen_tes and any(not r["governing_te_ids"] for r in rows) is not None
 
 
@@ -124,10 +164,19 @@ def nus_run(sample20, tmp_path_factory):
     from te_label.runs.job import run_job
 
     out = tmp_path_factory.mktemp("nus") / "run"
-    run_job(load_config(REPO / "pipelines" / "nuscenes.yaml", {"out": str(out), "dataroot": str(sample20 / "nuscenes"),
-                                                            "openlanev2": str(sample20 / "openlanev2"), "progress": False,
-                                                            "stages": ["lift", "topo"]}),
-        log=lambda m: None)
+    run_job(
+        load_config(
+            REPO / "pipelines" / "nuscenes.yaml",
+            {
+                "out": str(out),
+                "dataroot": str(sample20 / "nuscenes"),
+                "openlanev2": str(sample20 / "openlanev2"),
+                "progress": False,
+                "stages": ["lift", "topo"],
+            },
+        ),
+        log=lambda m: None,
+    )
     return out
 
 
@@ -175,8 +224,8 @@ def test_geometric_association_agrees_with_the_annotated_lcte(nus_run):
 
 def test_geometric_lcte_when_the_annotation_has_none(nus_run, sample20, tmp_path):
     """Lanes without LCTE: the subgraph is governed by the geometric association of the lifted TEs."""
-    from te_label.foundation.records.arrow import from_row
     from te_label.foundation.records import FrameRecord
+    from te_label.foundation.records.arrow import from_row
     from te_label.stages.topo.component import TopologyComponent
 
     olv2 = tmp_path / "olv2"
@@ -186,7 +235,9 @@ def test_geometric_lcte_when_the_annotation_has_none(nus_run, sample20, tmp_path
         d["annotation"]["topology_lcte"] = []
         p.write_text(json.dumps(d))
     comp = TopologyComponent(openlanev2=str(olv2), encoder="none")
-    records = [from_row(FrameRecord, r) for f in sorted((nus_run / "shards").glob("*.parquet")) for r in pq.read_table(f).to_pylist()]
+    records = [
+        from_row(FrameRecord, r) for f in sorted((nus_run / "shards").glob("*.parquet")) for r in pq.read_table(f).to_pylist()
+    ]
     rows = [comp.compute(None, rec) for rec in records]
     n_tes = {rec.frame_token: len(rec.tes) for rec in records}
     ok = [r for r in rows if r.status == "ok" and n_tes[r.frame_token]]  # (a frame without TEs has a complete, empty LCTE)
@@ -198,8 +249,8 @@ def test_geometric_lcte_when_the_annotation_has_none(nus_run, sample20, tmp_path
 
 
 def test_malformed_topology_is_an_error_row_naming_the_file(nus_run, sample20, tmp_path):
-    from te_label.foundation.records.arrow import from_row
     from te_label.foundation.records import FrameRecord
+    from te_label.foundation.records.arrow import from_row
     from te_label.stages.topo.component import TopologyComponent
 
     olv2 = tmp_path / "olv2"
@@ -209,7 +260,9 @@ def test_malformed_topology_is_an_error_row_naming_the_file(nus_run, sample20, t
     d["annotation"]["topology_lclc"] = [[0, 1]]
     bad.write_text(json.dumps(d))
     comp = TopologyComponent(openlanev2=str(olv2), encoder="none")
-    records = [from_row(FrameRecord, r) for f in sorted((nus_run / "shards").glob("*.parquet")) for r in pq.read_table(f).to_pylist()]
+    records = [
+        from_row(FrameRecord, r) for f in sorted((nus_run / "shards").glob("*.parquet")) for r in pq.read_table(f).to_pylist()
+    ]
     rows = [comp.compute(None, rec) for rec in records]
     errors = [r for r in rows if r.status == "error"]
     assert len(errors) == 1 and "topology_lclc has shape (1, 2)" in errors[0].error and str(bad) in errors[0].error
@@ -218,12 +271,14 @@ def test_malformed_topology_is_an_error_row_naming_the_file(nus_run, sample20, t
 
 def test_component_takes_the_run_config(sample20, nus_run):
     """With the run's config (what the runner would pass), nuScenes frames join OpenLane-V2 in the stage."""
-    from te_label.pipeline import load_config
-    from te_label.foundation.records.arrow import from_row
     from te_label.foundation.records import FrameRecord
+    from te_label.foundation.records.arrow import from_row
+    from te_label.pipeline import load_config
     from te_label.stages.topo.component import TopologyComponent
 
-    cfg = load_config(None, {"out": str(nus_run), "dataroot": str(sample20 / "nuscenes"), "openlanev2": str(sample20 / "openlanev2")})
+    cfg = load_config(
+        None, {"out": str(nus_run), "dataroot": str(sample20 / "nuscenes"), "openlanev2": str(sample20 / "openlanev2")}
+    )
     comp = TopologyComponent(run_config=cfg, encoder="none")
     rec = from_row(FrameRecord, pq.read_table(next((nus_run / "shards").glob("*.parquet"))).to_pylist()[0])
     row = comp.compute(None, rec)
@@ -235,11 +290,14 @@ def test_checked_in_topology_schema_matches_the_records():
     assert path.is_file(), "run `te-label schema schemas` and commit schemas/"
     assert json.loads(path.read_text()) == component_schema_json("topo"), (
         "the topology records changed but schemas/ did not: run `te-label schema schemas`, review the diff, "
-        "and bump TOPO_SCHEMA_VERSION if old tables can no longer be read")
+        "and bump TOPO_SCHEMA_VERSION if old tables can no longer be read"
+    )
 
 
 def test_schema_command_writes_every_table(tmp_path):
     proc = run_cli("schema", tmp_path, check=True)
     names = sorted(p.name for p in tmp_path.iterdir())
     assert "frames.v1.json" in names and "topology.v1.json" in names and "topology.v1.json" in proc.stdout
-    assert json.loads((tmp_path / "topology.v1.json").read_text()) == json.loads((REPO / "schemas" / "topology.v1.json").read_text())
+    assert json.loads((tmp_path / "topology.v1.json").read_text()) == json.loads(
+        (REPO / "schemas" / "topology.v1.json").read_text()
+    )

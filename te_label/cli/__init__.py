@@ -29,10 +29,10 @@ def guard(fn: Callable[[], "int | None"]) -> None:
         code = fn() or 0
     except TELabelError as exc:
         echo_err(f"error: {exc}")
-        raise typer.Exit(exc.exit_code)
+        raise typer.Exit(exc.exit_code) from None
     except KeyboardInterrupt:
         echo_err("interrupted: written shards are kept; rerun the same command to resume")
-        raise typer.Exit(130)
+        raise typer.Exit(130) from None
     raise typer.Exit(code)
 
 

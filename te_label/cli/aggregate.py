@@ -15,7 +15,9 @@ from te_label.cli import app, echo_err, guard
 def aggregate_cmd(
     run_dir: Path = typer.Argument(..., help="A labelled run folder (shards/ and config.json)."),
     force: bool = typer.Option(False, "--force", help="Recompute the aggregate tables that exist."),
-    truth: Optional[Path] = typer.Option(None, "--truth", help="Also compare single-frame and aggregated errors against this truth table."),
+    truth: Optional[Path] = typer.Option(
+        None, "--truth", help="Also compare single-frame and aggregated errors against this truth table."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the summary (and the comparison) as JSON."),
 ) -> None:
     """Track each static traffic element over its scene, place it once, smooth light states; writes RUN/aggregate/<shard>.parquet."""
@@ -32,15 +34,21 @@ def aggregate_cmd(
         if as_json:
             typer.echo(json.dumps({**summary, **({"evaluation": report} if report is not None else {})}, indent=2))
             return 0
-        typer.echo(f"aggregate: {summary['files_written']} file(s) written, {summary['files_skipped']} already present"
-                   + (f", {len(summary['files_deferred'])} deferred (frames shards missing)" if summary["files_deferred"] else "")
-                   + f"; {summary['folder']}")
+        typer.echo(
+            f"aggregate: {summary['files_written']} file(s) written, {summary['files_skipped']} already present"
+            + (f", {len(summary['files_deferred'])} deferred (frames shards missing)" if summary["files_deferred"] else "")
+            + f"; {summary['folder']}"
+        )
         if summary["files_written"]:
-            typer.echo(f"scenes: {summary['scenes']}  frames: {summary['frames']}  observations: {summary['observations']}  "
-                       f"tracks: {summary['tracks']}")
+            typer.echo(
+                f"scenes: {summary['scenes']}  frames: {summary['frames']}  observations: {summary['observations']}  "
+                f"tracks: {summary['tracks']}"
+            )
             typer.echo("methods (observations): " + ", ".join(f"{k}={v}" for k, v in summary["methods"].items()))
             if summary["frame_fallback"]:
-                typer.echo("single-frame fallback (frames): " + ", ".join(f"{k}={v}" for k, v in summary["frame_fallback"].items()))
+                typer.echo(
+                    "single-frame fallback (frames): " + ", ".join(f"{k}={v}" for k, v in summary["frame_fallback"].items())
+                )
             typer.echo(f"light states changed by smoothing: {summary['lights_changed_by_smoothing']}")
         if report is not None:
             from te_label.consumers.evaluation.aggregate import format_report

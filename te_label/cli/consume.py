@@ -24,8 +24,8 @@ def stats_cmd(
     """Frames and scenes, the share with >=1 TE, TEs per class, depth-source mix, errors."""
 
     def go() -> int:
-        from te_label.foundation.errors import OutputError
         from te_label.consumers.stats import compute_stats, format_stats
+        from te_label.foundation.errors import OutputError
 
         try:
             s = compute_stats(run_dir)
@@ -51,8 +51,8 @@ def render_cmd(
     """A PNG per frame: the front image with the boxes (class colour, label, depth) and a BEV panel."""
 
     def go() -> int:
-        from te_label.foundation.errors import ConfigError
         from te_label.consumers.render import FrameRenderer, frame_rows, pick_frames
+        from te_label.foundation.errors import ConfigError
 
         tokens = [t.strip() for v in (frame or []) for t in v.split(",") if t.strip()]
         if bool(tokens) == (sample is not None):
@@ -85,8 +85,8 @@ def report_cmd(
     """A static HTML page of thumbnails with per-frame figures, viewable offline."""
 
     def go() -> int:
-        from te_label.foundation.errors import ConfigError
         from te_label.consumers.report import write_report
+        from te_label.foundation.errors import ConfigError
 
         if limit < 0:
             raise ConfigError(f"--limit must be >= 0, got {limit}")
@@ -101,9 +101,13 @@ def report_cmd(
 def corrupt_cmd(
     run_dir: Path = typer.Argument(..., help="The clean run folder."),
     out_dir: Path = typer.Argument(..., help="Folder for the corrupted shards."),
-    depth_noise: float = typer.Option(0.0, "--depth-noise", help="Relative depth noise S: depth * (1 + S * N(0, 1)), along the ray."),
+    depth_noise: float = typer.Option(
+        0.0, "--depth-noise", help="Relative depth noise S: depth * (1 + S * N(0, 1)), along the ray."
+    ),
     drop: float = typer.Option(0.0, "--drop", help="Fraction P of the elements dropped (exactly round(P * N))."),
-    false_positives: float = typer.Option(0.0, "--false-positives", help="Injected false positives per element R (round(R * N); te_id 'injected:k')."),
+    false_positives: float = typer.Option(
+        0.0, "--false-positives", help="Injected false positives per element R (round(R * N); te_id 'injected:k')."
+    ),
     seed: int = typer.Option(0, "--seed", help="Random seed (the output is deterministic for a seed)."),
     force: bool = typer.Option(False, "--force", help="Replace shards already in OUT_DIR."),
 ) -> None:
@@ -113,8 +117,10 @@ def corrupt_cmd(
         from te_label.runs.corrupt import CorruptionSpec, corrupt_run
 
         s = corrupt_run(run_dir, out_dir, CorruptionSpec(depth_noise, drop, false_positives, seed), force=force)
-        typer.echo(f"{s.frames} frame(s), {s.tes_in} element(s) in: {s.dropped} dropped, {s.noised} with depth noise, "
-                   f"{s.injected} injected; {s.tes_out} out -> {out_dir / 'shards'}")
+        typer.echo(
+            f"{s.frames} frame(s), {s.tes_in} element(s) in: {s.dropped} dropped, {s.noised} with depth noise, "
+            f"{s.injected} injected; {s.tes_out} out -> {out_dir / 'shards'}"
+        )
         return 0
 
     guard(go)

@@ -9,7 +9,8 @@ from typing import List, Optional
 
 import typer
 
-from te_label.cli import app, guard, split_values as _split, write_json
+from te_label.cli import app, guard, write_json
+from te_label.cli import split_values as _split
 
 
 def _scales(value: Optional[str]) -> Optional[tuple[float, ...]]:
@@ -51,54 +52,104 @@ def detect_config(pipeline: Optional[Path], overrides: dict) -> tuple[dict, "obj
 
 @app.command("detect")
 def detect_cmd(
-    out: Path = typer.Option(..., "--out", "-o", help="Boxes file to write (.jsonl, .json or .parquet), the format `te-label lift --boxes` reads."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Boxes file to write (.jsonl, .json or .parquet), the format `te-label lift --boxes` reads."
+    ),
     dataroot: Path = typer.Option(..., "--dataroot", help="Dataset root (the nuScenes dataroot)."),
-    model: Optional[str] = typer.Option(None, "--model", "-m", help="Ultralytics weights (.pt), a model yaml with TE names, or te-label-sample (built in, the default: it only knows the generated sample)."),
-    pipeline: Optional[Path] = typer.Option(None, "--pipeline", "-p", help="Pipeline YAML: its dataset keys and `detect:` section."),
+    model: Optional[str] = typer.Option(
+        None,
+        "--model",
+        "-m",
+        help="Ultralytics weights (.pt), a model yaml with TE names, or te-label-sample (built in, the default: it only knows the generated sample).",
+    ),
+    pipeline: Optional[Path] = typer.Option(
+        None, "--pipeline", "-p", help="Pipeline YAML: its dataset keys and `detect:` section."
+    ),
     dataset: Optional[str] = typer.Option(None, "--dataset", help="Dataset adapter name (default nuscenes)."),
-    version: Optional[str] = typer.Option(None, "--dataset-version", help="nuScenes version folder (default: the only v1.0-* present)."),
-    camera: Optional[List[str]] = typer.Option(None, "--camera", help="Camera(s) to detect in; repeat or comma-separate (default CAM_FRONT)."),
+    version: Optional[str] = typer.Option(
+        None, "--dataset-version", help="nuScenes version folder (default: the only v1.0-* present)."
+    ),
+    camera: Optional[List[str]] = typer.Option(
+        None, "--camera", help="Camera(s) to detect in; repeat or comma-separate (default CAM_FRONT)."
+    ),
     scene: Optional[List[str]] = typer.Option(None, "--scene", help="Only these scenes (names); repeat or comma-separate."),
     limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N frames."),
-    imgsz: Optional[int] = typer.Option(None, "--imgsz", help="Network input size in px (default: the model card's, else 1280: tiny lights want a large input)."),
+    imgsz: Optional[int] = typer.Option(
+        None, "--imgsz", help="Network input size in px (default: the model card's, else 1280: tiny lights want a large input)."
+    ),
     conf: Optional[float] = typer.Option(None, "--conf", help="Confidence threshold (default 0.25)."),
     iou: Optional[float] = typer.Option(None, "--iou", help="NMS IoU threshold (default 0.6)."),
     max_det: Optional[int] = typer.Option(None, "--max-det", help="Detections per image at most (default 100)."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda, cuda:N or auto (default cpu)."),
-    tta_scales: Optional[str] = typer.Option(None, "--tta-scales", help="Multi-scale TTA factors, e.g. 0.7,1.0,1.4 (default: one scale)."),
+    tta_scales: Optional[str] = typer.Option(
+        None, "--tta-scales", help="Multi-scale TTA factors, e.g. 0.7,1.0,1.4 (default: one scale)."
+    ),
     tta_fusion: Optional[str] = typer.Option(None, "--tta-fusion", help="How TTA boxes are fused: wbf (default) or nms."),
     tta_iou: Optional[float] = typer.Option(None, "--tta-iou", help="IoU at which TTA boxes fuse (default 0.55)."),
     batch: Optional[int] = typer.Option(None, "--batch", help="Images per model call (default 1 on CPU, 16 on CUDA)."),
-    decode_workers: Optional[int] = typer.Option(None, "--decode-workers", help="Threads decoding images ahead of the model (default 1 on CPU, where the model already uses every core; 4 on CUDA)."),
-    queue_size: Optional[int] = typer.Option(None, "--queue-size", help="Frames decoded ahead at most (default max(2*batch, 2*workers))."),
+    decode_workers: Optional[int] = typer.Option(
+        None,
+        "--decode-workers",
+        help="Threads decoding images ahead of the model (default 1 on CPU, where the model already uses every core; 4 on CUDA).",
+    ),
+    queue_size: Optional[int] = typer.Option(
+        None, "--queue-size", help="Frames decoded ahead at most (default max(2*batch, 2*workers))."
+    ),
     strict: bool = typer.Option(False, "--strict", help="Fail (exit 5) at the first frame error."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
-    summary_json: Optional[Path] = typer.Option(None, "--summary-json", help="Also write the summary (counts, timings, settings) here."),
+    summary_json: Optional[Path] = typer.Option(
+        None, "--summary-json", help="Also write the summary (counts, timings, settings) here."
+    ),
 ) -> None:
     """Detect TEs in a dataset's camera images and write them as a boxes file for `te-label lift`."""
 
     def go() -> int:
         from tqdm import tqdm
 
+        from te_label.foundation.errors import ConfigError
         from te_label.io.datasets import open_adapter
         from te_label.stages.detect import open_box_source
         from te_label.stages.detect.boxes_file import BoxesWriter, check_output
         from te_label.stages.detect.stream import detect_frames
-        from te_label.foundation.errors import ConfigError
 
-        selection, cfg = detect_config(pipeline, {
-            "dataset": dataset, "version": version, "cameras": _split(camera), "scenes": _split(scene),
-            "detect": {"model": model, "imgsz": imgsz, "conf": conf, "iou": iou, "max_det": max_det, "device": device,
-                       "tta_scales": _scales(tta_scales), "tta_fusion": tta_fusion, "tta_iou": tta_iou, "batch": batch,
-                       "decode_workers": decode_workers},
-        })
+        selection, cfg = detect_config(
+            pipeline,
+            {
+                "dataset": dataset,
+                "version": version,
+                "cameras": _split(camera),
+                "scenes": _split(scene),
+                "detect": {
+                    "model": model,
+                    "imgsz": imgsz,
+                    "conf": conf,
+                    "iou": iou,
+                    "max_det": max_det,
+                    "device": device,
+                    "tta_scales": _scales(tta_scales),
+                    "tta_fusion": tta_fusion,
+                    "tta_iou": tta_iou,
+                    "batch": batch,
+                    "decode_workers": decode_workers,
+                },
+            },
+        )
         if limit is not None and limit < 1:
             raise ConfigError(f"--limit must be >= 1, got {limit}")
         check_output(out)  # an unknown format is refused before the model loads
-        detector = open_box_source("detector", cfg.model, cameras=selection["cameras"],
-                                   **{k: v for k, v in dataclasses.asdict(cfg).items() if k != "model"})
-        adapter = open_adapter(selection["dataset"], str(dataroot), version=selection.get("version"),
-                               cameras=selection["cameras"], scenes=selection["scenes"])
+        detector = open_box_source(
+            "detector",
+            cfg.model,
+            cameras=selection["cameras"],
+            **{k: v for k, v in dataclasses.asdict(cfg).items() if k != "model"},
+        )
+        adapter = open_adapter(
+            selection["dataset"],
+            str(dataroot),
+            version=selection.get("version"),
+            cameras=selection["cameras"],
+            scenes=selection["scenes"],
+        )
         writer = BoxesWriter(out)
         keys = adapter.frame_keys()
         if limit is not None:
@@ -106,14 +157,17 @@ def detect_cmd(
         bar = tqdm(total=len(keys), unit="frame", disable=not progress, dynamic_ncols=True, file=sys.stderr)
         try:
             with writer:
-                summary = detect_frames(adapter, keys, detector, writer.write, queue_size=queue_size, strict=strict,
-                                        progress=bar.update)
+                summary = detect_frames(
+                    adapter, keys, detector, writer.write, queue_size=queue_size, strict=strict, progress=bar.update
+                )
         finally:
             bar.close()
         d = summary.as_dict()
         d.update({"out": str(out), "settings": detector.settings()})
-        typer.echo(f"detected {summary.boxes} TE(s) in {summary.frames} frame(s) ({summary.images} image(s)), "
-                   f"{summary.frames_with_errors} frame error(s); {d['images_per_s']} image(s)/s; {out}")
+        typer.echo(
+            f"detected {summary.boxes} TE(s) in {summary.frames} frame(s) ({summary.images} image(s)), "
+            f"{summary.frames_with_errors} frame error(s); {d['images_per_s']} image(s)/s; {out}"
+        )
         if summary.per_class:
             typer.echo("  " + ", ".join(f"{k} {v}" for k, v in sorted(summary.per_class.items())))
         if summary_json:
@@ -129,29 +183,48 @@ def train_cmd(
     openlanev2: Optional[Path] = typer.Option(None, "--openlanev2", help="OpenLane-V2 folder (subset_A or subset_B layout)."),
     sample: Optional[Path] = typer.Option(None, "--sample", help="A te-label sample folder (truth.parquet + nuscenes/)."),
     camera: Optional[str] = typer.Option(None, "--camera", help="Front camera name (default CAM_FRONT / ring_front_center)."),
-    model: str = typer.Option("yolo26n.yaml", "--model", "-m", help="Model yaml (random weights: yolo26n.yaml, yolo11s.yaml, yolov8n.yaml) or weights on disk."),
+    model: str = typer.Option(
+        "yolo26n.yaml",
+        "--model",
+        "-m",
+        help="Model yaml (random weights: yolo26n.yaml, yolo11s.yaml, yolov8n.yaml) or weights on disk.",
+    ),
     epochs: int = typer.Option(100, "--epochs", help="Epochs of the first round."),
     imgsz: int = typer.Option(1280, "--imgsz", help="Training input size in px (with --crop the windows are scaled to it)."),
     batch: int = typer.Option(16, "--batch", help="Batch size."),
     device: str = typer.Option("cpu", "--device", help="cpu, cuda:N (Ultralytics device string)."),
     workers: int = typer.Option(4, "--workers", help="Data loader workers (Ultralytics uses none on CPU)."),
-    crop: Optional[int] = typer.Option(None, "--crop", help="Train on windows of this size around the TEs (scale imgsz/crop; detect at that scale)."),
+    crop: Optional[int] = typer.Option(
+        None, "--crop", help="Train on windows of this size around the TEs (scale imgsz/crop; detect at that scale)."
+    ),
     background_crops: int = typer.Option(1, "--background-crops", help="With --crop: random background windows per image."),
     val_fraction: float = typer.Option(0.2, "--val-fraction", help="Segments/scenes held out when the source has no val split."),
     mosaic: float = typer.Option(1.0, "--mosaic", help="Mosaic probability (the recipe keeps it on)."),
     mixup: float = typer.Option(0.15, "--mixup", help="Mixup probability (the recipe keeps it on)."),
-    cls_gain: float = typer.Option(1.0, "--cls-gain", help="Classification loss gain (Ultralytics' default 0.5; the recipe raises it)."),
-    repeat_threshold: float = typer.Option(0.3, "--repeat-threshold", help="Classes in fewer than this fraction of images are over-sampled."),
+    cls_gain: float = typer.Option(
+        1.0, "--cls-gain", help="Classification loss gain (Ultralytics' default 0.5; the recipe raises it)."
+    ),
+    repeat_threshold: float = typer.Option(
+        0.3, "--repeat-threshold", help="Classes in fewer than this fraction of images are over-sampled."
+    ),
     max_repeat: float = typer.Option(4.0, "--max-repeat", help="Largest repeat factor."),
     unknown_factor: float = typer.Option(0.5, "--unknown-factor", help="Repeat factor of `unknown` lights (< 1 down-samples)."),
     no_resample: bool = typer.Option(False, "--no-resample", help="Turn class-balanced resampling off."),
     pseudo_epochs: int = typer.Option(0, "--pseudo-epochs", help="> 0: pseudo-label round, then this many more epochs."),
     pseudo_conf: float = typer.Option(0.8, "--pseudo-conf", help="Confidence a pseudo-label needs."),
-    pseudo_iou: float = typer.Option(0.3, "--pseudo-iou", help="A prediction overlapping every label less than this is a missed TE."),
-    pseudo_max_side: Optional[float] = typer.Option(None, "--pseudo-max-side", help="Only pseudo-label boxes this small (px; distant TEs)."),
+    pseudo_iou: float = typer.Option(
+        0.3, "--pseudo-iou", help="A prediction overlapping every label less than this is a missed TE."
+    ),
+    pseudo_max_side: Optional[float] = typer.Option(
+        None, "--pseudo-max-side", help="Only pseudo-label boxes this small (px; distant TEs)."
+    ),
     seed: int = typer.Option(0, "--seed", help="Seed (crops, resampling, Ultralytics)."),
-    preset: Optional[str] = typer.Option(None, "--preset", help="cpu-tiny: Ultralytics settings for a few CPU epochs on small data."),
-    set_: Optional[List[str]] = typer.Option(None, "--set", help="Further Ultralytics train arguments, key=value (e.g. lr0=0.003); repeat."),
+    preset: Optional[str] = typer.Option(
+        None, "--preset", help="cpu-tiny: Ultralytics settings for a few CPU epochs on small data."
+    ),
+    set_: Optional[List[str]] = typer.Option(
+        None, "--set", help="Further Ultralytics train arguments, key=value (e.g. lr0=0.003); repeat."
+    ),
 ) -> None:
     """Train a TE detector with the reference recipe; writes OUT/model.pt and OUT/train_report.json."""
 
@@ -160,11 +233,26 @@ def train_cmd(
         from te_label.training.train import TrainSettings, parse_overrides, train_detector
 
         s = TrainSettings(
-            model=model, epochs=epochs, imgsz=imgsz, batch=batch, device=device, workers=workers, crop=crop,
-            background_crops=background_crops, val_fraction=val_fraction, mosaic=mosaic, mixup=mixup, cls=cls_gain,
+            model=model,
+            epochs=epochs,
+            imgsz=imgsz,
+            batch=batch,
+            device=device,
+            workers=workers,
+            crop=crop,
+            background_crops=background_crops,
+            val_fraction=val_fraction,
+            mosaic=mosaic,
+            mixup=mixup,
+            cls=cls_gain,
             repeat=RepeatConfig(repeat_threshold, max_repeat, unknown_factor, not no_resample),
-            pseudo_epochs=pseudo_epochs, pseudo_conf=pseudo_conf, pseudo_iou=pseudo_iou, pseudo_max_side_px=pseudo_max_side,
-            seed=seed, preset=preset, overrides=parse_overrides(set_ or []),
+            pseudo_epochs=pseudo_epochs,
+            pseudo_conf=pseudo_conf,
+            pseudo_iou=pseudo_iou,
+            pseudo_max_side_px=pseudo_max_side,
+            seed=seed,
+            preset=preset,
+            overrides=parse_overrides(set_ or []),
         )
         report = train_detector(out, s, openlanev2=openlanev2, sample=sample, camera=camera)
         last = report["rounds"][-1]["metrics"]
@@ -180,7 +268,9 @@ def train_cmd(
 @app.command("eval-detect")
 def eval_cmd(
     predictions: Path = typer.Argument(..., help="Boxes file with scores (te-label detect output)."),
-    truth: Path = typer.Option(..., "--truth", help="Ground truth: OpenLane-V2 folder, the sample's truth.parquet, or a boxes file."),
+    truth: Path = typer.Option(
+        ..., "--truth", help="Ground truth: OpenLane-V2 folder, the sample's truth.parquet, or a boxes file."
+    ),
     dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="Dataset root (needed with an OpenLane-V2 folder)."),
     dataset: str = typer.Option("nuscenes", "--dataset", help="Dataset adapter name."),
     version: Optional[str] = typer.Option(None, "--dataset-version", help="nuScenes version folder."),

@@ -17,36 +17,70 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
         pipeline: Optional[Path] = typer.Option(None, "--pipeline", "-p", help="Pipeline YAML (e.g. pipelines/nuscenes.yaml)."),
         dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="Dataset root (the nuScenes dataroot)."),
         dataset: Optional[str] = typer.Option(None, "--dataset", help="Dataset adapter name (default nuscenes)."),
-        version: Optional[str] = typer.Option(None, "--dataset-version", help="nuScenes version folder (default: the only v1.0-* present)."),
-        openlanev2: Optional[Path] = typer.Option(None, "--openlanev2", help="OpenLane-V2 folder: 2D TE boxes joined to the frames."),
-        boxes: Optional[Path] = typer.Option(None, "--boxes", help="Boxes file (.jsonl/.json/.parquet) to lift instead of OpenLane-V2."),
-        camera: Optional[List[str]] = typer.Option(None, "--camera", help="Camera(s) to label; repeat or comma-separate (default CAM_FRONT)."),
+        version: Optional[str] = typer.Option(
+            None, "--dataset-version", help="nuScenes version folder (default: the only v1.0-* present)."
+        ),
+        openlanev2: Optional[Path] = typer.Option(
+            None, "--openlanev2", help="OpenLane-V2 folder: 2D TE boxes joined to the frames."
+        ),
+        boxes: Optional[Path] = typer.Option(
+            None, "--boxes", help="Boxes file (.jsonl/.json/.parquet) to lift instead of OpenLane-V2."
+        ),
+        camera: Optional[List[str]] = typer.Option(
+            None, "--camera", help="Camera(s) to label; repeat or comma-separate (default CAM_FRONT)."
+        ),
         scene: Optional[List[str]] = typer.Option(None, "--scene", help="Only these scenes (names); repeat or comma-separate."),
-        log: Optional[List[str]] = typer.Option(None, "--log", help="NAVSIM: only these logs (pickle names); repeat or comma-separate."),
-        tokens: Optional[Path] = typer.Option(None, "--tokens", help="NAVSIM: only the frames of this token-list file (one token per line)."),
+        log: Optional[List[str]] = typer.Option(
+            None, "--log", help="NAVSIM: only these logs (pickle names); repeat or comma-separate."
+        ),
+        tokens: Optional[Path] = typer.Option(
+            None, "--tokens", help="NAVSIM: only the frames of this token-list file (one token per line)."
+        ),
         limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N frames."),
         depth_backend: Optional[str] = typer.Option(
-            None, "--depth-backend",
-            help="Monocular reference depth: size-prior, depth-anything, ultralytics-depth, unidepth, none (LiDAR only)."),
+            None,
+            "--depth-backend",
+            help="Monocular reference depth: size-prior, depth-anything, ultralytics-depth, unidepth, none (LiDAR only).",
+        ),
         depth_model: Optional[str] = typer.Option(
-            None, "--depth-model", help="Depth network: a local folder / weights file, or a hub id you name."),
+            None, "--depth-model", help="Depth network: a local folder / weights file, or a hub id you name."
+        ),
         depth_device: Optional[str] = typer.Option(None, "--depth-device", help="Depth network device: cpu, cuda, cuda:N, auto."),
         depth_cache: Optional[Path] = typer.Option(
-            None, "--depth-cache", help="Cache dense depth maps here (float16) so re-lifting skips the network."),
+            None, "--depth-cache", help="Cache dense depth maps here (float16) so re-lifting skips the network."
+        ),
         fusion: Optional[str] = typer.Option(
-            None, "--fusion", help="Fusion rule: reference (default), lidar-cluster, lidar-median, mono."),
-        frames_per_shard: Optional[int] = typer.Option(None, "--frames-per-shard", help="Frames per Parquet shard (default 500)."),
+            None, "--fusion", help="Fusion rule: reference (default), lidar-cluster, lidar-median, mono."
+        ),
+        frames_per_shard: Optional[int] = typer.Option(
+            None, "--frames-per-shard", help="Frames per Parquet shard (default 500)."
+        ),
         stages: Optional[str] = typer.Option(None, "--stages", help="Stages to chain, comma-separated (e.g. detect,lift,topo)."),
         workers: Optional[int] = typer.Option(None, "--workers", "-j", help="Worker processes for the CPU stages (Ray: actors)."),
-        device: Optional[str] = typer.Option(None, "--device", help="Model stages: cpu, cuda:0, or cuda:0,cuda:1 (one worker per GPU)."),
+        device: Optional[str] = typer.Option(
+            None, "--device", help="Model stages: cpu, cuda:0, or cuda:0,cuda:1 (one worker per GPU)."
+        ),
         executor: Optional[str] = typer.Option(None, "--executor", help="local (default) or ray."),
-        ray_address: Optional[str] = typer.Option(None, "--ray-address", help="Ray cluster address (default: start Ray locally)."),
-        shard: Optional[str] = typer.Option(None, "--shard", help="Run only units i, i+N, ... of the work list: i/N (job arrays)."),
-        retries: Optional[int] = typer.Option(None, "--retries", help="Retries of a failed unit before it is reported (default 2)."),
-        detect_model: Optional[str] = typer.Option(None, "--model", help="detect stage: Ultralytics weights (.pt), model yaml, or te-label-sample (built in, the default)."),
-        encoder: Optional[str] = typer.Option(None, "--encoder", help="topo stage: sentence encoder (all-MiniLM-L6-v2, a local BERT folder, or none)."),
-        aggregate: bool = typer.Option(True, "--aggregate/--no-aggregate",
-                                       help="After labelling, place each static element once per scene (multi-frame)."),
+        ray_address: Optional[str] = typer.Option(
+            None, "--ray-address", help="Ray cluster address (default: start Ray locally)."
+        ),
+        shard: Optional[str] = typer.Option(
+            None, "--shard", help="Run only units i, i+N, ... of the work list: i/N (job arrays)."
+        ),
+        retries: Optional[int] = typer.Option(
+            None, "--retries", help="Retries of a failed unit before it is reported (default 2)."
+        ),
+        detect_model: Optional[str] = typer.Option(
+            None,
+            "--model",
+            help="detect stage: Ultralytics weights (.pt), model yaml, or te-label-sample (built in, the default).",
+        ),
+        encoder: Optional[str] = typer.Option(
+            None, "--encoder", help="topo stage: sentence encoder (all-MiniLM-L6-v2, a local BERT folder, or none)."
+        ),
+        aggregate: bool = typer.Option(
+            True, "--aggregate/--no-aggregate", help="After labelling, place each static element once per scene (multi-frame)."
+        ),
         strict: bool = typer.Option(False, "--strict", help="Fail (exit 5) at the first frame error."),
         force: bool = typer.Option(False, "--force", help="Redo everything: remove this folder's shards first."),
         progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
@@ -54,8 +88,8 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
     ) -> None:
         def go() -> int:
             from te_label.pipeline import load_config
-            from te_label.runs.job import run_job
             from te_label.pipeline.summary import format_summary
+            from te_label.runs.job import run_job
 
             overrides = {
                 "out": str(out) if out else None,
@@ -70,8 +104,12 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "logs": split_values(log),
                 "tokens": str(tokens) if tokens is not None else None,  # a token-list file
                 "limit": limit,
-                "depth": {"backend": depth_backend, "model": depth_model, "device": depth_device,
-                          "cache_dir": str(depth_cache) if depth_cache else None},
+                "depth": {
+                    "backend": depth_backend,
+                    "model": depth_model,
+                    "device": depth_device,
+                    "cache_dir": str(depth_cache) if depth_cache else None,
+                },
                 "fusion": {"method": fusion},
                 "topo": {"encoder": encoder},
                 "detect": {"model": detect_model},
@@ -108,5 +146,3 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
 
 app.command("run", help="Chain the stages over a dataset (resumable: rerun to continue).")(_label_command(("run",)))
 app.command("lift", help="Lift 2D boxes (OpenLane-V2 or a boxes file) to 3D with LiDAR and depth.")(_label_command(("lift",)))
-
-

@@ -44,8 +44,8 @@ def inspect_cmd(
 
     def go() -> int:
         from te_label.foundation.errors import OutputError
-        from te_label.pipeline.summary import format_summary, summarize_shards
         from te_label.io.shards.reader import shard_files
+        from te_label.pipeline.summary import format_summary, summarize_shards
 
         files = shard_files(run_dir)
         if not files:
@@ -66,22 +66,32 @@ def inspect_cmd(
 
 @app.command("eval-3d")
 def eval3d_cmd(
-    run_dirs: List[Path] = typer.Argument(..., help="Run folder(s) with shards; several are compared (labelled by fusion method)."),
+    run_dirs: List[Path] = typer.Argument(
+        ..., help="Run folder(s) with shards; several are compared (labelled by fusion method)."
+    ),
     truth: Path = typer.Option(..., "--truth", help="Truth table (e.g. the sample's truth.parquet)."),
     fusion: Optional[List[str]] = typer.Option(
-        None, "--fusion",
+        None,
+        "--fusion",
         help="Compare fusion methods (comma-separated, e.g. reference,lidar-cluster,lidar-median,mono): the run is re-lifted "
-             "with each under RUN/fusion/<method>/ (resumable; with a depth cache the network does not run again)."),
+        "with each under RUN/fusion/<method>/ (resumable; with a depth cache the network does not run again).",
+    ),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON here."),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write a PNG plot of the error against range here."),
 ) -> None:
     """3D center error of lifted elements against ground truth (median / p90, by source, kind, range; per fusion method)."""
 
     def go() -> int:
-        from te_label.foundation.errors import ConfigError
         from te_label.consumers.evaluation.lift3d import (
-            compare, comparison_json, evaluate, format_comparison, format_report, labelled_runs, plot_error_vs_range,
+            compare,
+            comparison_json,
+            evaluate,
+            format_comparison,
+            format_report,
+            labelled_runs,
+            plot_error_vs_range,
         )
+        from te_label.foundation.errors import ConfigError
         from te_label.runs.fusion import fusion_variants
 
         methods = [m.strip() for v in (fusion or []) for m in v.split(",") if m.strip()]

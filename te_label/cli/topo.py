@@ -17,11 +17,13 @@ def topo_cmd(
     run_dir: Path = typer.Argument(..., help="A labelled run folder (shards/ and config.json)."),
     openlanev2: Optional[Path] = typer.Option(None, "--openlanev2", help="OpenLane-V2 folder (default: the run's)."),
     encoder: Optional[str] = typer.Option(
-        None, "--encoder", help="Sentence encoder: all-MiniLM-L6-v2 (default, offline), a local model folder, or none."),
+        None, "--encoder", help="Sentence encoder: all-MiniLM-L6-v2 (default, offline), a local model folder, or none."
+    ),
     encoder_device: Optional[str] = typer.Option(None, "--encoder-device", help="cpu (default), cuda, cuda:N."),
     max_depth: Optional[int] = typer.Option(None, "--depth", help="LCLC hops from the ego lane (default 1)."),
     straight_threshold_deg: Optional[float] = typer.Option(
-        None, "--straight-threshold-deg", help="|heading change| up to this is 'straight' (default 30)."),
+        None, "--straight-threshold-deg", help="|heading change| up to this is 'straight' (default 30)."
+    ),
     lcte: Optional[str] = typer.Option(None, "--lcte", help="auto (annotation, else geometric), annotation, geometric."),
     force: bool = typer.Option(False, "--force", help="Rewrite topology files that exist."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -32,9 +34,16 @@ def topo_cmd(
         from te_label.runs.topology import run_topology
         from te_label.runs.topology_summary import format_topology
 
-        options = {"encoder": encoder, "encoder_device": encoder_device, "max_depth": max_depth,
-                   "straight_threshold_deg": straight_threshold_deg, "lcte": lcte}
-        result = run_topology(run_dir, str(openlanev2) if openlanev2 else None, {k: v for k, v in options.items() if v is not None}, force)
+        options = {
+            "encoder": encoder,
+            "encoder_device": encoder_device,
+            "max_depth": max_depth,
+            "straight_threshold_deg": straight_threshold_deg,
+            "lcte": lcte,
+        }
+        result = run_topology(
+            run_dir, str(openlanev2) if openlanev2 else None, {k: v for k, v in options.items() if v is not None}, force
+        )
         if as_json:
             typer.echo(json.dumps({k: (v.as_dict() if k == "summary" else v) for k, v in result.items()}, indent=2))
         else:

@@ -18,7 +18,6 @@ A frame whose image or sweep cannot be read is still drawn (a grey placeholder /
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -29,11 +28,11 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from PIL import Image, ImageDraw, ImageFont
 
-from te_label.pipeline.run_folder import RunFolder
-from te_label.foundation.errors import ConfigError, DatasetError, FrameError, OutputError
 from te_label.consumers.planner.bev import BevGrid, bev_grid
+from te_label.foundation.errors import ConfigError, DatasetError, FrameError, OutputError
 from te_label.foundation.records import TE_CLASSES, FrameKey
 from te_label.io.shards.reader import shard_files
+from te_label.pipeline.run_folder import RunFolder
 
 CLASS_COLORS: tuple[tuple[int, int, int], ...] = (
     (255, 255, 255),  # unknown light
@@ -110,8 +109,10 @@ def read_run_config(run_dir: Path) -> dict[str, Any]:
     """The run's configuration; OutputError when the folder has none (render needs the dataroot it names)."""
     folder = RunFolder(run_dir)
     if not folder.has_config():
-        raise OutputError(f"{run_dir} has no config.json (the run's configuration, which names the dataroot); "
-                          "render and report need a run folder written by te-label run")
+        raise OutputError(
+            f"{run_dir} has no config.json (the run's configuration, which names the dataroot); "
+            "render and report need a run folder written by te-label run"
+        )
     return folder.config_values()
 
 
@@ -148,8 +149,13 @@ def pick_frames(rows: Sequence[dict[str, Any]], n: int) -> list[dict[str, Any]]:
 
 
 class FrameRenderer:
-    def __init__(self, run_dir: str | Path, image_width_px: int = 960, grid: Optional[BevGrid] = None,
-                 rows: Optional[Sequence[dict[str, Any]]] = None) -> None:
+    def __init__(
+        self,
+        run_dir: str | Path,
+        image_width_px: int = 960,
+        grid: Optional[BevGrid] = None,
+        rows: Optional[Sequence[dict[str, Any]]] = None,
+    ) -> None:
         self.run_dir = Path(run_dir)
         self.cfg = read_run_config(self.run_dir)
         self.grid = grid or bev_grid(self.run_dir)
@@ -169,8 +175,10 @@ class FrameRenderer:
         folder = RunFolder(self.run_dir)
         dataroot = self.cfg.get("dataroot")
         if not dataroot or not Path(dataroot).is_dir():
-            raise DatasetError(f"{folder.config_path} names dataroot {dataroot!r}, which does not exist here; "
-                               "render needs the dataset the run labelled")
+            raise DatasetError(
+                f"{folder.config_path} names dataroot {dataroot!r}, which does not exist here; "
+                "render needs the dataset the run labelled"
+            )
         scenes = tuple(sorted({r["scene"] for r in rows}))
         if self.cfg.get("dataset") == "navsim":  # NAVSIM selects by log; its scenes are the logs' scenes
             return folder.open_dataset(scenes=scenes, logs=tuple(sorted({r["log"] for r in rows})))
@@ -207,14 +215,27 @@ class FrameRenderer:
         bev_w, bev_h = gw * scale_px, gh * scale_px
         width = img.width + GAP_PX + bev_w
         height = HEADER_PX + max(img.height, bev_h)
-        layout = RenderLayout(width, height, (0, HEADER_PX), scale, (img.width, img.height),
-                              (img.width + GAP_PX, HEADER_PX), scale_px, self.grid.shape)
+        layout = RenderLayout(
+            width,
+            height,
+            (0, HEADER_PX),
+            scale,
+            (img.width, img.height),
+            (img.width + GAP_PX, HEADER_PX),
+            scale_px,
+            self.grid.shape,
+        )
         canvas = Image.new("RGB", (width, height), BACKGROUND)
         canvas.paste(img, layout.image_origin_px)
         draw = ImageDraw.Draw(canvas)
         font = _font(max(10, int(14 * min(1.0, scale * 1.6))))
-        draw.text((6, 5), f"{token}  {row['scene']}  {row['status']}  {row['num_tes']} TE(s)" + (f"  [{'; '.join(notes)[:140]}]" if notes else ""),
-                  fill=(230, 230, 230), font=_font(14))
+        draw.text(
+            (6, 5),
+            f"{token}  {row['scene']}  {row['status']}  {row['num_tes']} TE(s)"
+            + (f"  [{'; '.join(notes)[:140]}]" if notes else ""),
+            fill=(230, 230, 230),
+            font=_font(14),
+        )
         self._draw_boxes(draw, layout, [t for t in tes if t["camera"] == camera], font)
         self._draw_bev(canvas, draw, layout, tes, points_ego)
         out = Path(path)
@@ -278,8 +299,9 @@ class FrameRenderer:
             draw.rectangle([x0, ty, x0 + (tb[2] - tb[0]) + 4, ty + th + 3], fill=(0, 0, 0))
             draw.text((x0 + 2, ty - tb[1] + 1), label, fill=color, font=font)
 
-    def _draw_bev(self, canvas: Image.Image, draw: ImageDraw.ImageDraw, layout: RenderLayout, tes: Sequence[dict],
-                  points_ego: np.ndarray) -> None:
+    def _draw_bev(
+        self, canvas: Image.Image, draw: ImageDraw.ImageDraw, layout: RenderLayout, tes: Sequence[dict], points_ego: np.ndarray
+    ) -> None:
         grid, s = self.grid, layout.scale_px
         c, h, w = grid.shape
         centers = np.array([t["center_ego_m"] for t in tes], dtype=np.float64).reshape(-1, 3)
@@ -298,8 +320,8 @@ class FrameRenderer:
         rgb = rgb[::-1, ::-1]  # picture orientation: forward up, left on the left
         panel = np.repeat(np.repeat(rgb.round().astype(np.uint8), s, axis=0), s, axis=1)
         step = 1 if s >= 6 else max(1, round(5.0 / grid.resolution_m))  # lines at every cell, or every 5 m
-        panel[::s * step, :] = GRID_COLOR
-        panel[:, ::s * step] = GRID_COLOR
+        panel[:: s * step, :] = GRID_COLOR
+        panel[:, :: s * step] = GRID_COLOR
         panel[-1, :] = GRID_COLOR
         panel[:, -1] = GRID_COLOR
         ox, oy = layout.bev_origin_px

@@ -38,8 +38,9 @@ class ReportResult:
     frames: int
 
 
-def write_report(run_dir: str | Path, out_dir: Optional[str | Path] = None, limit: Optional[int] = 60,
-                 thumb_width_px: int = 640) -> ReportResult:
+def write_report(
+    run_dir: str | Path, out_dir: Optional[str | Path] = None, limit: Optional[int] = 60, thumb_width_px: int = 640
+) -> ReportResult:
     run = Path(run_dir)
     out = Path(out_dir) if out_dir else run / "report"
     img_dir = out / "img"
@@ -60,14 +61,14 @@ def write_report(run_dir: str | Path, out_dir: Optional[str | Path] = None, limi
         cards.append(_card(r, os.path.relpath(png, out), res.notes))
     legend = "".join(f'<span><b style="background:rgb{c}"></b>{html.escape(n)}</span>' for n, c in legend_items())
     page = (
-        "<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\"><title>te-label report: "
+        '<!DOCTYPE html>\n<html><head><meta charset="utf-8"><title>te-label report: '
         f"{html.escape(run.name)}</title><style>{_CSS % thumb_width_px}</style></head><body>\n"
         f"<h1>te-label report: {html.escape(str(run))}</h1>\n"
         f"<p>{len(chosen)} of {len(rows)} frame(s) shown (frames with TEs first, spread over the run). "
         "Left: the camera image with the boxes (class colour; depth, L = LiDAR, M = monocular). Right: the BEV grid "
         "(forward up, left on the left), heatmap targets, LiDAR points and TE centers.</p>\n"
-        f"<div class=\"legend\">{legend}</div>\n<pre>{html.escape(format_stats(stats))}</pre>\n"
-        f"<div class=\"grid\">\n{''.join(cards)}</div>\n</body></html>\n"
+        f'<div class="legend">{legend}</div>\n<pre>{html.escape(format_stats(stats))}</pre>\n'
+        f'<div class="grid">\n{"".join(cards)}</div>\n</body></html>\n'
     )
     index = out / "index.html"
     tmp = out / ".index.html.tmp"
@@ -88,13 +89,19 @@ def _card(row: dict, src: str, notes: tuple[str, ...]) -> str:
         ("status", row["status"]),
         ("TEs", str(row["num_tes"])),
         ("classes", ", ".join(f"{k} {v}" for k, v in sorted(classes.items())) or "-"),
-        ("depth", ", ".join(f"{k} {v}" for k, v in sorted(sources.items())) + (f"; median {depth:.1f} m" if depth is not None else "") or "-"),
+        (
+            "depth",
+            ", ".join(f"{k} {v}" for k, v in sorted(sources.items())) + (f"; median {depth:.1f} m" if depth is not None else "")
+            or "-",
+        ),
     ]
     body = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>" for k, v in cells)
     if row.get("error"):
         body += f'<tr><td>error</td><td class="err">{html.escape(row["error"])}</td></tr>'
     for n in notes:
         body += f'<tr><td>note</td><td class="err">{html.escape(n)}</td></tr>'
-    return (f'<div class="card" id="{html.escape(row["frame_token"])}"><a href="{html.escape(src)}">'
-            f'<img src="{html.escape(src)}" alt="{html.escape(row["frame_token"])}" loading="lazy"></a>'
-            f"<table>{body}</table></div>\n")
+    return (
+        f'<div class="card" id="{html.escape(row["frame_token"])}"><a href="{html.escape(src)}">'
+        f'<img src="{html.escape(src)}" alt="{html.escape(row["frame_token"])}" loading="lazy"></a>'
+        f"<table>{body}</table></div>\n"
+    )

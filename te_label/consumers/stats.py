@@ -94,9 +94,13 @@ def compute_stats(source: str | Path | Sequence[str | Path]) -> DatasetStats:
         flat = pc.list_flatten(t.column("tes"))
         s.tes += len(flat)
         if len(flat):
-            for name, count in zip(*np.unique(np.asarray(pc.struct_field(flat, "class_name").to_pylist(), dtype=object), return_counts=True)):
+            for name, count in zip(
+                *np.unique(np.asarray(pc.struct_field(flat, "class_name").to_pylist(), dtype=object), return_counts=True)
+            ):
                 s.tes_per_class[name] += int(count)
-            for name, count in zip(*np.unique(np.asarray(pc.struct_field(flat, "depth_source").to_pylist(), dtype=object), return_counts=True)):
+            for name, count in zip(
+                *np.unique(np.asarray(pc.struct_field(flat, "depth_source").to_pylist(), dtype=object), return_counts=True)
+            ):
                 s.depth_sources[name] += int(count)
     s.scenes, s.scenes_labelled, s.scenes_with_te = len(scenes), len(labelled_scenes), len(te_scenes)
     return s
@@ -111,11 +115,17 @@ def format_stats(s: DatasetStats) -> str:
     rows = [
         ("shards", str(d["shards"])),
         ("frames", f"{d['frames']}  (" + ", ".join(f"{k}={v}" for k, v in d["status"].items()) + ")"),
-        ("frames with >=1 TE", f"{d['frames_with_te']} = {_pct(d['share_frames_with_te'])} of {d['frames_labelled']} labelled, "
-                               f"{_pct(d['share_all_frames_with_te'])} of all"),
+        (
+            "frames with >=1 TE",
+            f"{d['frames_with_te']} = {_pct(d['share_frames_with_te'])} of {d['frames_labelled']} labelled, "
+            f"{_pct(d['share_all_frames_with_te'])} of all",
+        ),
         ("scenes", str(d["scenes"])),
         ("scenes with >=1 TE", f"{d['scenes_with_te']} = {_pct(d['share_scenes_with_te'])} of {d['scenes_labelled']} labelled"),
-        ("TEs", f"{d['tes']}" + (f"  ({d['tes_per_frame_with_te']:.2f} per frame with a TE)" if d["tes_per_frame_with_te"] else "")),
+        (
+            "TEs",
+            f"{d['tes']}" + (f"  ({d['tes_per_frame_with_te']:.2f} per frame with a TE)" if d["tes_per_frame_with_te"] else ""),
+        ),
     ]
     width = max(len(k) for k, _ in rows)
     lines = [f"{k:<{width}}  {v}" for k, v in rows]

@@ -125,8 +125,24 @@ class RunConfig:
     progress: bool = True
 
     # fields that do not change what is written
-    _NOT_HASHED = ("out", "dataroot", "openlanev2", "boxes", "limit", "strict", "force", "progress", "bev",
-                   "workers", "device", "executor", "ray_address", "shard", "retries", "aggregate")
+    _NOT_HASHED = (
+        "out",
+        "dataroot",
+        "openlanev2",
+        "boxes",
+        "limit",
+        "strict",
+        "force",
+        "progress",
+        "bev",
+        "workers",
+        "device",
+        "executor",
+        "ray_address",
+        "shard",
+        "retries",
+        "aggregate",
+    )
 
     def validate(self) -> "RunConfig":
         if not self.out:
@@ -142,7 +158,9 @@ class RunConfig:
         if self.box_source == "boxes" and not self.boxes:
             raise ConfigError("box_source is boxes but no boxes file was given (--boxes)")
         if (self.logs or self.tokens) and self.dataset != "navsim":
-            raise ConfigError(f"--log and --tokens select NAVSIM logs and frames (pipeline keys logs, tokens); dataset {self.dataset} selects with --scene")
+            raise ConfigError(
+                f"--log and --tokens select NAVSIM logs and frames (pipeline keys logs, tokens); dataset {self.dataset} selects with --scene"
+            )
         if self.workers < 1:
             raise ConfigError(f"workers must be >= 1, got {self.workers}")
         if self.executor not in ("local", "ray"):
@@ -164,8 +182,10 @@ class RunConfig:
         if self.depth.backend not in BACKENDS:
             raise ConfigError(f"unknown depth backend {self.depth.backend!r}; known: {sorted(BACKENDS)}")
         if self.depth.backend == "none" and self.fusion.method in NEEDS_REFERENCE:
-            raise ConfigError(f"depth backend none gives no reference depth, which fusion method {self.fusion.method} needs; "
-                              "use --fusion lidar-median or lidar-cluster (boxes without LiDAR support are then reported as unlifted)")
+            raise ConfigError(
+                f"depth backend none gives no reference depth, which fusion method {self.fusion.method} needs; "
+                "use --fusion lidar-median or lidar-cluster (boxes without LiDAR support are then reported as unlifted)"
+            )
         if self.cameras is not None and not self.cameras:
             raise ConfigError("at least one camera is required")
         from te_label.pipeline.components import COMPONENTS

@@ -17,9 +17,9 @@ from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Iterable, Iterator, Optional, Sequence
 
+from te_label.foundation.records import FrameKey
 from te_label.pipeline.config import RunConfig
 from te_label.pipeline.labeller import FrameResult, Worker
-from te_label.foundation.records import FrameKey
 
 _WORKER: Optional[Worker] = None
 

@@ -8,20 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Optional
 
-from te_label.io.datasets import DatasetAdapter
-from te_label.io.datasets.images import check_image
-from te_label.stages.depth import DepthBackend
-from te_label.stages.detect import BoxSource
 from te_label.foundation.errors import FrameError
-from te_label.stages.lift import FusionParams, lift_frame
-from te_label.pipeline.components import COMPONENTS, FrameComponent, open_component
-from te_label.pipeline.config import RunConfig
-from te_label.pipeline.sources import open_sources
-from te_label.pipeline.timers import StageTimers
-from te_label.foundation.records.arrow import to_row
-from te_label.foundation.records.te3d import UnliftedTE
 from te_label.foundation.records import (
     STATUS_ERROR,
     STATUS_NO_ANNOTATION,
@@ -31,12 +20,25 @@ from te_label.foundation.records import (
     FrameKey,
     FrameRecord,
 )
+from te_label.foundation.records.arrow import to_row
+from te_label.foundation.records.te3d import UnliftedTE
+from te_label.io.datasets import DatasetAdapter
+from te_label.io.datasets.images import check_image
+from te_label.pipeline.components import COMPONENTS, FrameComponent, open_component
+from te_label.pipeline.config import RunConfig
+from te_label.pipeline.sources import open_sources
+from te_label.pipeline.timers import StageTimers
+from te_label.stages.depth import DepthBackend
+from te_label.stages.detect import BoxSource
+from te_label.stages.lift import FusionParams, lift_frame
 
 
 class FrameLabeller:
     """Labels one frame at a time: load, boxes, image check, LiDAR, depth and lift."""
 
-    def __init__(self, adapter: DatasetAdapter, boxes: BoxSource, depth: DepthBackend, fusion: FusionParams, timers: StageTimers) -> None:
+    def __init__(
+        self, adapter: DatasetAdapter, boxes: BoxSource, depth: DepthBackend, fusion: FusionParams, timers: StageTimers
+    ) -> None:
         self.adapter, self.boxes, self.depth, self.fusion, self.timers = adapter, boxes, depth, fusion, timers
 
     def __call__(self, key: FrameKey) -> FrameRecord:
@@ -68,7 +70,9 @@ class FrameLabeller:
             return make_record(key, frame, STATUS_ERROR, str(exc), ()), frame
 
 
-def make_record(key: FrameKey, frame: Optional[Frame], status: str, error: Optional[str], tes: tuple, unlifted: tuple = ()) -> FrameRecord:
+def make_record(
+    key: FrameKey, frame: Optional[Frame], status: str, error: Optional[str], tes: tuple, unlifted: tuple = ()
+) -> FrameRecord:
     cameras: tuple[CameraRef, ...] = ()
     lidar_path = lidar_ts = pose = None
     if frame is not None:
@@ -78,10 +82,21 @@ def make_record(key: FrameKey, frame: Optional[Frame], status: str, error: Optio
         if frame.cameras:
             pose = tuple(float(x) for x in frame.cameras[0].world_SE3_ego.matrix.reshape(-1))
     return FrameRecord(
-        dataset=key.dataset, log=key.log, scene=key.scene, scene_token=key.scene_token,
-        frame_token=key.frame_token, timestamp_us=key.timestamp_us, status=status, error=error,
-        cameras=cameras, lidar_path=lidar_path, lidar_timestamp_us=lidar_ts, world_SE3_ego=pose,
-        num_tes=len(tes), tes=tes, unlifted=unlifted,
+        dataset=key.dataset,
+        log=key.log,
+        scene=key.scene,
+        scene_token=key.scene_token,
+        frame_token=key.frame_token,
+        timestamp_us=key.timestamp_us,
+        status=status,
+        error=error,
+        cameras=cameras,
+        lidar_path=lidar_path,
+        lidar_timestamp_us=lidar_ts,
+        world_SE3_ego=pose,
+        num_tes=len(tes),
+        tes=tes,
+        unlifted=unlifted,
     )
 
 
@@ -101,8 +116,9 @@ def with_device(cfg: RunConfig, device: Optional[str]) -> RunConfig:
     """The config with its model stages on ``device`` (one GPU per worker process)."""
     if not device:
         return cfg
-    return dataclasses.replace(cfg, detect=dataclasses.replace(cfg.detect, device=device),
-                               depth=dataclasses.replace(cfg.depth, device=device))
+    return dataclasses.replace(
+        cfg, detect=dataclasses.replace(cfg.detect, device=device), depth=dataclasses.replace(cfg.depth, device=device)
+    )
 
 
 def open_components(cfg: RunConfig) -> list[FrameComponent]:

@@ -152,9 +152,16 @@ class RunFolder:
         cfg = self.config_values()
         if not cfg.get("dataroot"):
             raise ConfigError(f"{self.config_path} names no dataroot")
-        return open_dataset(cfg.get("dataset", "nuscenes"), cfg["dataroot"], version=cfg.get("version"),
-                            cameras=cfg.get("cameras"), scenes=selection.pop("scenes", cfg.get("scenes")),
-                            logs=selection.pop("logs", cfg.get("logs")), tokens=cfg.get("tokens"), **selection)
+        return open_dataset(
+            cfg.get("dataset", "nuscenes"),
+            cfg["dataroot"],
+            version=cfg.get("version"),
+            cameras=cfg.get("cameras"),
+            scenes=selection.pop("scenes", cfg.get("scenes")),
+            logs=selection.pop("logs", cfg.get("logs")),
+            tokens=cfg.get("tokens"),
+            **selection,
+        )
 
     # -- writing --------------------------------------------------------------------------------
     def write_json(self, name: str, doc: Mapping[str, Any], default: Any = None) -> Path:

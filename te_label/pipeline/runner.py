@@ -12,9 +12,6 @@ flight plus one shard's rows.
 from __future__ import annotations
 
 import hashlib
-import json
-import os
-import socket
 import sys
 import time
 from dataclasses import dataclass, field
@@ -25,18 +22,18 @@ from tqdm import tqdm
 
 from te_label import __version__
 from te_label.foundation.errors import OutputError, StrictModeError, TELabelError
-from te_label.pipeline.config import RunConfig
-from te_label.pipeline.executors import LocalExecutor, Outcome, run_shards_on_ray
-from te_label.pipeline.run_folder import RunFolder
-from te_label.pipeline.labeller import FrameLabeller, Worker, make_record, open_components  # noqa: F401 (re-exported)
-from te_label.pipeline.sources import open_sources
-from te_label.pipeline.summary import ShardSummary, summarize_shards
-from te_label.pipeline.timers import StageTimers
 from te_label.foundation.records import STATUS_ERROR, FrameKey
 from te_label.foundation.records.arrow import schema_of
 from te_label.io.shards.reader import SHARD_DIR, read_shard_metadata
 from te_label.io.shards.schema import FRAME_SCHEMA
 from te_label.io.shards.writer import TMP_SUFFIX, tmp_is_stale, write_rows
+from te_label.pipeline.config import RunConfig
+from te_label.pipeline.executors import LocalExecutor, Outcome, run_shards_on_ray
+from te_label.pipeline.labeller import FrameLabeller, Worker, make_record, open_components  # noqa: F401 (re-exported)
+from te_label.pipeline.run_folder import RunFolder
+from te_label.pipeline.sources import open_sources
+from te_label.pipeline.summary import ShardSummary, summarize_shards
+from te_label.pipeline.timers import StageTimers
 
 
 class UnitsFailedError(TELabelError):
@@ -102,8 +99,6 @@ class RunSummary:
         }
 
 
-
-
 def _prepare_out(shard_dir: Path, config_hash: str, force: bool, planned: set[str], component_dirs: Sequence[Path] = ()) -> None:
     shard_dir.mkdir(parents=True, exist_ok=True)
     for folder in (shard_dir, *component_dirs):
@@ -162,8 +157,15 @@ class UnitWriter:
             on_frame()
         t0 = time.perf_counter()
         for comp in self.components:
-            write_rows(self.out / comp.name / plan.file_name, rows[comp.name], schema_of(comp.record_type),
-                       self.config_hash, plan.shard_id, self.meta, comp.schema_version)
+            write_rows(
+                self.out / comp.name / plan.file_name,
+                rows[comp.name],
+                schema_of(comp.record_type),
+                self.config_hash,
+                plan.shard_id,
+                self.meta,
+                comp.schema_version,
+            )
         write_rows(path, frame_rows, FRAME_SCHEMA, self.config_hash, plan.shard_id, self.meta)
         timers.add({"write": time.perf_counter() - t0})
         return {"shard_id": plan.shard_id, "skipped": False, "frames": len(frame_rows), "seconds": dict(timers.seconds)}
@@ -182,8 +184,9 @@ def _group_by_plan(outcomes: Iterable[Outcome], plans: Sequence[ShardPlan]) -> I
 PostPass = tuple[str, Callable[[Path, RunConfig, Callable[[str], None]], Optional[dict]]]
 
 
-def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
-        post_passes: Sequence[PostPass] = ()) -> RunSummary:
+def run(
+    cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr), post_passes: Sequence[PostPass] = ()
+) -> RunSummary:
     """Label the configured frames into ``cfg.out`` (frames shards and component tables), then ``post_passes``."""
     t0 = time.perf_counter()
     timers = StageTimers()
@@ -209,8 +212,14 @@ def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys
         log(f"resuming: {skipped} of {len(mine)} shard(s) already written, {sum(len(p.keys) for p in todo)} frame(s) to go")
     writer = UnitWriter(cfg, out, config_hash, components, log)
     frames_mine = sum(len(p.keys) for p in mine)
-    bar = tqdm(total=frames_mine, initial=frames_mine - sum(len(p.keys) for p in todo), unit="frame",
-               disable=not cfg.progress, dynamic_ncols=True, file=sys.stderr)
+    bar = tqdm(
+        total=frames_mine,
+        initial=frames_mine - sum(len(p.keys) for p in todo),
+        unit="frame",
+        disable=not cfg.progress,
+        dynamic_ncols=True,
+        file=sys.stderr,
+    )
     results: list[dict] = []
     failed: list[dict] = []
     try:
@@ -227,8 +236,18 @@ def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys
         timers.add(r["seconds"], calls=r["frames"])
     present = [shard_dir / p.file_name for p in mine if (shard_dir / p.file_name).exists()]
     totals = summarize_shards(present)
-    summary = RunSummary(out, config_hash, len(keys), sum(r["frames"] for r in written), len(written), skipped,
-                         time.perf_counter() - t0, timers.as_dict(), totals, failed)
+    summary = RunSummary(
+        out,
+        config_hash,
+        len(keys),
+        sum(r["frames"] for r in written),
+        len(written),
+        skipped,
+        time.perf_counter() - t0,
+        timers.as_dict(),
+        totals,
+        failed,
+    )
     if post_passes and slice_n == 1 and not failed:
         for name, post_pass in post_passes:
             with timers(name):
@@ -240,8 +259,10 @@ def run(cfg: RunConfig, log: Callable[[str], None] = lambda m: print(m, file=sys
         log(f"--shard {slice_i}/{slice_n}: {names} waits for all slices; run `te-label aggregate {out}` when they are done")
     folder.write_summary(summary.as_dict(), slice_i, slice_n)
     if failed:
-        raise UnitsFailedError(f"{len(failed)} unit(s) failed after {cfg.retries} retries (the rest were written; rerun to retry): "
-                               + "; ".join(f"{f['shard_id']}: {f['failed']}" for f in failed[:5]))
+        raise UnitsFailedError(
+            f"{len(failed)} unit(s) failed after {cfg.retries} retries (the rest were written; rerun to retry): "
+            + "; ".join(f"{f['shard_id']}: {f['failed']}" for f in failed[:5])
+        )
     return summary
 
 

@@ -4,16 +4,23 @@ from __future__ import annotations
 
 from typing import Any, Optional, Sequence
 
+from te_label.foundation.errors import ConfigError
 from te_label.io.datasets import DatasetAdapter, open_adapter
+from te_label.pipeline.config import RunConfig
 from te_label.stages.depth import DepthBackend, open_depth_backend
 from te_label.stages.detect import BoxSource, open_box_source
-from te_label.foundation.errors import ConfigError
-from te_label.pipeline.config import RunConfig
 
 
-def open_dataset(dataset: str, dataroot: str, version: Optional[str] = None, cameras: Optional[Sequence[str]] = None,
-                 scenes: Optional[Sequence[str]] = None, logs: Optional[Sequence[str]] = None,
-                 tokens: Optional[Sequence[str]] = None, **options: Any) -> DatasetAdapter:
+def open_dataset(
+    dataset: str,
+    dataroot: str,
+    version: Optional[str] = None,
+    cameras: Optional[Sequence[str]] = None,
+    scenes: Optional[Sequence[str]] = None,
+    logs: Optional[Sequence[str]] = None,
+    tokens: Optional[Sequence[str]] = None,
+    **options: Any,
+) -> DatasetAdapter:
     """The one way to open a run's dataset: without cameras the adapter's own front camera; NAVSIM's
     logs/tokens passed only when set (the other adapters do not take them)."""
     selection: dict[str, Any] = {"cameras": tuple(cameras)} if cameras else {}
@@ -25,7 +32,9 @@ def open_sources(cfg: RunConfig) -> tuple[DatasetAdapter, BoxSource, DepthBacken
     adapter = open_dataset(cfg.dataset, cfg.dataroot, cfg.version, cfg.cameras, cfg.scenes, cfg.logs, cfg.tokens)
     cameras = tuple(adapter.cameras)
     if cfg.box_source == "detector":
-        boxes = open_box_source("detector", cfg.detect.model, cameras=cameras, **{k: v for k, v in vars(cfg.detect).items() if k != "model"})
+        boxes = open_box_source(
+            "detector", cfg.detect.model, cameras=cameras, **{k: v for k, v in vars(cfg.detect).items() if k != "model"}
+        )
     elif cfg.box_source == "openlanev2":
         boxes = open_box_source("openlanev2", cfg.openlanev2)
         missing = [c for c in boxes.cameras if c not in cameras]

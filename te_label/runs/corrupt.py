@@ -42,12 +42,12 @@ from typing import Optional
 import numpy as np
 import pyarrow.parquet as pq
 
-from te_label.pipeline.run_folder import RunFolder
 from te_label.foundation.errors import ConfigError, OutputError
 from te_label.foundation.records import STATUS_OK
 from te_label.foundation.records.arrow import schema_of
 from te_label.io.shards.reader import SHARD_DIR, read_shard_metadata, shard_files
 from te_label.io.shards.writer import write_records
+from te_label.pipeline.run_folder import RunFolder
 
 INJECTED_PREFIX = "injected:"
 CORRUPTION_TABLE = "corruption"
@@ -220,8 +220,10 @@ def corrupt_run(source: str | Path, out: str | Path, spec: CorruptionSpec, force
                 ok_frames.append(n_frames)
             for te in row["tes"]:
                 if str(te["te_id"]).startswith(INJECTED_PREFIX):
-                    raise OutputError(f"{f}: frame {row['frame_token']} already holds an injected element ({te['te_id']}); "
-                                      "corrupt the clean run")
+                    raise OutputError(
+                        f"{f}: frame {row['frame_token']} already holds an injected element ({te['te_id']}); "
+                        "corrupt the clean run"
+                    )
                 if spec.depth_noise > 0:
                     ext.add(row["log"], te)
                 frame_of_te.append(n_frames)
@@ -294,8 +296,11 @@ def corrupt_run(source: str | Path, out: str | Path, spec: CorruptionSpec, force
                 row["tes"] = kept
                 row["num_tes"] = len(kept)
             summary.tes_out += row["num_tes"]
-            comp_rows.append(CorruptionRow(row["frame_token"], tuple(dropped_ids), tuple(noised_ids), tuple(facs),
-                                           tuple(inj_ids), tuple(inj_from)))
+            comp_rows.append(
+                CorruptionRow(
+                    row["frame_token"], tuple(dropped_ids), tuple(noised_ids), tuple(facs), tuple(inj_ids), tuple(inj_from)
+                )
+            )
             fi += 1
         source_hash = meta.get("config_hash", "")
         new_hash = hashlib.sha256(f"{source_hash}\n{spec_blob}".encode()).hexdigest()[:16]
@@ -303,15 +308,31 @@ def corrupt_run(source: str | Path, out: str | Path, spec: CorruptionSpec, force
         if "config" in meta:
             extra["config"] = meta["config"]
         shard_id = meta.get("shard_id", f.stem)
-        write_records(dst / CORRUPTION_TABLE / f.name, comp_rows, schema_of(CorruptionRow), new_hash, shard_id, extra,
-                      CorruptionTable.schema_version)
-        write_records(dst / SHARD_DIR / f.name, rows, table.schema.remove_metadata(), new_hash, shard_id, extra,
-                      meta.get("schema_version", "1"))
+        write_records(
+            dst / CORRUPTION_TABLE / f.name,
+            comp_rows,
+            schema_of(CorruptionRow),
+            new_hash,
+            shard_id,
+            extra,
+            CorruptionTable.schema_version,
+        )
+        write_records(
+            dst / SHARD_DIR / f.name,
+            rows,
+            table.schema.remove_metadata(),
+            new_hash,
+            shard_id,
+            extra,
+            meta.get("schema_version", "1"),
+        )
     summary.camera_center_fits = dict(summary.camera_center_fits)
 
     run_dir = files[0].parent.parent if files[0].parent.name == SHARD_DIR else None
     if run_dir is not None:
-        for folder in sorted(p for p in run_dir.iterdir() if p.is_dir() and p.name not in (SHARD_DIR, CORRUPTION_TABLE, "report", "render")):
+        for folder in sorted(
+            p for p in run_dir.iterdir() if p.is_dir() and p.name not in (SHARD_DIR, CORRUPTION_TABLE, "report", "render")
+        ):
             parquet = [p for p in folder.glob("*.parquet") if not p.name.startswith(".")]
             if parquet:  # another component table (navsim, topology): unchanged
                 (dst / folder.name).mkdir(parents=True, exist_ok=True)

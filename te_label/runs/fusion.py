@@ -24,8 +24,10 @@ def fusion_variants(run_dir: str | Path, methods: Sequence[str], log: Callable[[
     if unknown:
         raise ConfigError(f"unknown fusion method(s) {unknown} (known: {sorted(FUSION_METHODS)})")
     if not folder.has_config():
-        raise ConfigError(f"{folder.path} has no {folder.config_path.name}, so it cannot be re-lifted with other fusion methods; "
-                          "give several run folders instead")
+        raise ConfigError(
+            f"{folder.path} has no {folder.config_path.name}, so it cannot be re-lifted with other fusion methods; "
+            "give several run folders instead"
+        )
     try:
         base = folder.config()
     except OutputError as exc:
@@ -36,8 +38,9 @@ def fusion_variants(run_dir: str | Path, methods: Sequence[str], log: Callable[[
             out[m] = folder.path
             continue
         target = folder.fusion_dir(m)
-        cfg = dataclasses.replace(base, out=str(target), fusion=dataclasses.replace(base.fusion, method=m), force=False,
-                                  progress=False).validate()
+        cfg = dataclasses.replace(
+            base, out=str(target), fusion=dataclasses.replace(base.fusion, method=m), force=False, progress=False
+        ).validate()
         log(f"lifting {folder.path} with fusion method {m} into {target}")
         run_job(cfg, log=log)
         out[m] = target

@@ -23,6 +23,7 @@ from te_label.io.shards.schema import SCHEMA_FILE, frame_schema_json
 from te_label.pipeline.components import COMPONENTS
 from te_label.runs.aggregate.records import AGGREGATE_SCHEMA_FILE, aggregate_schema_json
 
+
 def component_class(stage: str) -> type:
     """The component class registered for a stage (imported, not instantiated)."""
     module_name, cls_name = COMPONENTS[stage].split(":")
@@ -45,7 +46,9 @@ def write_schema_files(folder: Path) -> list[Path]:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
 
-    docs = [(SCHEMA_FILE, frame_schema_json())] + [(component_schema_file(s), component_schema_json(s)) for s in sorted(COMPONENTS)]
+    docs = [(SCHEMA_FILE, frame_schema_json())] + [
+        (component_schema_file(s), component_schema_json(s)) for s in sorted(COMPONENTS)
+    ]
     docs.append((AGGREGATE_SCHEMA_FILE, aggregate_schema_json()))
     paths = []
     for name, doc in docs:

@@ -14,22 +14,21 @@ shard in batches, each distinct sentence once.
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional
 
 import pyarrow.parquet as pq
 
-from te_label.foundation.errors import ConfigError, FrameError, OutputError, TELabelError
+from te_label.foundation.errors import ConfigError, FrameError, TELabelError
 from te_label.foundation.records import FrameKey, FrameRecord
 from te_label.foundation.records.arrow import from_row, schema_of, to_row
 from te_label.io.shards.reader import read_shard_metadata
-from te_label.pipeline.run_folder import RunFolder
 from te_label.io.shards.writer import TMP_SUFFIX, write_rows
+from te_label.pipeline.run_folder import RunFolder
+from te_label.runs.topology_summary import TOPOLOGY_DIR, summarize_topology
 from te_label.stages.topo.component import TopologyComponent
 from te_label.stages.topo.records import TOPO_OK
-from te_label.runs.topology_summary import TOPOLOGY_DIR, summarize_topology
 
 
 def _open_adapter(folder: RunFolder, log: Callable[[str], None]):
@@ -42,8 +41,13 @@ def _open_adapter(folder: RunFolder, log: Callable[[str], None]):
         return None
 
 
-def run_topology(run_dir: str | Path, openlanev2: Optional[str] = None, options: Optional[Mapping[str, Any]] = None,
-                 force: bool = False, log: Callable[[str], None] = lambda m: print(m, file=sys.stderr)) -> dict:
+def run_topology(
+    run_dir: str | Path,
+    openlanev2: Optional[str] = None,
+    options: Optional[Mapping[str, Any]] = None,
+    force: bool = False,
+    log: Callable[[str], None] = lambda m: print(m, file=sys.stderr),
+) -> dict:
     """Write the topology table of a labelled run folder; returns counts and the table's summary."""
     folder = RunFolder(run_dir)
     run_dir, files = folder.path, folder.require_shards()
@@ -84,13 +88,27 @@ def run_topology(run_dir: str | Path, openlanev2: Optional[str] = None, options:
             ok = [i for i, r in enumerate(rows) if r.status == TOPO_OK and r.sentence]
             vecs = enc.encode([rows[i].sentence for i in ok])
             for i, v in zip(ok, vecs):
-                rows[i] = dataclasses.replace(rows[i], encoder=enc.name, embedding_dim=enc.dim, embedding=tuple(float(x) for x in v))
-        write_rows(target, [to_row(r) for r in rows], schema_of(comp.record_type), meta.get("config_hash", ""), meta.get("shard_id", f.stem),
-                   meta_extra, comp.schema_version)
+                rows[i] = dataclasses.replace(
+                    rows[i], encoder=enc.name, embedding_dim=enc.dim, embedding=tuple(float(x) for x in v)
+                )
+        write_rows(
+            target,
+            [to_row(r) for r in rows],
+            schema_of(comp.record_type),
+            meta.get("config_hash", ""),
+            meta.get("shard_id", f.stem),
+            meta_extra,
+            comp.schema_version,
+        )
         written += 1
     summary = summarize_topology(sorted(out_dir.glob("*.parquet")))
-    return {"written": written, "skipped": skipped, "folder": str(out_dir), "summary": summary,
-            "encoded": None if comp.encoder is None else comp.encoder.encoded}
+    return {
+        "written": written,
+        "skipped": skipped,
+        "folder": str(out_dir),
+        "summary": summary,
+        "encoded": None if comp.encoder is None else comp.encoder.encoded,
+    }
 
 
 __all__ = ["run_topology"]

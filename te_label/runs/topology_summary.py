@@ -10,8 +10,22 @@ from typing import Optional, Sequence
 import pyarrow.parquet as pq
 
 TOPOLOGY_DIR = "topology"
-_COLUMNS = ["status", "error", "source", "centerlines", "lclc", "lcte", "ego_lane_id", "connected", "governing_te_ids",
-            "governing_source", "association", "sentence", "encoder", "embedding_dim"]
+_COLUMNS = [
+    "status",
+    "error",
+    "source",
+    "centerlines",
+    "lclc",
+    "lcte",
+    "ego_lane_id",
+    "connected",
+    "governing_te_ids",
+    "governing_source",
+    "association",
+    "sentence",
+    "encoder",
+    "embedding_dim",
+]
 
 
 @dataclass
@@ -51,16 +65,32 @@ class TopologySummary:
 
     def as_dict(self) -> dict:
         return {
-            "files": self.files, "frames": self.frames, "status": dict(self.status), "sources": dict(self.sources),
-            "frames_with_lanes": self.frames_with_lanes, "frames_with_ego_lane": self.frames_with_ego_lane,
-            "centerlines": self.centerlines, "lclc_edges": self.lclc_edges, "lcte_edges": dict(self.lcte_edges),
-            "connected": self.connected, "directions": dict(self.directions), "frames_with_governing": self.frames_with_governing,
-            "governing": self.governing, "governing_sources": dict(self.governing_sources), "sentences": self.sentences,
-            "distinct_sentences": self.distinct_sentences, "encoders": dict(self.encoders),
-            "association": {"true_positives": self.association_tp, "false_positives": self.association_fp,
-                            "false_negatives": self.association_fn, "precision": self.association_precision,
-                            "recall": self.association_recall},
-            "errors": self.errors[:100], "examples": self.examples,
+            "files": self.files,
+            "frames": self.frames,
+            "status": dict(self.status),
+            "sources": dict(self.sources),
+            "frames_with_lanes": self.frames_with_lanes,
+            "frames_with_ego_lane": self.frames_with_ego_lane,
+            "centerlines": self.centerlines,
+            "lclc_edges": self.lclc_edges,
+            "lcte_edges": dict(self.lcte_edges),
+            "connected": self.connected,
+            "directions": dict(self.directions),
+            "frames_with_governing": self.frames_with_governing,
+            "governing": self.governing,
+            "governing_sources": dict(self.governing_sources),
+            "sentences": self.sentences,
+            "distinct_sentences": self.distinct_sentences,
+            "encoders": dict(self.encoders),
+            "association": {
+                "true_positives": self.association_tp,
+                "false_positives": self.association_fp,
+                "false_negatives": self.association_fn,
+                "precision": self.association_precision,
+                "recall": self.association_recall,
+            },
+            "errors": self.errors[:100],
+            "examples": self.examples,
         }
 
 
@@ -101,7 +131,12 @@ def summarize_topology(files: Sequence[Path], max_examples: int = 3) -> Topology
                 s.governing_sources[row["governing_source"]] += 1
             if row["sentence"]:
                 s.sentences += 1
-                if row["sentence"] not in distinct and len(s.examples) < max_examples and row["connected"] and row["governing_te_ids"]:
+                if (
+                    row["sentence"] not in distinct
+                    and len(s.examples) < max_examples
+                    and row["connected"]
+                    and row["governing_te_ids"]
+                ):
                     s.examples.append(row["sentence"])
                 distinct.add(row["sentence"])
             if row["encoder"]:
@@ -121,14 +156,18 @@ def _pct(x: Optional[float]) -> str:
 
 def format_topology(s: TopologySummary) -> str:
     lines = [
-        f"topology: {s.frames} frame(s) in {s.files} file(s)  status: " + ", ".join(f"{k}={v}" for k, v in sorted(s.status.items()))
-        + "  sources: " + ", ".join(f"{k}={v}" for k, v in sorted(s.sources.items())),
+        f"topology: {s.frames} frame(s) in {s.files} file(s)  status: "
+        + ", ".join(f"{k}={v}" for k, v in sorted(s.status.items()))
+        + "  sources: "
+        + ", ".join(f"{k}={v}" for k, v in sorted(s.sources.items())),
         f"  lanes: {s.centerlines} centerline(s) in {s.frames_with_lanes} frame(s), LCLC edges {s.lclc_edges}, LCTE edges "
         + (", ".join(f"{k}={v}" for k, v in sorted(s.lcte_edges.items())) or "0"),
         f"  ego lane in {s.frames_with_ego_lane} frame(s); connected centerlines {s.connected} ("
-        + (", ".join(f"{k}={v}" for k, v in sorted(s.directions.items())) or "-") + ")",
+        + (", ".join(f"{k}={v}" for k, v in sorted(s.directions.items())) or "-")
+        + ")",
         f"  governing TEs {s.governing} in {s.frames_with_governing} frame(s) ("
-        + (", ".join(f"{k}={v}" for k, v in sorted(s.governing_sources.items())) or "-") + ")",
+        + (", ".join(f"{k}={v}" for k, v in sorted(s.governing_sources.items())) or "-")
+        + ")",
         f"  sentences {s.sentences} ({s.distinct_sentences} distinct); encoder: " + (", ".join(s.encoders) or "none"),
         f"  geometric association vs annotated LCTE: precision {_pct(s.association_precision)}, recall {_pct(s.association_recall)} "
         f"(tp {s.association_tp}, fp {s.association_fp}, fn {s.association_fn})",

@@ -19,6 +19,11 @@ from te_label.sample.generate import SampleExistsError, SampleOptionError, Sampl
 from te_label.sample.writer import NUSCENES_VERSION, TRUTH_SCHEMA, load_truth
 
 __all__ = [
-    "generate_sample", "SampleSummary", "SampleExistsError", "SampleOptionError", "load_truth", "TRUTH_SCHEMA",
+    "generate_sample",
+    "SampleSummary",
+    "SampleExistsError",
+    "SampleOptionError",
+    "load_truth",
+    "TRUTH_SCHEMA",
     "NUSCENES_VERSION",
 ]

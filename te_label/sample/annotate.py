@@ -123,9 +123,14 @@ def annotate_frame(
         background = inside & (z_pts > c_cam[2] + BACKGROUND_MARGIN_M) & (pid_pts != te.prim_id)
         out.append(
             TETruth(
-                te_index=k, element_id=te.element_id, class_id=te.class_id, box_px=box,
-                center_world_m=_vec(c_world), center_ego_m=_vec(ego_cam_SE3_world.transform_points(c_world)),
-                center_cam_m=_vec(c_cam), center_lidar_m=_vec(lidar_SE3_world.transform_points(c_world)),
+                te_index=k,
+                element_id=te.element_id,
+                class_id=te.class_id,
+                box_px=box,
+                center_world_m=_vec(c_world),
+                center_ego_m=_vec(ego_cam_SE3_world.transform_points(c_world)),
+                center_cam_m=_vec(c_cam),
+                center_lidar_m=_vec(lidar_SE3_world.transform_points(c_world)),
                 num_lidar_hits=int(np.count_nonzero(sweep.prim_ids == te.prim_id)),
                 has_background_points=bool(background.any()),
             )

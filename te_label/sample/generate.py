@@ -120,7 +120,9 @@ def _prepare_out_dir(out_dir: Path, overwrite: bool) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     existing = [out_dir / n for n in _OUTPUTS if (out_dir / n).exists()]
     if existing and not overwrite:
-        raise SampleExistsError(f"{out_dir} already holds sample outputs {[p.name for p in existing]}; pass overwrite=True to replace them")
+        raise SampleExistsError(
+            f"{out_dir} already holds sample outputs {[p.name for p in existing]}; pass overwrite=True to replace them"
+        )
     for p in existing:
         if p.is_dir():
             shutil.rmtree(p)
@@ -142,7 +144,9 @@ def _scene_te_classes(n_scenes: int, rng: np.random.Generator) -> list[list[int]
     return out
 
 
-def generate_sample(out_dir: Path, frames: int = 20, seed: int = 0, frames_per_scene: int = 10, *, overwrite: bool = False) -> SampleSummary:
+def generate_sample(
+    out_dir: Path, frames: int = 20, seed: int = 0, frames_per_scene: int = 10, *, overwrite: bool = False
+) -> SampleSummary:
     """Generate the synthetic sample under ``out_dir`` (see the module docstring).
 
     ``frames`` keyframes are split into scenes of ``frames_per_scene`` (the last may be shorter).
@@ -185,7 +189,9 @@ def generate_sample(out_dir: Path, frames: int = 20, seed: int = 0, frames_per_s
         t_lidar = [start_us + i * KEYFRAME_INTERVAL_US + (int(rng_s.integers(-4000, 4001)) if i else 0) for i in range(n_frames)]
         t_cam = [t - int(rng_s.integers(20_000, 45_001)) for t in t_lidar]
         wanted = carry + classes_per_scene[s]
-        scene, unplaced = build_scene(s, rng_s, start_us, t_cam, wanted, empty_frame is not None and empty_frame[0] == s, element_base)
+        scene, unplaced = build_scene(
+            s, rng_s, start_us, t_cam, wanted, empty_frame is not None and empty_frame[0] == s, element_base
+        )
         # lanes and topology: their own stream, laid around the finished layout (which they never change)
         rng_lanes = _rng(seed, _RNG_LANES, s)
         cam_x = np.array([scene.road_SE3_ego(t).compose(EGO_SE3_CAM_FRONT).translation[0] for t in t_cam])
@@ -198,20 +204,42 @@ def generate_sample(out_dir: Path, frames: int = 20, seed: int = 0, frames_per_s
         start = datetime.fromtimestamp(start_us / 1e6, tz=timezone(timedelta(hours=8)))
         logfile = start.strftime("n015-%Y-%m-%d-%H-%M-%S+0800")
         scene_token = _token(seed, "scene", s)
-        calib_cam = SensorCalib(_token(seed, "calibrated_sensor", s, CAM_NAME), sensors[CAM_NAME], CAM_NAME, "camera", EGO_SE3_CAM_FRONT, CAM_FRONT_K.tolist())
-        calib_lidar = SensorCalib(_token(seed, "calibrated_sensor", s, LIDAR_NAME), sensors[LIDAR_NAME], LIDAR_NAME, "lidar", EGO_SE3_LIDAR_TOP, [])
+        calib_cam = SensorCalib(
+            _token(seed, "calibrated_sensor", s, CAM_NAME),
+            sensors[CAM_NAME],
+            CAM_NAME,
+            "camera",
+            EGO_SE3_CAM_FRONT,
+            CAM_FRONT_K.tolist(),
+        )
+        calib_lidar = SensorCalib(
+            _token(seed, "calibrated_sensor", s, LIDAR_NAME), sensors[LIDAR_NAME], LIDAR_NAME, "lidar", EGO_SE3_LIDAR_TOP, []
+        )
         sample_tokens = tuple(_token(seed, "sample", s, i) for i in range(n_frames))
         scenes_out.append(
-            SceneOut(scene_token, f"scene-{s + 1:04d}", f"{s:05d}", _token(seed, "log", s), logfile, start.strftime("%Y-%m-%d"),
-                     calib_cam, calib_lidar, sample_tokens)
+            SceneOut(
+                scene_token,
+                f"scene-{s + 1:04d}",
+                f"{s:05d}",
+                _token(seed, "log", s),
+                logfile,
+                start.strftime("%Y-%m-%d"),
+                calib_cam,
+                calib_lidar,
+                sample_tokens,
+            )
         )
         for i in range(n_frames):
-            frames_out.append(_make_frame(seed, scene, caster, camera, s, i, sample_tokens[i], t_lidar[i], t_cam[i], logfile, nus_root))
+            frames_out.append(
+                _make_frame(seed, scene, caster, camera, s, i, sample_tokens[i], t_lidar[i], t_cam[i], logfile, nus_root)
+            )
 
     first = np.cumsum([0] + sizes[:-1])
     empty_global = None if empty_frame is None else int(first[empty_frame[0]] + empty_frame[1])
     if empty_global is not None and frames_out[empty_global].truths:
-        raise RuntimeError(f"internal error: frame {empty_global} was laid out to show no TE but shows {len(frames_out[empty_global].truths)}")
+        raise RuntimeError(
+            f"internal error: frame {empty_global} was laid out to show no TE but shows {len(frames_out[empty_global].truths)}"
+        )
 
     # Frames without an OpenLane-V2 file: never a scene's first frame nor the empty-by-design one;
     # frames with TEs are preferred (the interesting "no annotation" case).
@@ -230,8 +258,14 @@ def generate_sample(out_dir: Path, frames: int = 20, seed: int = 0, frames_per_s
     table = truth_table(scenes_out, frames_out)
     truth_path = write_truth(out_dir / "truth.parquet", table)
     return SampleSummary(
-        out_dir=out_dir, nuscenes_root=nus_root, nuscenes_version=NUSCENES_VERSION, openlanev2_root=olv2_root,
-        truth_path=truth_path, num_frames=frames, num_scenes=n_scenes, num_tes=table.num_rows,
+        out_dir=out_dir,
+        nuscenes_root=nus_root,
+        nuscenes_version=NUSCENES_VERSION,
+        openlanev2_root=olv2_root,
+        truth_path=truth_path,
+        num_frames=frames,
+        num_scenes=n_scenes,
+        num_tes=table.num_rows,
         num_tes_with_lidar=sum(1 for f in frames_out for t in f.truths if t.num_lidar_hits > 0),
         num_frames_without_annotation=len(missing),
         num_frames_without_tes=sum(1 for f in frames_out if f.in_openlanev2 and not f.truths),
@@ -239,8 +273,17 @@ def generate_sample(out_dir: Path, frames: int = 20, seed: int = 0, frames_per_s
 
 
 def _make_frame(
-    seed: int, scene: SceneWorld, caster: RayCaster, camera, s: int, i: int, sample_token: str,
-    t_lidar_us: int, t_cam_us: int, logfile: str, nus_root: Path,
+    seed: int,
+    scene: SceneWorld,
+    caster: RayCaster,
+    camera,
+    s: int,
+    i: int,
+    sample_token: str,
+    t_lidar_us: int,
+    t_cam_us: int,
+    logfile: str,
+    nus_root: Path,
 ) -> FrameOut:
     world_SE3_ego_lidar = scene.world_SE3_ego(t_lidar_us)
     world_SE3_ego_cam = scene.world_SE3_ego(t_cam_us)
@@ -261,10 +304,19 @@ def _make_frame(
         scene, caster, camera, world_SE3_ego_cam, world_SE3_ego_lidar, EGO_SE3_LIDAR_TOP, sweep, _rng(seed, _RNG_BOXES, s, i)
     )
     return FrameOut(
-        scene_index=s, sample_token=sample_token,
-        lidar_sd_token=_token(seed, "sample_data", s, i, LIDAR_NAME), cam_sd_token=_token(seed, "sample_data", s, i, CAM_NAME),
-        lidar_pose_token=_token(seed, "ego_pose", s, i, LIDAR_NAME), cam_pose_token=_token(seed, "ego_pose", s, i, CAM_NAME),
-        t_lidar_us=t_lidar_us, t_cam_us=t_cam_us, world_SE3_ego_lidar=world_SE3_ego_lidar, world_SE3_ego_cam=world_SE3_ego_cam,
-        cam_filename=cam_filename, lidar_filename=lidar_filename, truths=tuple(truths), in_openlanev2=True,
+        scene_index=s,
+        sample_token=sample_token,
+        lidar_sd_token=_token(seed, "sample_data", s, i, LIDAR_NAME),
+        cam_sd_token=_token(seed, "sample_data", s, i, CAM_NAME),
+        lidar_pose_token=_token(seed, "ego_pose", s, i, LIDAR_NAME),
+        cam_pose_token=_token(seed, "ego_pose", s, i, CAM_NAME),
+        t_lidar_us=t_lidar_us,
+        t_cam_us=t_cam_us,
+        world_SE3_ego_lidar=world_SE3_ego_lidar,
+        world_SE3_ego_cam=world_SE3_ego_cam,
+        cam_filename=cam_filename,
+        lidar_filename=lidar_filename,
+        truths=tuple(truths),
+        in_openlanev2=True,
         lane_annotation=frame_annotation(scene.lanes, scene.road_SE3_ego(t_cam_us), [t.te_index for t in truths]),
     )

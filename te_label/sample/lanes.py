@@ -106,7 +106,9 @@ def find_intersection(scene: SceneWorld, cam_x: np.ndarray, rng: np.random.Gener
     return Intersection(float(xs[k]), CROSS_WIDTH_M, bool(left_free[k]), bool(right_free[k]))
 
 
-def _nodes(scene: SceneWorld, cam_x: np.ndarray, rng: np.random.Generator, intersection: Optional[Intersection]) -> tuple[list[float], list[float]]:
+def _nodes(
+    scene: SceneWorld, cam_x: np.ndarray, rng: np.random.Generator, intersection: Optional[Intersection]
+) -> tuple[list[float], list[float]]:
     """Segment boundaries along the ego lane: before the stop line (or all) and after the intersection."""
     x0, x_end = float(cam_x[0] - LANES_BEHIND_M), float(cam_x[-1] + LANES_AHEAD_M)
     road_SE3_world = scene.road_SE3_world
@@ -147,7 +149,9 @@ def _nodes(scene: SceneWorld, cam_x: np.ndarray, rng: np.random.Generator, inter
     return filled(before, None), filled(after, x_end)
 
 
-def build_lanes(scene: SceneWorld, cam_x: np.ndarray, rng: np.random.Generator, intersection: Optional[Intersection]) -> LaneNetwork:
+def build_lanes(
+    scene: SceneWorld, cam_x: np.ndarray, rng: np.random.Generator, intersection: Optional[Intersection]
+) -> LaneNetwork:
     before, after = _nodes(scene, cam_x, rng, intersection)
     lanes: list[SampleLane] = []
     lclc: list[tuple[int, int]] = []
@@ -168,15 +172,24 @@ def build_lanes(scene: SceneWorld, cam_x: np.ndarray, rng: np.random.Generator, 
         xs, w = intersection.stop_x_m, intersection.width_m
         straight_id = add(_straight(xs, xs + w), True, True)
         lclc.append((approach, straight_id))
-        for side, enabled, radius in ((1.0, intersection.left, 0.5 * w + LANE_LINE_Y_M), (-1.0, intersection.right, 0.5 * w - LANE_LINE_Y_M)):
+        for side, enabled, radius in (
+            (1.0, intersection.left, 0.5 * w + LANE_LINE_Y_M),
+            (-1.0, intersection.right, 0.5 * w - LANE_LINE_Y_M),
+        ):
             if not enabled:
                 continue
             turn = _turn(xs, radius, side)
             turn_id = add(turn, True, False)
             lclc.append((approach, turn_id))
             end = turn[-1]
-            exit_pts = np.stack([np.full(POINTS_PER_LANE, end[0]), np.linspace(end[1], side * EXIT_LENGTH_M, POINTS_PER_LANE),
-                                 np.zeros(POINTS_PER_LANE)], axis=1)
+            exit_pts = np.stack(
+                [
+                    np.full(POINTS_PER_LANE, end[0]),
+                    np.linspace(end[1], side * EXIT_LENGTH_M, POINTS_PER_LANE),
+                    np.zeros(POINTS_PER_LANE),
+                ],
+                axis=1,
+            )
             exit_id = add(exit_pts, False, False)
             lclc.append((turn_id, exit_id))
         prev = straight_id
@@ -223,7 +236,11 @@ def frame_annotation(network: LaneNetwork, road_SE3_ego_cam: SE3, te_indices: li
         if lid is not None and lid in index:
             lcte[index[lid]][k] = 1
     centerlines = [
-        {"id": lane.lane_id, "points": np.asarray(pts, dtype=np.float64).round(4).tolist(), "is_intersection_or_connector": lane.is_connector}
+        {
+            "id": lane.lane_id,
+            "points": np.asarray(pts, dtype=np.float64).round(4).tolist(),
+            "is_intersection_or_connector": lane.is_connector,
+        }
         for lane, pts in chosen
     ]
     return {"lane_centerline": centerlines, "topology_lclc": lclc, "topology_lcte": lcte}

@@ -192,7 +192,11 @@ class _Canvas:
         uu, vv = np.meshgrid(cols, rows)
         uu, vv = uu.ravel(), vv.ravel()
         quad = np.array([[0.0, 0.0], [1.4, 0.0], [1.4, 1.7], [0.0, 1.7]])
-        pts = base + (uu[:, None, None] + quad[None, :, :1]) * along + (vv[:, None, None] + quad[None, :, 1:]) * np.array([0.0, 0.0, 1.0])
+        pts = (
+            base
+            + (uu[:, None, None] + quad[None, :, :1]) * along
+            + (vv[:, None, None] + quad[None, :, 1:]) * np.array([0.0, 0.0, 1.0])
+        )
         pc = self.to_cam(pts.reshape(-1, 3))
         uv, _ = self.camera.project_cam(pc)
         s = (uv * SS + (SS - 1) / 2).reshape(-1, 4, 2)
@@ -278,7 +282,9 @@ def _clip_near(p: np.ndarray) -> np.ndarray | None:
     return np.array(out) if len(out) >= 3 else None
 
 
-def render_frame(scene: SceneWorld, camera: PinholeCamera, world_SE3_cam: SE3, rng: np.random.Generator, noise_std: float = 2.0) -> Image.Image:
+def render_frame(
+    scene: SceneWorld, camera: PinholeCamera, world_SE3_cam: SE3, rng: np.random.Generator, noise_std: float = 2.0
+) -> Image.Image:
     """The CAM_FRONT image (RGB, camera.width_px x camera.height_px) seen from ``world_SE3_cam``."""
     cv = _Canvas(scene, camera, world_SE3_cam)
     cv.ground()
@@ -288,7 +294,9 @@ def render_frame(scene: SceneWorld, camera: PinholeCamera, world_SE3_cam: SE3, r
     hi = np.array([g.aabb_road_m[1] for g in scene.groups]).reshape(-1, 3)
     for gi in painter_order(lo, hi, cam_road):
         g = scene.groups[gi]
-        corners = np.array([[x, y, z] for x in (lo[gi, 0], hi[gi, 0]) for y in (lo[gi, 1], hi[gi, 1]) for z in (lo[gi, 2], hi[gi, 2])])
+        corners = np.array(
+            [[x, y, z] for x in (lo[gi, 0], hi[gi, 0]) for y in (lo[gi, 1], hi[gi, 1]) for z in (lo[gi, 2], hi[gi, 2])]
+        )
         if np.all(cv.to_cam(scene.world_SE3_road.transform_points(corners))[:, 2] < Z_NEAR_M):
             continue
         for pid in g.prim_ids:

@@ -62,8 +62,6 @@ def lidar_ray_dirs_lidar(azimuth_offset_rad: float = 0.0) -> tuple[np.ndarray, n
     """
     el = np.radians(LIDAR_ELEVATIONS_DEG)[:, None]
     az = azimuth_offset_rad + 2.0 * np.pi * np.arange(LIDAR_AZIMUTH_STEPS)[None, :] / LIDAR_AZIMUTH_STEPS
-    dirs = np.stack(
-        [np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el) * np.ones_like(az)], axis=-1
-    ).reshape(-1, 3)
+    dirs = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el) * np.ones_like(az)], axis=-1).reshape(-1, 3)
     ring = np.repeat(np.arange(len(LIDAR_ELEVATIONS_DEG)), LIDAR_AZIMUTH_STEPS)
     return dirs, ring

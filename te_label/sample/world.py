@@ -54,8 +54,18 @@ LAMP_OFFSETS_FRAC = (0.3, 0.0, -0.3)  # lamp centres (red, yellow, green) / hous
 
 # LiDAR reflectivity (intensity 0..255) per primitive kind.
 INTENSITY = {
-    "ground": 6.0, "sidewalk": 18.0, "marking": 70.0, "building": 35.0, "pole": 45.0, "arm": 45.0,
-    "housing": 12.0, "sign": 200.0, "sign_back": 30.0, "trunk": 14.0, "canopy": 9.0, "van": 55.0,
+    "ground": 6.0,
+    "sidewalk": 18.0,
+    "marking": 70.0,
+    "building": 35.0,
+    "pole": 45.0,
+    "arm": 45.0,
+    "housing": 12.0,
+    "sign": 200.0,
+    "sign_back": 30.0,
+    "trunk": 14.0,
+    "canopy": 9.0,
+    "van": 55.0,
 }
 
 
@@ -254,10 +264,15 @@ class _Builder:
             pid = len(self.prims)
             self.prims.append(
                 Primitive(
-                    prim_id=pid, shape=p.shape, kind=p.kind,
+                    prim_id=pid,
+                    shape=p.shape,
+                    kind=p.kind,
                     center_world_m=self.world_SE3_road.transform_points(p.center_road_m),
-                    world_R_prim=rot @ p.road_R_prim, half_size_m=np.asarray(p.half_size_m, dtype=np.float64),
-                    color_rgb=p.color_rgb, group=gid, te_index=p.te_index,
+                    world_R_prim=rot @ p.road_R_prim,
+                    half_size_m=np.asarray(p.half_size_m, dtype=np.float64),
+                    color_rgb=p.color_rgb,
+                    group=gid,
+                    te_index=p.te_index,
                 )
             )
             ids.append(pid)
@@ -330,8 +345,18 @@ def _te_parts(rng: np.random.Generator, class_id: int, cam_x: np.ndarray, x_cap:
         pole = _box("pole", [c[0] - 0.035, c[1] - 0.035, 0.0], [c[0] + 0.035, c[1] + 0.035, z], metal)
         parts = [pole, disc]
         face_part = disc
-    return dict(parts=parts, face_part=face_part, face_center=face_center, normal=normal, right=right, up=up,
-                width=w, height=h, mount=mount, reference_frame=j)
+    return dict(
+        parts=parts,
+        face_part=face_part,
+        face_center=face_center,
+        normal=normal,
+        right=right,
+        up=up,
+        width=w,
+        height=h,
+        mount=mount,
+        reference_frame=j,
+    )
 
 
 def _segment_blocked(parts: list[_Part], starts: np.ndarray, ends: np.ndarray) -> bool:
@@ -380,10 +405,15 @@ def build_scene(
     the last frame's camera, so that frame shows no TE.
     """
     motion = EgoMotion(
-        start_us=start_us, speed_mps=rng.uniform(8.0, 12.0), sway_amp_m=rng.uniform(0.05, 0.25),
-        sway_rad_s=rng.uniform(0.3, 0.8), sway_phase_rad=rng.uniform(0, 2 * np.pi),
-        pitch_amp_rad=rng.uniform(0.001, 0.006), roll_amp_rad=rng.uniform(0.001, 0.004),
-        attitude_rad_s=rng.uniform(0.5, 1.5), attitude_phase_rad=rng.uniform(0, 2 * np.pi),
+        start_us=start_us,
+        speed_mps=rng.uniform(8.0, 12.0),
+        sway_amp_m=rng.uniform(0.05, 0.25),
+        sway_rad_s=rng.uniform(0.3, 0.8),
+        sway_phase_rad=rng.uniform(0, 2 * np.pi),
+        pitch_amp_rad=rng.uniform(0.001, 0.006),
+        roll_amp_rad=rng.uniform(0.001, 0.004),
+        attitude_rad_s=rng.uniform(0.5, 1.5),
+        attitude_phase_rad=rng.uniform(0, 2 * np.pi),
     )
     heading = rng.uniform(-np.pi, np.pi)
     offset = np.array([rng.uniform(300.0, 1700.0), rng.uniform(300.0, 1700.0), 0.0])
@@ -417,11 +447,18 @@ def build_scene(
     for te_index, (class_id, gid, prim_id, te) in enumerate(te_info):
         tes.append(
             TrafficElementSpec(
-                element_id=element_id_base + te_index, class_id=class_id, prim_id=prim_id, group=gid,
+                element_id=element_id_base + te_index,
+                class_id=class_id,
+                prim_id=prim_id,
+                group=gid,
                 face_center_world_m=world_SE3_road.transform_points(te["face_center"]),
-                normal_world=world_SE3_road.rotation @ te["normal"], right_world=world_SE3_road.rotation @ te["right"],
-                up_world=world_SE3_road.rotation @ te["up"], width_m=float(te["width"]), height_m=float(te["height"]),
-                mount=te["mount"], reference_frame=te["reference_frame"],
+                normal_world=world_SE3_road.rotation @ te["normal"],
+                right_world=world_SE3_road.rotation @ te["right"],
+                up_world=world_SE3_road.rotation @ te["up"],
+                width_m=float(te["width"]),
+                height_m=float(te["height"]),
+                mount=te["mount"],
+                reference_frame=te["reference_frame"],
             )
         )
     te_centers_road = np.array([t[3]["face_center"] for t in te_info]).reshape(-1, 3)
@@ -448,15 +485,27 @@ def build_scene(
             continue
         hit = p + ray * rng.uniform(b_lo, b_hi)
         side = float(np.sign(p[1]))
-        parts = building_parts(side, abs(hit[1]), hit[0] - rng.uniform(4.0, 12.0), hit[0] + rng.uniform(4.0, 12.0),
-                               rng.uniform(8.0, 15.0), rng.uniform(max(8.0, hit[2] + 3.0), max(25.0, hit[2] + 5.0)))
+        parts = building_parts(
+            side,
+            abs(hit[1]),
+            hit[0] - rng.uniform(4.0, 12.0),
+            hit[0] + rng.uniform(4.0, 12.0),
+            rng.uniform(8.0, 15.0),
+            rng.uniform(max(8.0, hit[2] + 3.0), max(25.0, hit[2] + 5.0)),
+        )
         if b.fits(_aabb_union(parts), clearance_m=1.0):
             b.add_group("building", parts)
     for _ in range(int(rng.integers(2, 6))):
         side = float(rng.choice([-1.0, 1.0]))
         x0 = rng.uniform(cam_x[0] - 10.0, cam_x[-1] + 140.0)
-        parts = building_parts(side, rng.uniform(BUILDING_MIN_LATERAL_M, 14.0), x0, x0 + rng.uniform(10.0, 30.0),
-                               rng.uniform(8.0, 15.0), rng.uniform(7.0, 28.0))
+        parts = building_parts(
+            side,
+            rng.uniform(BUILDING_MIN_LATERAL_M, 14.0),
+            x0,
+            x0 + rng.uniform(10.0, 30.0),
+            rng.uniform(8.0, 15.0),
+            rng.uniform(7.0, 28.0),
+        )
         if b.fits(_aabb_union(parts), clearance_m=1.0):
             b.add_group("building", parts)
 
@@ -492,7 +541,11 @@ def build_scene(
                 break
 
     world = SceneWorld(
-        scene_index=scene_index, world_SE3_road=world_SE3_road, motion=motion, prims=tuple(b.prims),
-        groups=tuple(b.groups), tes=tuple(tes),
+        scene_index=scene_index,
+        world_SE3_road=world_SE3_road,
+        motion=motion,
+        prims=tuple(b.prims),
+        groups=tuple(b.groups),
+        tes=tuple(tes),
     )
     return world, unplaced

@@ -118,46 +118,102 @@ def write_nuscenes_tables(root: Path, scenes: Sequence[SceneOut], frames: Sequen
     for s_idx, sc in enumerate(scenes):
         fs = by_scene.get(s_idx, [])
         scene_rows.append(
-            {"token": sc.token, "log_token": sc.log_token, "nbr_samples": len(fs),
-             "first_sample_token": fs[0].sample_token, "last_sample_token": fs[-1].sample_token,
-             "name": sc.name, "description": "te_label synthetic sample scene (straight road, lights and signs)"}
+            {
+                "token": sc.token,
+                "log_token": sc.log_token,
+                "nbr_samples": len(fs),
+                "first_sample_token": fs[0].sample_token,
+                "last_sample_token": fs[-1].sample_token,
+                "name": sc.name,
+                "description": "te_label synthetic sample scene (straight road, lights and signs)",
+            }
         )
         log_rows.append(
-            {"token": sc.log_token, "logfile": sc.logfile, "vehicle": "n015", "date_captured": sc.date_captured,
-             "location": "singapore-onenorth"}
+            {
+                "token": sc.log_token,
+                "logfile": sc.logfile,
+                "vehicle": "n015",
+                "date_captured": sc.date_captured,
+                "location": "singapore-onenorth",
+            }
         )
         for cal in (sc.calib_lidar, sc.calib_cam):
             calib_rows.append(
-                {"token": cal.token, "sensor_token": cal.sensor_token, "translation": _floats(cal.ego_SE3_sensor.translation),
-                 "rotation": _floats(cal.ego_SE3_sensor.quat_wxyz()), "camera_intrinsic": cal.camera_intrinsic}
+                {
+                    "token": cal.token,
+                    "sensor_token": cal.sensor_token,
+                    "translation": _floats(cal.ego_SE3_sensor.translation),
+                    "rotation": _floats(cal.ego_SE3_sensor.quat_wxyz()),
+                    "camera_intrinsic": cal.camera_intrinsic,
+                }
             )
         for i, f in enumerate(fs):
             sample_rows.append(
-                {"token": f.sample_token, "timestamp": f.t_lidar_us,
-                 "prev": fs[i - 1].sample_token if i > 0 else "", "next": fs[i + 1].sample_token if i + 1 < len(fs) else "",
-                 "scene_token": sc.token}
+                {
+                    "token": f.sample_token,
+                    "timestamp": f.t_lidar_us,
+                    "prev": fs[i - 1].sample_token if i > 0 else "",
+                    "next": fs[i + 1].sample_token if i + 1 < len(fs) else "",
+                    "scene_token": sc.token,
+                }
             )
             sd_rows.append(
-                {"token": f.lidar_sd_token, "sample_token": f.sample_token, "ego_pose_token": f.lidar_pose_token,
-                 "calibrated_sensor_token": sc.calib_lidar.token, "timestamp": f.t_lidar_us, "fileformat": "pcd",
-                 "is_key_frame": True, "height": 0, "width": 0, "filename": f.lidar_filename, "prev": "", "next": ""}
+                {
+                    "token": f.lidar_sd_token,
+                    "sample_token": f.sample_token,
+                    "ego_pose_token": f.lidar_pose_token,
+                    "calibrated_sensor_token": sc.calib_lidar.token,
+                    "timestamp": f.t_lidar_us,
+                    "fileformat": "pcd",
+                    "is_key_frame": True,
+                    "height": 0,
+                    "width": 0,
+                    "filename": f.lidar_filename,
+                    "prev": "",
+                    "next": "",
+                }
             )
             sd_rows.append(
-                {"token": f.cam_sd_token, "sample_token": f.sample_token, "ego_pose_token": f.cam_pose_token,
-                 "calibrated_sensor_token": sc.calib_cam.token, "timestamp": f.t_cam_us, "fileformat": "jpg",
-                 "is_key_frame": True, "height": IMAGE_HEIGHT_PX, "width": IMAGE_WIDTH_PX, "filename": f.cam_filename,
-                 "prev": "", "next": ""}
+                {
+                    "token": f.cam_sd_token,
+                    "sample_token": f.sample_token,
+                    "ego_pose_token": f.cam_pose_token,
+                    "calibrated_sensor_token": sc.calib_cam.token,
+                    "timestamp": f.t_cam_us,
+                    "fileformat": "jpg",
+                    "is_key_frame": True,
+                    "height": IMAGE_HEIGHT_PX,
+                    "width": IMAGE_WIDTH_PX,
+                    "filename": f.cam_filename,
+                    "prev": "",
+                    "next": "",
+                }
             )
-            for tok, t_us, pose in ((f.lidar_pose_token, f.t_lidar_us, f.world_SE3_ego_lidar), (f.cam_pose_token, f.t_cam_us, f.world_SE3_ego_cam)):
-                pose_rows.append({"token": tok, "timestamp": t_us, "rotation": _floats(pose.quat_wxyz()), "translation": _floats(pose.translation)})
+            for tok, t_us, pose in (
+                (f.lidar_pose_token, f.t_lidar_us, f.world_SE3_ego_lidar),
+                (f.cam_pose_token, f.t_cam_us, f.world_SE3_ego_cam),
+            ):
+                pose_rows.append(
+                    {
+                        "token": tok,
+                        "timestamp": t_us,
+                        "rotation": _floats(pose.quat_wxyz()),
+                        "translation": _floats(pose.translation),
+                    }
+                )
 
     sensor_rows = [
         {"token": sensors[LIDAR_NAME], "channel": LIDAR_NAME, "modality": "lidar"},
         {"token": sensors[CAM_NAME], "channel": CAM_NAME, "modality": "camera"},
     ]
     tables = {
-        "scene": scene_rows, "sample": sample_rows, "sample_data": sd_rows, "calibrated_sensor": calib_rows,
-        "ego_pose": pose_rows, "sensor": sensor_rows, "log": log_rows,
+        "scene": scene_rows,
+        "sample": sample_rows,
+        "sample_data": sd_rows,
+        "calibrated_sensor": calib_rows,
+        "ego_pose": pose_rows,
+        "sensor": sensor_rows,
+        "log": log_rows,
     }
     for name in EMPTY_TABLES:
         tables[name] = []
@@ -172,8 +228,12 @@ def openlanev2_info(scene: SceneOut, frame: FrameOut) -> dict:
     seg = scene.segment_id
     lanes = frame.lane_annotation or {"lane_centerline": [], "topology_lclc": [], "topology_lcte": []}
     tes = [
-        {"id": str(i), "category": te_class(t.class_id).category, "attribute": t.class_id,
-         "points": [[t.box_px[0], t.box_px[1]], [t.box_px[2], t.box_px[3]]]}
+        {
+            "id": str(i),
+            "category": te_class(t.class_id).category,
+            "attribute": t.class_id,
+            "points": [[t.box_px[0], t.box_px[1]], [t.box_px[2], t.box_px[3]]],
+        }
         for i, t in enumerate(frame.truths)
     ]
     return {
@@ -188,10 +248,15 @@ def openlanev2_info(scene: SceneOut, frame: FrameOut) -> dict:
                 "intrinsic": {"K": _floats(CAM_FRONT_K), "distortion": [0.0, 0.0, 0.0]},
             }
         },
-        "pose": {"rotation": _floats(frame.world_SE3_ego_cam.rotation), "translation": _floats(frame.world_SE3_ego_cam.translation)},
+        "pose": {
+            "rotation": _floats(frame.world_SE3_ego_cam.rotation),
+            "translation": _floats(frame.world_SE3_ego_cam.translation),
+        },
         "annotation": {
-            "lane_centerline": lanes["lane_centerline"], "traffic_element": tes,
-            "topology_lclc": lanes["topology_lclc"], "topology_lcte": lanes["topology_lcte"],
+            "lane_centerline": lanes["lane_centerline"],
+            "traffic_element": tes,
+            "topology_lclc": lanes["topology_lclc"],
+            "topology_lcte": lanes["topology_lcte"],
         },
     }
 

@@ -57,7 +57,9 @@ def _front_camera(info: dict, camera: Optional[str], path: Path) -> str:
     for cam in FRONT_CAMERAS:
         if cam in sensors:
             return cam
-    raise DatasetError(f"OpenLane-V2 info file {path}: no front camera among {list(FRONT_CAMERAS)} in 'sensor' (has {sorted(sensors)})")
+    raise DatasetError(
+        f"OpenLane-V2 info file {path}: no front camera among {list(FRONT_CAMERAS)} in 'sensor' (has {sorted(sensors)})"
+    )
 
 
 def _olv2_image(root: Path, info_path: Path, info: dict, camera: str) -> Path:
@@ -92,12 +94,16 @@ def from_openlanev2(root: str | Path, camera: Optional[str] = None) -> list[Labe
                 (x1, y1), (x2, y2) = te["points"]
                 cls = te_class(te["attribute"]).class_id
             except Exception as exc:  # noqa: BLE001 - any malformed element is named
-                raise DatasetError(f"OpenLane-V2 info file {path}: traffic_element {i} (id {te.get('id')!r}) is malformed: {exc}") from None
+                raise DatasetError(
+                    f"OpenLane-V2 info file {path}: traffic_element {i} (id {te.get('id')!r}) is malformed: {exc}"
+                ) from None
             boxes.append((cls, float(min(x1, x2)), float(min(y1, y2)), float(max(x1, x2)), float(max(y1, y2))))
         rel = path.relative_to(root).parts
         segment = str(info.get("segment_id") or path.parent.parent.name)
         split = rel[0] if len(rel) >= 4 else None
-        out.append(LabelledImage(f"{segment}_{path.stem}", _olv2_image(root, path, info, cam), segment, tuple(boxes), split, str(path)))
+        out.append(
+            LabelledImage(f"{segment}_{path.stem}", _olv2_image(root, path, info, cam), segment, tuple(boxes), split, str(path))
+        )
     if not out:
         raise DatasetError(f"no OpenLane-V2 info files (<split>/<segment>/info/<timestamp>.json) under {root}")
     return out
@@ -124,7 +130,11 @@ def from_sample(sample_dir: str | Path, camera: str = "CAM_FRONT") -> list[Label
     out = []
     for key in adapter.frame_keys():
         view = adapter.load_frame(key).camera(camera)
-        out.append(LabelledImage(key.frame_token, view.image_path, key.scene_token, tuple(by_frame.get(key.frame_token, ())), None, str(truth_path)))
+        out.append(
+            LabelledImage(
+                key.frame_token, view.image_path, key.scene_token, tuple(by_frame.get(key.frame_token, ())), None, str(truth_path)
+            )
+        )
     return out
 
 
@@ -135,7 +145,9 @@ def split_items(items: Sequence[LabelledImage], val_fraction: float) -> tuple[li
     groups = sorted({it.group for it in items})
     if val_fraction <= 0 or len(groups) < 2:
         if val_fraction > 0:
-            raise ConfigError(f"a held-out split needs at least two segments/scenes; the source has {len(groups)} (use --val-fraction 0)")
+            raise ConfigError(
+                f"a held-out split needs at least two segments/scenes; the source has {len(groups)} (use --val-fraction 0)"
+            )
         return list(items), []
     n_val = min(len(groups) - 1, max(1, round(val_fraction * len(groups))))
     val_groups = set(groups[-n_val:])
@@ -259,6 +271,7 @@ def _crops(item: LabelledImage, size: int, rng: random.Random, backgrounds: int,
         if any(wx + m <= x1 and x2 + m <= wx + sw and wy + m <= y1 and y2 + m <= wy + sh for wx, wy in windows):
             continue  # already well inside an earlier window
         windows.append((place(x1, x2, sw, width, m), place(y1, y2, sh, height, m)))
+
     def touches_te(wx: int, wy: int) -> bool:
         return any(x1 < wx + sw and wx < x2 and y1 < wy + sh and wy < y2 for _, x1, y1, x2, y2 in item.boxes)
 
@@ -379,7 +392,9 @@ def build_yolo_dataset(
         "val_images": len(base_val),
         "instances_before": {TE_CLASSES[c].name: inst_before[c] for c in range(NUM_CLASSES)},
         "instances_after": {TE_CLASSES[c].name: inst_after[c] for c in range(NUM_CLASSES)},
-        "val_instances": {TE_CLASSES[c].name: sum(1 for it in base_val for b in it.boxes if b[0] == c) for c in range(NUM_CLASSES)},
+        "val_instances": {
+            TE_CLASSES[c].name: sum(1 for it in base_val for b in it.boxes if b[0] == c) for c in range(NUM_CLASSES)
+        },
     }
     val_rel = "images/val" if base_val else "images/train"
     ds.data_yaml.write_text(

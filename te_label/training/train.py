@@ -29,6 +29,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Optional
 
+from te_label.foundation.errors import ConfigError
+from te_label.foundation.records.classes import TE_CLASSES
 from te_label.training.dataset import (
     LabelledImage,
     RepeatConfig,
@@ -39,8 +41,6 @@ from te_label.training.dataset import (
     split_items,
     write_label,
 )
-from te_label.foundation.errors import ConfigError
-from te_label.foundation.records.classes import TE_CLASSES
 
 # Ultralytics arguments for a few CPU epochs on a small dataset (tests, demo): an optimiser step
 # per batch (nbs = batch), no warm-up (Ultralytics' lasts >= 100 steps), AdamW at a rate
@@ -51,8 +51,23 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 RECIPE_FIXED = {"hsv_h": 0.0, "hsv_s": 0.0, "hsv_v": 0.0, "fliplr": 0.0, "flipud": 0.0}
 # options te-label sets itself (through its own flags), so --set may not name them
-_OWN = {"data", "model", "epochs", "imgsz", "batch", "device", "workers", "mosaic", "mixup", "cls", "project", "name",
-        "exist_ok", "seed", "resume"}
+_OWN = {
+    "data",
+    "model",
+    "epochs",
+    "imgsz",
+    "batch",
+    "device",
+    "workers",
+    "mosaic",
+    "mixup",
+    "cls",
+    "project",
+    "name",
+    "exist_ok",
+    "seed",
+    "resume",
+}
 
 
 @dataclass(frozen=True)
@@ -93,8 +108,10 @@ class TrainSettings:
             raise ConfigError(f"pseudo_conf must lie in (0, 1), got {self.pseudo_conf}")
         bad = sorted(set(self.overrides) & (set(RECIPE_FIXED) | _OWN))
         if bad:
-            raise ConfigError(f"--set cannot change {bad}: the recipe fixes {sorted(RECIPE_FIXED)} "
-                              f"and te-label's own options set {sorted(_OWN & set(bad)) or 'the rest'}")
+            raise ConfigError(
+                f"--set cannot change {bad}: the recipe fixes {sorted(RECIPE_FIXED)} "
+                f"and te-label's own options set {sorted(_OWN & set(bad)) or 'the rest'}"
+            )
         return self
 
 
@@ -113,10 +130,23 @@ def parse_overrides(pairs: list[str]) -> dict[str, Any]:
 
 def _train_args(s: TrainSettings, data_yaml: Path, project: Path, name: str, epochs: int) -> dict[str, Any]:
     args = {
-        "data": str(data_yaml), "epochs": epochs, "imgsz": s.imgsz, "batch": s.batch, "device": s.device,
-        "workers": s.workers, "mosaic": s.mosaic, "mixup": s.mixup, "cls": s.cls, **RECIPE_FIXED,
-        "close_mosaic": min(10, epochs // 5), "project": str(project), "name": name, "exist_ok": True, "seed": s.seed,
-        "plots": False, "verbose": False,
+        "data": str(data_yaml),
+        "epochs": epochs,
+        "imgsz": s.imgsz,
+        "batch": s.batch,
+        "device": s.device,
+        "workers": s.workers,
+        "mosaic": s.mosaic,
+        "mixup": s.mixup,
+        "cls": s.cls,
+        **RECIPE_FIXED,
+        "close_mosaic": min(10, epochs // 5),
+        "project": str(project),
+        "name": name,
+        "exist_ok": True,
+        "seed": s.seed,
+        "plots": False,
+        "verbose": False,
     }
     if s.preset:
         args.update(PRESETS[s.preset])
@@ -203,10 +233,16 @@ def model_card(report: dict, image_width_px: Optional[int], name: str) -> dict:
 
     st = report["settings"]
     return {
-        CARD_KEY: 1, "name": name, "detect_imgsz": detect_imgsz(st["imgsz"], st["crop"], image_width_px),
-        "train_image_width_px": image_width_px, "te_scale": round(st["imgsz"] / st["crop"], 4) if st["crop"] else None,
-        "trained_on": report["source"], "model": st["model"], "epochs": st["epochs"] + st["pseudo_epochs"],
-        "recipe": report["recipe"], "te_label_version": report["te_label_version"],
+        CARD_KEY: 1,
+        "name": name,
+        "detect_imgsz": detect_imgsz(st["imgsz"], st["crop"], image_width_px),
+        "train_image_width_px": image_width_px,
+        "te_scale": round(st["imgsz"] / st["crop"], 4) if st["crop"] else None,
+        "trained_on": report["source"],
+        "model": st["model"],
+        "epochs": st["epochs"] + st["pseudo_epochs"],
+        "recipe": report["recipe"],
+        "te_label_version": report["te_label_version"],
         "ultralytics_version": report["ultralytics_version"],
     }
 
@@ -237,15 +273,20 @@ def train_detector(
     t0 = time.perf_counter()
     out = Path(out_dir).expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
-    items: list[LabelledImage] = from_openlanev2(openlanev2, camera) if openlanev2 is not None else from_sample(sample, camera or "CAM_FRONT")
+    items: list[LabelledImage] = (
+        from_openlanev2(openlanev2, camera) if openlanev2 is not None else from_sample(sample, camera or "CAM_FRONT")
+    )
     train, val = split_items(items, s.val_fraction)
     log(f"annotations: {len(items)} image(s), {sum(len(i.boxes) for i in items)} TE(s); train {len(train)}, held out {len(val)}")
-    ds = build_yolo_dataset(train, val, out / "dataset", crop=s.crop, repeat=s.repeat, seed=s.seed,
-                            background_crops=s.background_crops, log=log)
+    ds = build_yolo_dataset(
+        train, val, out / "dataset", crop=s.crop, repeat=s.repeat, seed=s.seed, background_crops=s.background_crops, log=log
+    )
     factors = {TE_CLASSES[c].name: round(f, 4) for c, f in ds.class_factors.items()}
     log("repeat factors (class-balanced resampling): " + ", ".join(f"{k} {v:g}" for k, v in factors.items()))
     log(f"training images: {ds.counts['train_images_before']} -> {ds.counts['train_images_after']} after resampling")
-    (out / "repeat_factors.json").write_text(json.dumps({"factors": factors, "settings": asdict(s.repeat), **ds.counts}, indent=2) + "\n")
+    (out / "repeat_factors.json").write_text(
+        json.dumps({"factors": factors, "settings": asdict(s.repeat), **ds.counts}, indent=2) + "\n"
+    )
 
     ultralytics_module()
     ref = resolve_model(s.model)
@@ -274,17 +315,32 @@ def train_detector(
         log(f"training round 2 (with pseudo-labels): {s.pseudo_epochs} epoch(s)")
         model.train(**args2)
         final = _weights_of(out / "runs" / "round2")
-        rounds.append({"name": "round2", "epochs": s.pseudo_epochs, "weights": str(final), "metrics": _metrics(model), "args": args2})
+        rounds.append(
+            {"name": "round2", "epochs": s.pseudo_epochs, "weights": str(final), "metrics": _metrics(model), "args": args2}
+        )
     weights = out / "model.pt"
     shutil.copyfile(final, weights)
     import ultralytics
 
     report = {
-        "te_label_version": __version__, "ultralytics_version": ultralytics.__version__,
-        "source": {"openlanev2": str(openlanev2) if openlanev2 else None, "sample": str(sample) if sample else None, "camera": camera},
-        "model": s.model, "init": init, "weights": str(weights),
-        "recipe": {"mosaic": s.mosaic, "mixup": s.mixup, **RECIPE_FIXED, "cls": s.cls, "class_balanced_resampling": s.repeat.enabled,
-                   "pseudo_label_round": s.pseudo_epochs > 0},
+        "te_label_version": __version__,
+        "ultralytics_version": ultralytics.__version__,
+        "source": {
+            "openlanev2": str(openlanev2) if openlanev2 else None,
+            "sample": str(sample) if sample else None,
+            "camera": camera,
+        },
+        "model": s.model,
+        "init": init,
+        "weights": str(weights),
+        "recipe": {
+            "mosaic": s.mosaic,
+            "mixup": s.mixup,
+            **RECIPE_FIXED,
+            "cls": s.cls,
+            "class_balanced_resampling": s.repeat.enabled,
+            "pseudo_label_round": s.pseudo_epochs > 0,
+        },
         "settings": {**asdict(s), "repeat": asdict(s.repeat)},
         "dataset": {"root": str(ds.root), "data_yaml": str(ds.data_yaml), "crop": s.crop, "skipped": ds.skipped, **ds.counts},
         "repeat_factors": factors,
@@ -295,5 +351,7 @@ def train_detector(
     (out / "train_report.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
     card = model_card(report, image_width(train[0].image_path) if train else None, name=out.name)
     card_path(weights).write_text(json.dumps(card, indent=2) + "\n")
-    log(f"weights: {weights}; card: {card_path(weights)} (detect at imgsz {card['detect_imgsz']}); report: {out / 'train_report.json'}")
+    log(
+        f"weights: {weights}; card: {card_path(weights)} (detect at imgsz {card['detect_imgsz']}); report: {out / 'train_report.json'}"
+    )
     return report

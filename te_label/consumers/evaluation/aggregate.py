@@ -20,8 +20,8 @@ from typing import Optional
 import numpy as np
 import pyarrow.parquet as pq
 
-from te_label.runs.aggregate.records import AGGREGATE_DIR
 from te_label.foundation.errors import OutputError
+from te_label.runs.aggregate.records import AGGREGATE_DIR
 
 RANGE_BINS_M = ((0.0, 15.0), (15.0, 30.0), (30.0, 60.0), (60.0, float("inf")))
 
@@ -33,8 +33,13 @@ def _bin_name(lo: float, hi: float) -> str:
 def _stats(single: list[float], agg: list[float]) -> dict:
     if not single:
         return {"n": 0, "single_median_m": None, "aggregated_median_m": None, "single_p90_m": None, "aggregated_p90_m": None}
-    return {"n": len(single), "single_median_m": float(np.median(single)), "aggregated_median_m": float(np.median(agg)),
-            "single_p90_m": float(np.percentile(single, 90)), "aggregated_p90_m": float(np.percentile(agg, 90))}
+    return {
+        "n": len(single),
+        "single_median_m": float(np.median(single)),
+        "aggregated_median_m": float(np.median(agg)),
+        "single_p90_m": float(np.percentile(single, 90)),
+        "aggregated_p90_m": float(np.percentile(agg, 90)),
+    }
 
 
 def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
@@ -75,7 +80,8 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
     all_single = [e for s, _ in bins.values() for e in s]
     all_agg = [e for _, a in bins.values() for e in a]
     report = {
-        "matched": n_obs, "unmatched_aggregate_elements": unmatched,
+        "matched": n_obs,
+        "unmatched_aggregate_elements": unmatched,
         "overall": _stats(all_single, all_agg),
         "by_range": {k: _stats(*v) for k, v in bins.items()},
         "by_method": {k: _stats(*v) for k, v in sorted(methods.items())},
@@ -110,12 +116,16 @@ def format_report(report: dict) -> str:
 
     lines = [f"{'group':<16}{'n':>6}{'single med':>12}{'agg med':>10}{'single p90':>12}{'agg p90':>10}"]
     for name, s in [("all", report["overall"]), *report["by_range"].items(), *report["by_method"].items()]:
-        lines.append(f"{name:<16}{s['n']:>6}{fmt(s['single_median_m']):>12}{fmt(s['aggregated_median_m']):>10}"
-                     f"{fmt(s['single_p90_m']):>12}{fmt(s['aggregated_p90_m']):>10}")
+        lines.append(
+            f"{name:<16}{s['n']:>6}{fmt(s['single_median_m']):>12}{fmt(s['aggregated_median_m']):>10}"
+            f"{fmt(s['single_p90_m']):>12}{fmt(s['aggregated_p90_m']):>10}"
+        )
     if "identity" in report:
         i = report["identity"]
-        lines.append(f"identity: {fmt(i['agreement'])} of {i['observations']} observations agree "
-                     f"({i['tracks']} tracks, {i['elements']} elements)")
+        lines.append(
+            f"identity: {fmt(i['agreement'])} of {i['observations']} observations agree "
+            f"({i['tracks']} tracks, {i['elements']} elements)"
+        )
     return "\n".join(lines)
 
 

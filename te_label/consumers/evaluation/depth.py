@@ -52,8 +52,12 @@ class DepthAccumulator:
     def pooled(self) -> dict:
         if not self.n:
             return {"n_points": 0}
-        return {"n_points": self.n, "abs_rel": self.abs_rel_sum / self.n, "rmse_log": float(np.sqrt(self.sq_log_sum / self.n)),
-                "delta1": self.delta1_count / self.n}
+        return {
+            "n_points": self.n,
+            "abs_rel": self.abs_rel_sum / self.n,
+            "rmse_log": float(np.sqrt(self.sq_log_sum / self.n)),
+            "delta1": self.delta1_count / self.n,
+        }
 
     def mean_over_frames(self) -> dict:
         rows = [f for f in self.frames if f.get("n_points")]
@@ -94,11 +98,14 @@ def attribute_getter(name: str, dataset: str, dataroot: str | Path, version: Opt
         desc = scene_descriptions(dataroot, version)
         yes, no = DESCRIPTION_ATTRIBUTES[name]
         return lambda key: yes if name in desc.get(key.scene_token, "").lower() else no
-    raise ConfigError(f"unknown frame attribute {name!r} for --split-by; known: {sorted(key_fields | set(DESCRIPTION_ATTRIBUTES))}")
+    raise ConfigError(
+        f"unknown frame attribute {name!r} for --split-by; known: {sorted(key_fields | set(DESCRIPTION_ATTRIBUTES))}"
+    )
 
 
-def frame_depth_pairs(backend, frame, points_lidar: np.ndarray, min_depth_m: float, max_depth_m: float,
-                      allow_relative: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def frame_depth_pairs(
+    backend, frame, points_lidar: np.ndarray, min_depth_m: float, max_depth_m: float, allow_relative: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
     """(prediction, LiDAR) z-depths at the LiDAR pixels of every camera of a frame (valid pairs only)."""
     from te_label.stages.lift.project import project_to_camera
 
@@ -146,8 +153,10 @@ def evaluate_depth(
     if backend is None:
         backend = open_depth_backend(backend_name, **(backend_options or {}))
     if not hasattr(backend, "depth_maps"):
-        raise ConfigError(f"eval-depth needs a dense depth network; backend {backend_name!r} gives no depth map "
-                          "(use depth-anything, ultralytics-depth or unidepth)")
+        raise ConfigError(
+            f"eval-depth needs a dense depth network; backend {backend_name!r} gives no depth map "
+            "(use depth-anything, ultralytics-depth or unidepth)"
+        )
     getter = attribute_getter(split_by, dataset, dataroot, version) if split_by else None
     keys = adapter.frame_keys()
     if limit is not None:
@@ -199,7 +208,9 @@ def evaluate_depth(
     }
     if getter is not None:
         report["split_by"] = split_by
-        report["by_attribute"] = {k: {"overall": a.pooled(), "mean_over_frames": a.mean_over_frames()} for k, a in sorted(groups.items())}
+        report["by_attribute"] = {
+            k: {"overall": a.pooled(), "mean_over_frames": a.mean_over_frames()} for k, a in sorted(groups.items())
+        }
     return report
 
 
@@ -211,14 +222,18 @@ def _metric_row(name: str, s: dict, width: int) -> str:
 
 def format_depth_report(report: dict, per_frame: bool = False) -> str:
     width = 36
-    lines = [f"depth backend {report['backend']} ({report.get('model') or '-'}) against LiDAR, cameras {','.join(report['cameras'])}, "
-             f"z in ({report['depth_range_m'][0]:g}, {report['depth_range_m'][1]:g}] m, align {report['align']}: "
-             f"{report['frames_evaluated']} of {report['frames']} frame(s)",
-             f"{'group':<{width}}{'points':>9}{'AbsRel':>9}{'RMSE_log':>10}{'delta1':>8}"]
+    lines = [
+        f"depth backend {report['backend']} ({report.get('model') or '-'}) against LiDAR, cameras {','.join(report['cameras'])}, "
+        f"z in ({report['depth_range_m'][0]:g}, {report['depth_range_m'][1]:g}] m, align {report['align']}: "
+        f"{report['frames_evaluated']} of {report['frames']} frame(s)",
+        f"{'group':<{width}}{'points':>9}{'AbsRel':>9}{'RMSE_log':>10}{'delta1':>8}",
+    ]
     lines.append(_metric_row("all (pooled)", report["overall"], width))
     m = report["mean_over_frames"]
     if m.get("n_frames"):
-        lines.append(f"{'all (mean of ' + str(m['n_frames']) + ' frames)':<{width}}{'':>9}{m['abs_rel']:>9.3f}{m['rmse_log']:>10.3f}{m['delta1']:>8.3f}")
+        lines.append(
+            f"{'all (mean of ' + str(m['n_frames']) + ' frames)':<{width}}{'':>9}{m['abs_rel']:>9.3f}{m['rmse_log']:>10.3f}{m['delta1']:>8.3f}"
+        )
     for k, g in report.get("by_attribute", {}).items():
         lines.append(_metric_row(f"{report['split_by']}={k}", g["overall"], width))
     if per_frame:

@@ -63,8 +63,8 @@ def _is_null(v: object) -> bool:
 
 def read_boxes_file(path: str | Path) -> Boxes:
     """A boxes file (``te-label detect`` output, or any in that format) as boxes and the images it covers."""
-    from te_label.stages.detect.boxes_file import BOX_FIELDS, read_rows
     from te_label.foundation.records import te_class, te_class_by_name
+    from te_label.stages.detect.boxes_file import BOX_FIELDS, read_rows
 
     path = Path(path).expanduser().resolve()
     if not path.is_file():
@@ -105,14 +105,22 @@ def read_sample_truth(path: str | Path) -> Boxes:
     out = []
     for r in rows:
         image = (str(r["frame_token"]), str(r.get("camera") or "CAM_FRONT"))
-        out.append(Box(image, int(r["class_id"]), (float(r["x_min_px"]), float(r["y_min_px"]), float(r["x_max_px"]), float(r["y_max_px"]))))
+        out.append(
+            Box(
+                image,
+                int(r["class_id"]),
+                (float(r["x_min_px"]), float(r["y_min_px"]), float(r["x_max_px"]), float(r["y_max_px"])),
+            )
+        )
     return Boxes(out, None, set())
 
 
-def read_openlanev2_truth(root: str | Path, dataroot: str | Path, dataset: str = "nuscenes", version: Optional[str] = None) -> Boxes:
+def read_openlanev2_truth(
+    root: str | Path, dataroot: str | Path, dataset: str = "nuscenes", version: Optional[str] = None
+) -> Boxes:
+    from te_label.foundation.errors import FrameError
     from te_label.io.datasets import open_adapter
     from te_label.stages.detect.openlanev2 import OpenLaneV2Boxes
-    from te_label.foundation.errors import FrameError
 
     olv2 = OpenLaneV2Boxes(root)
     adapter = open_adapter(dataset, str(dataroot), version=version, cameras=olv2.cameras)
@@ -131,7 +139,9 @@ def read_openlanev2_truth(root: str | Path, dataroot: str | Path, dataset: str =
     return Boxes(out, images, set())
 
 
-def read_truth(path: str | Path, dataroot: Optional[str | Path] = None, dataset: str = "nuscenes", version: Optional[str] = None) -> Boxes:
+def read_truth(
+    path: str | Path, dataroot: Optional[str | Path] = None, dataset: str = "nuscenes", version: Optional[str] = None
+) -> Boxes:
     p = Path(path).expanduser()
     if p.is_dir():
         if dataroot is None:
@@ -299,15 +309,26 @@ def evaluate_boxes(truth: Sequence[Box], preds: Sequence[Box], images: Sequence[
         elif len(s):  # predictions of a class without ground truth: false positives for the pooled operating point
             pooled_scores.append(s)
             pooled_tp.append(np.zeros(len(s), dtype=bool))
-        per_class.append({
-            "class_id": c.class_id, "class_name": c.name, "gt": n_gt, "predictions": n_dt,
-            "mAP50": None if ap is None else float(ap[0]), "mAP50_95": None if ap is None else float(np.mean(ap)),
-            **op, "olv2_ap": _olv2_ap(olv2_frames),
-        })
-    op_all = _best_f1(np.concatenate(pooled_scores) if pooled_scores else np.zeros(0),
-                      np.concatenate(pooled_tp) if pooled_tp else np.zeros(0, dtype=bool), n_gt_all)
+        per_class.append(
+            {
+                "class_id": c.class_id,
+                "class_name": c.name,
+                "gt": n_gt,
+                "predictions": n_dt,
+                "mAP50": None if ap is None else float(ap[0]),
+                "mAP50_95": None if ap is None else float(np.mean(ap)),
+                **op,
+                "olv2_ap": _olv2_ap(olv2_frames),
+            }
+        )
+    op_all = _best_f1(
+        np.concatenate(pooled_scores) if pooled_scores else np.zeros(0),
+        np.concatenate(pooled_tp) if pooled_tp else np.zeros(0, dtype=bool),
+        n_gt_all,
+    )
     overall = {
-        "gt": n_gt_all, "predictions": int(sum(r["predictions"] for r in per_class)),
+        "gt": n_gt_all,
+        "predictions": int(sum(r["predictions"] for r in per_class)),
         "classes_with_gt": len(coco_rows),
         "mAP50": float(np.mean([a[0] for a in coco_rows])) if coco_rows else None,
         "mAP50_95": float(np.mean([np.mean(a) for a in coco_rows])) if coco_rows else None,
@@ -317,8 +338,14 @@ def evaluate_boxes(truth: Sequence[Box], preds: Sequence[Box], images: Sequence[
     return {"images": len(images), "overall": overall, "per_class": per_class}
 
 
-def evaluate(pred_path: str | Path, truth_path: str | Path, dataroot: Optional[str | Path] = None, dataset: str = "nuscenes",
-             version: Optional[str] = None, max_det: int = 100) -> dict:
+def evaluate(
+    pred_path: str | Path,
+    truth_path: str | Path,
+    dataroot: Optional[str | Path] = None,
+    dataset: str = "nuscenes",
+    version: Optional[str] = None,
+    max_det: int = 100,
+) -> dict:
     preds = read_boxes_file(pred_path)
     truth = read_truth(truth_path, dataroot, dataset, version)
     seen = preds.images or set()
@@ -329,16 +356,21 @@ def evaluate(pred_path: str | Path, truth_path: str | Path, dataroot: Optional[s
         images = seen & truth.images
         not_seen = truth.images - seen
     if not images:
-        raise DatasetError(f"no image of the predictions {pred_path} is annotated in the ground truth {truth_path} "
-                           "(different frames or cameras?)")
+        raise DatasetError(
+            f"no image of the predictions {pred_path} is annotated in the ground truth {truth_path} "
+            "(different frames or cameras?)"
+        )
     report = evaluate_boxes(truth.boxes, preds.boxes, sorted(images), max_det)
-    report.update({
-        "predictions_file": str(pred_path), "truth": str(truth_path),
-        "images_with_errors": len(preds.errors & images),
-        "annotated_images_not_in_predictions": len(not_seen),
-        "predicted_images_not_annotated": len(seen - images),
-        "max_det": max_det,
-    })
+    report.update(
+        {
+            "predictions_file": str(pred_path),
+            "truth": str(truth_path),
+            "images_with_errors": len(preds.errors & images),
+            "annotated_images_not_in_predictions": len(not_seen),
+            "predicted_images_not_annotated": len(seen - images),
+            "max_det": max_det,
+        }
+    )
     return report
 
 
@@ -349,14 +381,20 @@ def format_report(report: dict) -> str:
     head = f"{'class':<14}{'gt':>6}{'pred':>7}  {'mAP50':>6} {'50:95':>6} {'P':>6} {'R':>6} {'F1':>6} {'conf':>6} {'DET_t':>6}"
     lines = [f"{report['images']} image(s); {report.get('images_with_errors', 0)} with a detection error", head, "-" * len(head)]
     for r in report["per_class"]:
-        lines.append(f"{r['class_name']:<14}{r['gt']:>6}{r['predictions']:>7}  {f(r['mAP50'])} {f(r['mAP50_95'])} {f(r['precision'])} "
-                     f"{f(r['recall'])} {f(r['f1'])} {f(r['conf'])} {f(r['olv2_ap'])}")
+        lines.append(
+            f"{r['class_name']:<14}{r['gt']:>6}{r['predictions']:>7}  {f(r['mAP50'])} {f(r['mAP50_95'])} {f(r['precision'])} "
+            f"{f(r['recall'])} {f(r['f1'])} {f(r['conf'])} {f(r['olv2_ap'])}"
+        )
     o = report["overall"]
     lines.append("-" * len(head))
-    lines.append(f"{'all':<14}{o['gt']:>6}{o['predictions']:>7}  {f(o['mAP50'])} {f(o['mAP50_95'])} {f(o['precision'])} "
-                 f"{f(o['recall'])} {f(o['f1'])} {f(o['conf'])} {f(o['DET_t'])}")
-    lines.append("mAP: COCO (101-point, mean over classes with ground truth); P/R at the best-F1 threshold (IoU 0.5; "
-                 "overall: one threshold, classes pooled); DET_t: OpenLane-V2 (IoU distance < 0.75, 11-point, mean of 13 attributes)")
+    lines.append(
+        f"{'all':<14}{o['gt']:>6}{o['predictions']:>7}  {f(o['mAP50'])} {f(o['mAP50_95'])} {f(o['precision'])} "
+        f"{f(o['recall'])} {f(o['f1'])} {f(o['conf'])} {f(o['DET_t'])}"
+    )
+    lines.append(
+        "mAP: COCO (101-point, mean over classes with ground truth); P/R at the best-F1 threshold (IoU 0.5; "
+        "overall: one threshold, classes pooled); DET_t: OpenLane-V2 (IoU distance < 0.75, 11-point, mean of 13 attributes)"
+    )
     return "\n".join(lines)
 
 

@@ -17,11 +17,10 @@ a JSON report, and a PNG plot of the error against range per method (``plot_erro
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Mapping, Optional, Sequence
+from typing import Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -68,7 +67,9 @@ def read_truth(truth_path: str | Path, required: Sequence[str], optional: Sequen
     return pq.read_table(truth_file, columns=list(dict.fromkeys(cols))).to_pylist()
 
 
-def _rows_with_truth(shards: str | Path | Sequence[Path], truth: list[dict]) -> Iterator[tuple[dict, list[tuple[dict, Optional[dict]]]]]:
+def _rows_with_truth(
+    shards: str | Path | Sequence[Path], truth: list[dict]
+) -> Iterator[tuple[dict, list[tuple[dict, Optional[dict]]]]]:
     """Each frame labelled ok, with its lifted elements paired to their truth rows (None: no match).
 
     By te_id first; the rest by 2D box (see the module text) when the truth has boxes. One read per shard.
@@ -116,9 +117,16 @@ def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple
                 continue
             p, q = np.asarray(te["center_ego_m"]), np.asarray(t["center_ego_m"])
             matched.append(
-                Matched(row["frame_token"], te["te_id"], te["kind"], te["depth_source"], float(np.linalg.norm(p - q)),
-                        abs(te["depth_m"] - t["depth_m"]) / t["depth_m"], float(np.linalg.norm(q)),
-                        t.get("has_background_points"))
+                Matched(
+                    row["frame_token"],
+                    te["te_id"],
+                    te["kind"],
+                    te["depth_source"],
+                    float(np.linalg.norm(p - q)),
+                    abs(te["depth_m"] - t["depth_m"]) / t["depth_m"],
+                    float(np.linalg.norm(q)),
+                    t.get("has_background_points"),
+                )
             )
     n_truth = sum(1 for t in truth if t["frame_token"] in labelled_frames)
     return matched, n_truth, unmatched, unlifted
@@ -175,7 +183,9 @@ def report_of(matched: list[Matched], n_truth: int, unmatched: int, unlifted: in
         "unmatched_predictions": unmatched,
         "unlifted": unlifted,
         "overall": _stats(matched),
-        "by_depth_source": {s: _stats([m for m in matched if m.depth_source == s]) for s in sorted({m.depth_source for m in matched})},
+        "by_depth_source": {
+            s: _stats([m for m in matched if m.depth_source == s]) for s in sorted({m.depth_source for m in matched})
+        },
         "by_kind": {k: _stats([m for m in matched if m.kind == k]) for k in sorted({m.kind for m in matched})},
         "by_range": {},
     }
@@ -197,8 +207,10 @@ def evaluate(shards: str | Path | Sequence[Path], truth_path: str | Path) -> dic
 def _row(name: str, s: dict, width: int = 22) -> str:
     if not s.get("n"):
         return f"{name:<{width}}{0:>6}"
-    return (f"{name:<{width}}{s['n']:>6}{s['median_error_m']:>11.3f}{s['p90_error_m']:>9.3f}"
-            f"{100 * s['median_rel_depth_error']:>10.1f}%{100 * s['p90_rel_depth_error']:>10.1f}%")
+    return (
+        f"{name:<{width}}{s['n']:>6}{s['median_error_m']:>11.3f}{s['p90_error_m']:>9.3f}"
+        f"{100 * s['median_rel_depth_error']:>10.1f}%{100 * s['p90_rel_depth_error']:>10.1f}%"
+    )
 
 
 def format_report(report: dict) -> str:
@@ -213,6 +225,7 @@ def format_report(report: dict) -> str:
 
 
 # -- comparisons ---------------------------------------------------------------------------------
+
 
 def run_label(run_dir: Path) -> tuple[str, str]:
     """(fusion method, depth backend) of a run, from its first shard's metadata."""
@@ -233,8 +246,13 @@ def compare(runs: Mapping[str, str | Path], truth_path: str | Path) -> dict:
     for label, path in runs.items():
         matched, n_truth, unmatched, unlifted = _match(path, truth_path)
         method, backend = run_label(Path(path))
-        result["runs"][label] = {"path": str(path), "fusion": method, "depth_backend": backend,
-                                 "report": report_of(matched, n_truth, unmatched, unlifted), "_matched": matched}
+        result["runs"][label] = {
+            "path": str(path),
+            "fusion": method,
+            "depth_backend": backend,
+            "report": report_of(matched, n_truth, unmatched, unlifted),
+            "_matched": matched,
+        }
     return result
 
 
@@ -249,14 +267,18 @@ def labelled_runs(run_dirs: Sequence[str | Path]) -> dict[str, Path]:
 
 
 def comparison_json(result: dict) -> dict:
-    return {"truth": result["truth"], "runs": {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")}
-                                               for k, v in result["runs"].items()}}
+    return {
+        "truth": result["truth"],
+        "runs": {k: {kk: vv for kk, vv in v.items() if not kk.startswith("_")} for k, v in result["runs"].items()},
+    }
 
 
 def format_comparison(result: dict) -> str:
     bins = [range_bin_name(lo, hi) for lo, hi in RANGE_BINS_M]
     width = max([len("method")] + [len(k) for k in result["runs"]]) + 2
-    head = f"{'method':<{width}}{'n':>5}{'lidar':>7}{'median m':>10}{'p90 m':>8}{'med rel z':>11}" + "".join(f"{'med ' + b:>13}" for b in bins)
+    head = f"{'method':<{width}}{'n':>5}{'lidar':>7}{'median m':>10}{'p90 m':>8}{'med rel z':>11}" + "".join(
+        f"{'med ' + b:>13}" for b in bins
+    )
     has_bg = any("by_background_points" in r["report"] for r in result["runs"].values())
     if has_bg:
         head += f"{'med bg-pts':>12}"
@@ -268,8 +290,10 @@ def format_comparison(result: dict) -> str:
         if not s.get("n"):
             lines.append(f"{label:<{width}}{0:>5}")
             continue
-        line = (f"{label:<{width}}{s['n']:>5}{lidar:>7}{s['median_error_m']:>10.3f}{s['p90_error_m']:>8.3f}"
-                f"{100 * s['median_rel_depth_error']:>10.1f}%")
+        line = (
+            f"{label:<{width}}{s['n']:>5}{lidar:>7}{s['median_error_m']:>10.3f}{s['p90_error_m']:>8.3f}"
+            f"{100 * s['median_rel_depth_error']:>10.1f}%"
+        )
         for b in bins:
             bs = rep["by_range"][b]
             line += f"{bs['median_error_m']:>13.3f}" if bs.get("n") else f"{'-':>13}"
@@ -280,7 +304,9 @@ def format_comparison(result: dict) -> str:
     for label, r in result["runs"].items():
         rep = r["report"]
         if rep["matched"] != rep["truth_elements"] or rep.get("unlifted"):
-            lines.append(f"{label}: matched {rep['matched']} of {rep['truth_elements']} truth elements, {rep.get('unlifted', 0)} unlifted")
+            lines.append(
+                f"{label}: matched {rep['matched']} of {rep['truth_elements']} truth elements, {rep.get('unlifted', 0)} unlifted"
+            )
     return "\n".join(lines)
 
 

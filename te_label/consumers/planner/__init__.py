@@ -29,8 +29,22 @@ from te_label.consumers.planner.bev import (
 )
 
 __all__ = [
-    "FrameTEs", "read_te_arrays", "read_component", "run_folder", "BevGrid", "BevTargets", "ChannelMap", "PER_CLASS",
-    "GROUPED", "KIND", "bev_grid", "bev_from_section", "channel_map", "display_view", "TEDataset", "collate_tes",
+    "FrameTEs",
+    "read_te_arrays",
+    "read_component",
+    "run_folder",
+    "BevGrid",
+    "BevTargets",
+    "ChannelMap",
+    "PER_CLASS",
+    "GROUPED",
+    "KIND",
+    "bev_grid",
+    "bev_from_section",
+    "channel_map",
+    "display_view",
+    "TEDataset",
+    "collate_tes",
 ]
 
 

@@ -76,7 +76,11 @@ def class_id_set(classes: Iterable[int | str] | None) -> Optional[set[int]]:
     out = set()
     for c in classes:
         try:
-            out.add(te_class(c).class_id if isinstance(c, (int, np.integer)) and not isinstance(c, bool) else te_class_by_name(str(c)).class_id)
+            out.add(
+                te_class(c).class_id
+                if isinstance(c, (int, np.integer)) and not isinstance(c, bool)
+                else te_class_by_name(str(c)).class_id
+            )
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
     return out
@@ -97,7 +101,11 @@ def _field_to_numpy(arr: pa.Array, name: str) -> np.ndarray:
     if pa.types.is_struct(t):
         names = [t.field(i).name for i in range(t.num_fields)]
         if name == "box" or names == list(BOX_FIELDS):
-            return np.column_stack([np.asarray(arr.field(f).to_numpy(zero_copy_only=False), dtype=np.float64) for f in names]) if n else np.zeros((0, len(names)))
+            return (
+                np.column_stack([np.asarray(arr.field(f).to_numpy(zero_copy_only=False), dtype=np.float64) for f in names])
+                if n
+                else np.zeros((0, len(names)))
+            )
         raise ConfigError(f"TE field {name!r} is a struct the reader does not flatten")
     if pa.types.is_floating(t):
         return np.asarray(arr.fill_null(np.nan).to_numpy(zero_copy_only=False), dtype=np.float64)
@@ -110,9 +118,17 @@ def _field_to_numpy(arr: pa.Array, name: str) -> np.ndarray:
     return np.asarray(arr.to_numpy(zero_copy_only=False), dtype=object)
 
 
-def _frames_of_table(table: pa.Table, te_fields: Sequence[str], frame_columns: Sequence[str], class_ids: Optional[set[int]],
-                     min_score: Optional[float], depth_sources: Optional[set[str]], distance_range_m: Optional[tuple[float, float]],
-                     statuses: Optional[set[str]], where: str) -> list[FrameTEs]:
+def _frames_of_table(
+    table: pa.Table,
+    te_fields: Sequence[str],
+    frame_columns: Sequence[str],
+    class_ids: Optional[set[int]],
+    min_score: Optional[float],
+    depth_sources: Optional[set[str]],
+    distance_range_m: Optional[tuple[float, float]],
+    statuses: Optional[set[str]],
+    where: str,
+) -> list[FrameTEs]:
     tes = table.column("tes").combine_chunks()
     counts = np.asarray(pc.list_value_length(tes).fill_null(0).to_numpy(zero_copy_only=False), dtype=np.int64)
     flat = tes.flatten()
@@ -138,7 +154,7 @@ def _frames_of_table(table: pa.Table, te_fields: Sequence[str], frame_columns: S
         status = cols["status"][i]
         if statuses is not None and status not in statuses:
             continue
-        sel = starts[i] + np.flatnonzero(keep[starts[i]:starts[i + 1]])
+        sel = starts[i] + np.flatnonzero(keep[starts[i] : starts[i + 1]])
         key = FrameKey(*(cols[c][i] for c in KEY_COLUMNS))
         out.append(FrameTEs(key, status, {f: a[sel] for f, a in arrays.items()}, {c: cols[c][i] for c in frame_columns}))
     return out
@@ -183,7 +199,9 @@ def read_te_arrays(
         if missing:
             raise ConfigError(f"shard {f}: no column(s) {missing} (columns: {names})")
         table = pq.read_table(f, columns=[*KEY_COLUMNS, "status", *frame_columns, "tes"])
-        out.extend(_frames_of_table(table, fields, frame_columns, class_set, min_score, src_set, distance_range_m, status_set, str(f)))
+        out.extend(
+            _frames_of_table(table, fields, frame_columns, class_set, min_score, src_set, distance_range_m, status_set, str(f))
+        )
     return out
 
 

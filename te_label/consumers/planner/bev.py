@@ -32,7 +32,6 @@ Grid configuration comes from the pipeline YAML's ``bev`` section (``lateral_ran
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,9 +40,9 @@ from typing import Any, Mapping, Optional, Sequence, Union
 import numpy as np
 
 from te_label.foundation.errors import ConfigError, OutputError
+from te_label.foundation.records import LIGHT, NUM_CLASSES, TE_CLASSES, te_class, te_class_by_name
 from te_label.pipeline.config import read_pipeline_yaml
 from te_label.pipeline.run_folder import RunFolder
-from te_label.foundation.records import LIGHT, NUM_CLASSES, TE_CLASSES, te_class, te_class_by_name
 
 
 @dataclass(frozen=True)
@@ -76,7 +75,9 @@ def channel_map(spec: Union[str, ChannelMap, Mapping[str, Sequence[Union[int, st
         try:
             return CHANNEL_PRESETS[spec]
         except KeyError:
-            raise ConfigError(f"unknown BEV channels {spec!r} (known: {sorted(CHANNEL_PRESETS)}, or a mapping channel -> classes)") from None
+            raise ConfigError(
+                f"unknown BEV channels {spec!r} (known: {sorted(CHANNEL_PRESETS)}, or a mapping channel -> classes)"
+            ) from None
     if isinstance(spec, Mapping):
         lut = [-1] * NUM_CLASSES
         names = []
@@ -84,7 +85,11 @@ def channel_map(spec: Union[str, ChannelMap, Mapping[str, Sequence[Union[int, st
             names.append(str(name))
             for c in classes:
                 try:
-                    cid = te_class(c).class_id if isinstance(c, int) and not isinstance(c, bool) else te_class_by_name(str(c)).class_id
+                    cid = (
+                        te_class(c).class_id
+                        if isinstance(c, int) and not isinstance(c, bool)
+                        else te_class_by_name(str(c)).class_id
+                    )
                 except ValueError as exc:
                     raise ConfigError(f"BEV channel {name!r}: {exc}") from None
                 if lut[cid] != -1:
@@ -155,7 +160,10 @@ class BevGrid:
 
     def cell_center_m(self, i: int, j: int) -> tuple[float, float]:
         """Ego (x, y) of the center of cell (i, j)."""
-        return (self.longitudinal_range_m[0] + (i + 0.5) * self.resolution_m, self.lateral_range_m[0] + (j + 0.5) * self.resolution_m)
+        return (
+            self.longitudinal_range_m[0] + (i + 0.5) * self.resolution_m,
+            self.lateral_range_m[0] + (j + 0.5) * self.resolution_m,
+        )
 
     def gaussian(self) -> np.ndarray:
         r = self.radius_cells
@@ -182,8 +190,8 @@ class BevGrid:
             i, j = cells[k]
             top, bottom = min(i, r), min(h - i, r + 1)
             left, right = min(j, r), min(w - j, r + 1)
-            patch = heat[chans[k], i - top:i + bottom, j - left:j + right]
-            np.maximum(patch, g[r - top:r + bottom, r - left:r + right], out=patch)
+            patch = heat[chans[k], i - top : i + bottom, j - left : j + right]
+            np.maximum(patch, g[r - top : r + bottom, r - left : r + right], out=patch)
         cells = np.where(drawn[:, None], cells, -1)
         return BevTargets(heat, cells, np.where(drawn, chans, -1), drawn)
 
@@ -192,11 +200,20 @@ class BevGrid:
 
     def as_dict(self) -> dict[str, Any]:
         ch = self.channels
-        return {"lateral_range_m": list(self.lateral_range_m), "longitudinal_range_m": list(self.longitudinal_range_m),
-                "resolution_m": self.resolution_m, "radius_cells": self.radius_cells,
-                "channels": ch.name if ch.name in CHANNEL_PRESETS else {n: [TE_CLASSES[c].name for c in range(NUM_CLASSES) if ch.class_to_channel[c] == i]
-                                                                        for i, n in enumerate(ch.channel_names)},
-                "channel_names": list(ch.channel_names), "shape": list(self.shape)}
+        return {
+            "lateral_range_m": list(self.lateral_range_m),
+            "longitudinal_range_m": list(self.longitudinal_range_m),
+            "resolution_m": self.resolution_m,
+            "radius_cells": self.radius_cells,
+            "channels": ch.name
+            if ch.name in CHANNEL_PRESETS
+            else {
+                n: [TE_CLASSES[c].name for c in range(NUM_CLASSES) if ch.class_to_channel[c] == i]
+                for i, n in enumerate(ch.channel_names)
+            },
+            "channel_names": list(ch.channel_names),
+            "shape": list(self.shape),
+        }
 
 
 def display_view(heatmap: np.ndarray) -> np.ndarray:

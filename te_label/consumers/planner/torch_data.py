@@ -35,7 +35,9 @@ TOPOLOGY_TABLE = "topology"
 
 
 class TEDataset(Dataset):
-    def __init__(self, source: str | Path | Sequence[str | Path], bev: Any = None, *, topology: bool = True, **filters: Any) -> None:
+    def __init__(
+        self, source: str | Path | Sequence[str | Path], bev: Any = None, *, topology: bool = True, **filters: Any
+    ) -> None:
         self.frames: list[FrameTEs] = read_te_arrays(source, **filters)
         run = run_folder(source)
         dataset = self.frames[0].key.dataset if self.frames else None
@@ -64,8 +66,14 @@ class TEDataset(Dataset):
             "topology_sentence": topo.get("sentence"),
             "topology_embedding": None if emb is None else torch.as_tensor(np.asarray(emb, dtype=np.float32)),
             "frame_token": f.key.frame_token,
-            "key": {"dataset": f.key.dataset, "log": f.key.log, "scene": f.key.scene, "scene_token": f.key.scene_token,
-                    "frame_token": f.key.frame_token, "timestamp_us": f.key.timestamp_us},
+            "key": {
+                "dataset": f.key.dataset,
+                "log": f.key.log,
+                "scene": f.key.scene,
+                "scene_token": f.key.scene_token,
+                "frame_token": f.key.frame_token,
+                "timestamp_us": f.key.timestamp_us,
+            },
         }
 
 

@@ -46,7 +46,9 @@ class PinholeCamera:
             raise GeometryError(f"camera {name}: intrinsic matrix is singular or malformed: {k.tolist()}")
         if abs(k[0, 1]) > 1e-6 or abs(k[1, 0]) > 1e-6:
             raise GeometryError(f"camera {name}: skewed intrinsics are not supported: {k.tolist()}")
-        return cls(name, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), int(width_px), int(height_px), ego_SE3_cam)
+        return cls(
+            name, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), int(width_px), int(height_px), ego_SE3_cam
+        )
 
     @property
     def K(self) -> np.ndarray:

@@ -60,7 +60,7 @@ def schema_of(cls: type, metadata: dict[str, str] | None = None) -> pa.Schema:
     return pa.schema(schema_fields(cls), metadata=metadata)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _field_names(cls: type) -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(cls))
 

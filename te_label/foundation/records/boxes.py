@@ -45,7 +45,12 @@ class Box2D:
         t = tolerance_px
         if self.x_min_px < -t or self.y_min_px < -t or self.x_max_px > width_px + t or self.y_max_px > height_px + t:
             raise BoxError(f"box {vals} lies outside the {width_px}x{height_px} image")
-        return Box2D(max(self.x_min_px, 0.0), max(self.y_min_px, 0.0), min(self.x_max_px, float(width_px)), min(self.y_max_px, float(height_px)))
+        return Box2D(
+            max(self.x_min_px, 0.0),
+            max(self.y_min_px, 0.0),
+            min(self.x_max_px, float(width_px)),
+            min(self.y_max_px, float(height_px)),
+        )
 
     def iou(self, other: "Box2D") -> float:
         ix = max(0.0, min(self.x_max_px, other.x_max_px) - max(self.x_min_px, other.x_min_px))

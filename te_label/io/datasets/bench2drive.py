@@ -76,12 +76,16 @@ import numpy as np
 
 from te_label.foundation.errors import DatasetError, FrameError
 from te_label.foundation.geometry import SE3, GeometryError, PinholeCamera
-from te_label.foundation.records import LIGHT, SIGN, CameraView, Detection2D, Frame, FrameKey, LidarSweep, Box2D
+from te_label.foundation.records import LIGHT, SIGN, Box2D, CameraView, Detection2D, Frame, FrameKey, LidarSweep
 from te_label.io.datasets.metadata import META_B2D_EGO_LANE, META_B2D_TES
 
 CAMERA_FOLDERS = {
-    "CAM_FRONT": "rgb_front", "CAM_FRONT_LEFT": "rgb_front_left", "CAM_FRONT_RIGHT": "rgb_front_right",
-    "CAM_BACK": "rgb_back", "CAM_BACK_LEFT": "rgb_back_left", "CAM_BACK_RIGHT": "rgb_back_right",
+    "CAM_FRONT": "rgb_front",
+    "CAM_FRONT_LEFT": "rgb_front_left",
+    "CAM_FRONT_RIGHT": "rgb_front_right",
+    "CAM_BACK": "rgb_back",
+    "CAM_BACK_LEFT": "rgb_back_left",
+    "CAM_BACK_RIGHT": "rgb_back_right",
 }
 LIDAR_NAME = "LIDAR_TOP"
 FRAME_INTERVAL_US = 100_000  # 10 Hz
@@ -109,7 +113,9 @@ def light_state(value: Any) -> str:
         try:
             return LIGHT_STATE_BY_INT[int(value)]
         except KeyError:
-            raise ValueError(f"unknown CARLA traffic light state {value!r} (0 Red, 1 Yellow, 2 Green, 3 Off, 4 Unknown)") from None
+            raise ValueError(
+                f"unknown CARLA traffic light state {value!r} (0 Red, 1 Yellow, 2 Green, 3 Off, 4 Unknown)"
+            ) from None
     name = str(value).strip().split(".")[-1].lower()
     if name in LIGHT_STATE_CLASS:
         return name
@@ -122,11 +128,13 @@ def carla_rotation_lh(pitch_deg: float, roll_deg: float, yaw_deg: float) -> np.n
     cy, sy = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
     cp, sp = math.cos(math.radians(pitch_deg)), math.sin(math.radians(pitch_deg))
     cr, sr = math.cos(math.radians(roll_deg)), math.sin(math.radians(roll_deg))
-    return np.array([
-        [cp * cy, cy * sp * sr - sy * cr, -cy * sp * cr - sy * sr],
-        [cp * sy, sy * sp * sr + cy * cr, -sy * sp * cr + cy * sr],
-        [sp, -cp * sr, cp * cr],
-    ])
+    return np.array(
+        [
+            [cp * cy, cy * sp * sr - sy * cr, -cy * sp * cr - sy * sr],
+            [cp * sy, sy * sp * sr + cy * cr, -sy * sp * cr + cy * sr],
+            [sp, -cp * sr, cp * cr],
+        ]
+    )
 
 
 def se3_from_lh(matrix_lh: np.ndarray) -> SE3:
@@ -190,14 +198,18 @@ def load_laz(path: Path, frame_token: str) -> np.ndarray:
     try:
         import laspy
     except ImportError as exc:  # pragma: no cover
-        raise FrameError(frame_token, f"reading .laz needs laspy and lazrs ({exc}); install te-label[pointcloud]", path, "lidar") from None
+        raise FrameError(
+            frame_token, f"reading .laz needs laspy and lazrs ({exc}); install te-label[pointcloud]", path, "lidar"
+        ) from None
     try:
         las = laspy.read(str(path))
     except FileNotFoundError:
         raise FrameError(frame_token, "LiDAR file is missing", path, "lidar") from None
     except Exception as exc:  # laspy raises its own error types for truncated/corrupt files
         raise FrameError(frame_token, f"LiDAR file cannot be read: {exc}", path, "lidar") from None
-    pts = np.stack([np.asarray(las.x, dtype=np.float64), -np.asarray(las.y, dtype=np.float64), np.asarray(las.z, dtype=np.float64)], axis=1)
+    pts = np.stack(
+        [np.asarray(las.x, dtype=np.float64), -np.asarray(las.y, dtype=np.float64), np.asarray(las.z, dtype=np.float64)], axis=1
+    )
     bad = ~np.all(np.isfinite(pts), axis=1)
     if bad.any():
         raise FrameError(frame_token, f"LiDAR file has {int(bad.sum())} non-finite points", path, "lidar")
@@ -207,8 +219,14 @@ def load_laz(path: Path, frame_token: str) -> np.ndarray:
 class Bench2DriveAdapter:
     name = "bench2drive"
 
-    def __init__(self, dataroot: str | Path, version: str | None = None, cameras: Sequence[str] = ("CAM_FRONT",),
-                 scenes: Sequence[str] | None = None, **_: object) -> None:
+    def __init__(
+        self,
+        dataroot: str | Path,
+        version: str | None = None,
+        cameras: Sequence[str] = ("CAM_FRONT",),
+        scenes: Sequence[str] | None = None,
+        **_: object,
+    ) -> None:
         self.dataroot = Path(dataroot).expanduser().resolve()
         if not self.dataroot.is_dir():
             raise DatasetError(f"Bench2Drive dataroot does not exist: {self.dataroot}")
@@ -277,24 +295,44 @@ class Bench2DriveAdapter:
                 height = int(s.get("image_size_y") or round(2 * K[1, 2]))
                 camera = PinholeCamera.from_K(name, K, width, height, ego_SE3_cam)
             except (KeyError, TypeError, ValueError, GeometryError) as exc:
-                raise FrameError(token, f"sensors.{name} calibration (intrinsic, cam2ego, world2cam) is invalid: {exc}", path, "load") from None
+                raise FrameError(
+                    token, f"sensors.{name} calibration (intrinsic, cam2ego, world2cam) is invalid: {exc}", path, "load"
+                ) from None
             cam_world_SE3_ego = cam_SE3_world.inverse().compose(ego_SE3_cam.inverse())
             relpath = f"camera/{CAMERA_FOLDERS[name]}/{idx:05d}.jpg"
-            views.append(CameraView(camera=camera, image_path=route / relpath, image_relpath=f"{route.name}/{relpath}",
-                                    timestamp_us=key.timestamp_us, world_SE3_ego=cam_world_SE3_ego))
+            views.append(
+                CameraView(
+                    camera=camera,
+                    image_path=route / relpath,
+                    image_relpath=f"{route.name}/{relpath}",
+                    timestamp_us=key.timestamp_us,
+                    world_SE3_ego=cam_world_SE3_ego,
+                )
+            )
         lidar_path = route / "lidar" / f"{idx:05d}.laz"
         lidar = None
         if lidar_path.exists() or LIDAR_NAME in sensors:
-            lidar = LidarSweep(name=LIDAR_NAME, path=lidar_path, relpath=f"{route.name}/lidar/{idx:05d}.laz", timestamp_us=key.timestamp_us,
-                               ego_SE3_lidar=SE3.identity(), world_SE3_ego=world_SE3_ego,
-                               load=functools.partial(load_laz, lidar_path, token))
+            lidar = LidarSweep(
+                name=LIDAR_NAME,
+                path=lidar_path,
+                relpath=f"{route.name}/lidar/{idx:05d}.laz",
+                timestamp_us=key.timestamp_us,
+                ego_SE3_lidar=SE3.identity(),
+                world_SE3_ego=world_SE3_ego,
+                load=functools.partial(load_laz, lidar_path, token),
+            )
         tes, unmapped = self._native_tes(boxes, world_SE3_ego, token, path)
         ego_lane = None
         if ego.get("road_id") is not None and ego.get("lane_id") is not None:
             parts = [ego.get("road_id"), ego.get("section_id"), ego.get("lane_id")]
             ego_lane = ":".join(str(p) for p in parts if p is not None)
-        metadata = {META_ANNO_PATH: str(path), META_B2D_TES: tuple(tes), META_B2D_EGO_LANE: ego_lane, META_UNMAPPED: tuple(unmapped),
-                    "bench2drive.town": (re.search(r"Town\d+\w*?(?=_|$)", route.name) or [None])[0]}
+        metadata = {
+            META_ANNO_PATH: str(path),
+            META_B2D_TES: tuple(tes),
+            META_B2D_EGO_LANE: ego_lane,
+            META_UNMAPPED: tuple(unmapped),
+            "bench2drive.town": (re.search(r"Town\d+\w*?(?=_|$)", route.name) or [None])[0],
+        }
         return Frame(key=key, cameras=tuple(views), lidar=lidar, metadata=metadata)
 
     @staticmethod
@@ -326,7 +364,10 @@ class Bench2DriveAdapter:
             trig = b.get("trigger_volume_location")
             if trig is not None:
                 try:
-                    d = FLIP_Y @ (np.asarray(trig, dtype=np.float64).reshape(3) - np.asarray(b.get("location", center_lh), dtype=np.float64).reshape(3))
+                    d = FLIP_Y @ (
+                        np.asarray(trig, dtype=np.float64).reshape(3)
+                        - np.asarray(b.get("location", center_lh), dtype=np.float64).reshape(3)
+                    )
                 except (TypeError, ValueError):
                     d = np.zeros(3)
                 n = float(np.linalg.norm(d[:2]))
@@ -335,10 +376,21 @@ class Bench2DriveAdapter:
             class_id = LIGHT_STATE_CLASS[state] if is_light else None
             if not is_light:
                 unmapped.append(te_id)
-            tes.append(NativeTE(te_id=te_id, kind=LIGHT if is_light else SIGN, class_id=class_id, type_id=type_id, state=state,
-                                affects_ego=bool(b.get("affects_ego", False)), center_world_m=_vec(center),
-                                center_ego_m=_vec(ego_SE3_world.transform_points(center)), half_size_m=_vec(extent), world_R_te=R,
-                                facing_world=facing))
+            tes.append(
+                NativeTE(
+                    te_id=te_id,
+                    kind=LIGHT if is_light else SIGN,
+                    class_id=class_id,
+                    type_id=type_id,
+                    state=state,
+                    affects_ego=bool(b.get("affects_ego", False)),
+                    center_world_m=_vec(center),
+                    center_ego_m=_vec(ego_SE3_world.transform_points(center)),
+                    half_size_m=_vec(extent),
+                    world_R_te=R,
+                    facing_world=facing,
+                )
+            )
         return tes, unmapped
 
 
@@ -380,8 +432,14 @@ def project_native(frame: Frame, camera: str = "CAM_FRONT") -> list[ProjectedTE]
         x1, y1 = np.clip(uv.max(axis=0), 0, [cam.width_px, cam.height_px])
         if y1 - y0 < MIN_BOX_HEIGHT_PX or x1 - x0 <= 0:
             continue
-        out.append(ProjectedTE(te, Box2D(float(x0), float(y0), float(x1), float(y1)), _vec(center_cam),
-                               _vec(ego_SE3_world.transform_points(np.asarray(te.center_world_m)))))
+        out.append(
+            ProjectedTE(
+                te,
+                Box2D(float(x0), float(y0), float(x1), float(y1)),
+                _vec(center_cam),
+                _vec(ego_SE3_world.transform_points(np.asarray(te.center_world_m))),
+            )
+        )
     return out
 
 
@@ -397,14 +455,36 @@ class Bench2DriveBoxes:
     def boxes_for(self, frame: Frame) -> Optional[list[Detection2D]]:
         if META_B2D_TES not in frame.metadata:
             return None
-        return [Detection2D(cam, p.box, int(p.te.class_id), 1.0, p.te.te_id) for cam in self.cameras for p in project_native(frame, cam)]
+        return [
+            Detection2D(cam, p.box, int(p.te.class_id), 1.0, p.te.te_id)
+            for cam in self.cameras
+            for p in project_native(frame, cam)
+        ]
 
 
-TRUTH_COLUMNS = ("frame_token", "scene_token", "camera", "te_id", "class_id", "state", "affects_ego", "x_min_px", "y_min_px",
-                 "x_max_px", "y_max_px", "center_world_m", "center_ego_m", "center_cam_m", "depth_m", "range_m")
+TRUTH_COLUMNS = (
+    "frame_token",
+    "scene_token",
+    "camera",
+    "te_id",
+    "class_id",
+    "state",
+    "affects_ego",
+    "x_min_px",
+    "y_min_px",
+    "x_max_px",
+    "y_max_px",
+    "center_world_m",
+    "center_ego_m",
+    "center_cam_m",
+    "depth_m",
+    "range_m",
+)
 
 
-def export_native_boxes(dataroot: str | Path, out_dir: str | Path, camera: str = "CAM_FRONT", scenes: Sequence[str] | None = None) -> dict:
+def export_native_boxes(
+    dataroot: str | Path, out_dir: str | Path, camera: str = "CAM_FRONT", scenes: Sequence[str] | None = None
+) -> dict:
     """Write ``out_dir/boxes.jsonl`` (one row per projected light; a null-box row for a frame with
     none) and ``out_dir/truth.parquet`` (the native centres, for ``eval-3d``)."""
     import pyarrow as pa
@@ -420,27 +500,75 @@ def export_native_boxes(dataroot: str | Path, out_dir: str | Path, camera: str =
         frames += 1
         projected = project_native(frame, camera)
         if not projected:
-            rows.append({"frame_token": key.frame_token, "camera": camera, "x_min": None, "y_min": None, "x_max": None, "y_max": None})
+            rows.append(
+                {"frame_token": key.frame_token, "camera": camera, "x_min": None, "y_min": None, "x_max": None, "y_max": None}
+            )
         for p in projected:
             b = p.box
-            rows.append({"frame_token": key.frame_token, "camera": camera, "x_min": b.x_min_px, "y_min": b.y_min_px, "x_max": b.x_max_px,
-                         "y_max": b.y_max_px, "class_id": int(p.te.class_id), "score": 1.0, "te_id": p.te.te_id})
-            for col, val in zip(TRUTH_COLUMNS, (key.frame_token, key.scene_token, camera, p.te.te_id, int(p.te.class_id), p.te.state,
-                                                p.te.affects_ego, b.x_min_px, b.y_min_px, b.x_max_px, b.y_max_px,
-                                                list(p.te.center_world_m), list(p.center_ego_m), list(p.center_cam_m),
-                                                p.center_cam_m[2], float(np.linalg.norm(p.center_ego_m)))):
+            rows.append(
+                {
+                    "frame_token": key.frame_token,
+                    "camera": camera,
+                    "x_min": b.x_min_px,
+                    "y_min": b.y_min_px,
+                    "x_max": b.x_max_px,
+                    "y_max": b.y_max_px,
+                    "class_id": int(p.te.class_id),
+                    "score": 1.0,
+                    "te_id": p.te.te_id,
+                }
+            )
+            for col, val in zip(
+                TRUTH_COLUMNS,
+                (
+                    key.frame_token,
+                    key.scene_token,
+                    camera,
+                    p.te.te_id,
+                    int(p.te.class_id),
+                    p.te.state,
+                    p.te.affects_ego,
+                    b.x_min_px,
+                    b.y_min_px,
+                    b.x_max_px,
+                    b.y_max_px,
+                    list(p.te.center_world_m),
+                    list(p.center_ego_m),
+                    list(p.center_cam_m),
+                    p.center_cam_m[2],
+                    float(np.linalg.norm(p.center_ego_m)),
+                ),
+            ):
                 truth[col].append(val)
     boxes_path = out / "boxes.jsonl"
     with boxes_path.open("w") as fh:
         for r in rows:
             fh.write(json.dumps(r) + "\n")
     vec3 = pa.list_(pa.float64(), 3)
-    types = {"center_world_m": vec3, "center_ego_m": vec3, "center_cam_m": vec3, "class_id": pa.int64(), "affects_ego": pa.bool_()}
+    types = {
+        "center_world_m": vec3,
+        "center_ego_m": vec3,
+        "center_cam_m": vec3,
+        "class_id": pa.int64(),
+        "affects_ego": pa.bool_(),
+    }
     table = pa.table({c: pa.array(truth[c], type=types.get(c)) for c in TRUTH_COLUMNS})
     truth_path = out / "truth.parquet"
     pq.write_table(table, truth_path)
     return {"frames": frames, "boxes": table.num_rows, "boxes_path": str(boxes_path), "truth_path": str(truth_path)}
 
 
-__all__ = ["Bench2DriveAdapter", "Bench2DriveBoxes", "NativeTE", "ProjectedTE", "project_native", "export_native_boxes", "light_state",
-           "carla_rotation_lh", "se3_from_lh", "load_laz", "LIGHT_STATE_CLASS", "CAMERA_FOLDERS"]
+__all__ = [
+    "Bench2DriveAdapter",
+    "Bench2DriveBoxes",
+    "NativeTE",
+    "ProjectedTE",
+    "project_native",
+    "export_native_boxes",
+    "light_state",
+    "carla_rotation_lh",
+    "se3_from_lh",
+    "load_laz",
+    "LIGHT_STATE_CLASS",
+    "CAMERA_FOLDERS",
+]

@@ -37,7 +37,9 @@ def check_image(view: CameraView, frame_token: str, decode: bool = False) -> Non
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
         raise FrameError(frame_token, f"{view.name} image cannot be decoded: {exc}", path, "image") from None
     except Exception as exc:  # a third-party image plugin failing on garbage (e.g. a missing HEIF module)
-        raise FrameError(frame_token, f"{view.name} image cannot be decoded: {type(exc).__name__}: {exc}", path, "image") from None
+        raise FrameError(
+            frame_token, f"{view.name} image cannot be decoded: {type(exc).__name__}: {exc}", path, "image"
+        ) from None
     cam = view.camera
     if size != (cam.width_px, cam.height_px):
         raise FrameError(

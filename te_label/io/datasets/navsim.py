@@ -60,10 +60,10 @@ from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
-from te_label.io.datasets.lidar_io import check_points
 from te_label.foundation.errors import ConfigError, DatasetError, FrameError
 from te_label.foundation.geometry import SE3, GeometryError, PinholeCamera, quat_wxyz_to_rotation
 from te_label.foundation.records import CameraView, Frame, FrameKey, LidarSweep
+from te_label.io.datasets.lidar_io import check_points
 
 NAVSIM_CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 DEFAULT_CAMERAS = ("CAM_F0",)
@@ -82,15 +82,23 @@ META_PICKLE = "pickle_path"
 # -- pickles ---------------------------------------------------------------------------------
 
 # "module.name" globals a NAVSIM frame pickle may reference (numpy 1.x and 2.x spellings)
-_ALLOWED_GLOBALS = frozenset({
-    "numpy.core.multiarray._reconstruct", "numpy._core.multiarray._reconstruct",
-    "numpy.core.multiarray.scalar", "numpy._core.multiarray.scalar",
-    "numpy.core.numeric._frombuffer", "numpy._core.numeric._frombuffer",
-    "numpy.ndarray", "numpy.dtype",
-    "collections.OrderedDict",
-    "builtins.set", "builtins.frozenset", "builtins.complex",
-    "_codecs.encode",  # bytes in protocol-2 pickles
-})
+_ALLOWED_GLOBALS = frozenset(
+    {
+        "numpy.core.multiarray._reconstruct",
+        "numpy._core.multiarray._reconstruct",
+        "numpy.core.multiarray.scalar",
+        "numpy._core.multiarray.scalar",
+        "numpy.core.numeric._frombuffer",
+        "numpy._core.numeric._frombuffer",
+        "numpy.ndarray",
+        "numpy.dtype",
+        "collections.OrderedDict",
+        "builtins.set",
+        "builtins.frozenset",
+        "builtins.complex",
+        "_codecs.encode",  # bytes in protocol-2 pickles
+    }
+)
 
 
 class _FramePickleUnpickler(pickle.Unpickler):
@@ -106,7 +114,7 @@ class _FramePickleUnpickler(pickle.Unpickler):
                 "reconstruction and OrderedDict in frame pickles; a pickle that needs more may execute code)"
             )
         if module.startswith("numpy.core") and int(np.__version__.split(".")[0]) >= 2:
-            module = "numpy._core" + module[len("numpy.core"):]
+            module = "numpy._core" + module[len("numpy.core") :]
         if module == "collections":
             return getattr(collections, name)
         return getattr(importlib.import_module(module), name)
@@ -189,8 +197,16 @@ class _FrameInfo:
     raw: Mapping[str, Any]  # token, lidar_path, lidar2ego_*, ego2global_*, cams (selected), traffic_lights, ...
 
 
-_KEPT_FIELDS = ("lidar_path", "lidar2ego_translation", "lidar2ego_rotation", "ego2global_translation",
-                "ego2global_rotation", "traffic_lights", "map_location", "driving_command")
+_KEPT_FIELDS = (
+    "lidar_path",
+    "lidar2ego_translation",
+    "lidar2ego_rotation",
+    "ego2global_translation",
+    "ego2global_rotation",
+    "traffic_lights",
+    "map_location",
+    "driving_command",
+)
 
 
 def _as_rotation(value: Any, what: str) -> np.ndarray:
@@ -246,7 +262,9 @@ class NavsimAdapter:
         self.logs_dir = logs_root / self.split
         self.blobs_dir = self.dataroot / BLOBS_DIR / self.split
         if not self.blobs_dir.is_dir():
-            raise DatasetError(f"not a NAVSIM dataroot: {self.blobs_dir} does not exist (the sensor blobs of split {self.split!r})")
+            raise DatasetError(
+                f"not a NAVSIM dataroot: {self.blobs_dir} does not exist (the sensor blobs of split {self.split!r})"
+            )
         self.cameras = tuple(cameras or DEFAULT_CAMERAS)
         unknown = [c for c in self.cameras if c not in NAVSIM_CAMERAS]
         if unknown:
@@ -256,8 +274,10 @@ class NavsimAdapter:
             )
         self.image_size_px = (int(image_size_px[0]), int(image_size_px[1]))
         if importlib.util.find_spec("pypcd4") is None:
-            raise ConfigError("the NAVSIM adapter reads MergedPointCloud .pcd files with pypcd4, which is not installed "
-                              "(pip install 'te-label[pointcloud]')")
+            raise ConfigError(
+                "the NAVSIM adapter reads MergedPointCloud .pcd files with pypcd4, which is not installed "
+                "(pip install 'te-label[pointcloud]')"
+            )
 
         token_set = set(read_token_file(tokens) if isinstance(tokens, (str, Path)) else tokens) if tokens else None
         entries = tuple(scenes) if scenes else ()
@@ -285,14 +305,18 @@ class NavsimAdapter:
                     kept.append(info)
             unmatched = sorted(entry_set - matched)
             if unmatched:
-                raise DatasetError(f"{self.logs_dir}: no log, scene or frame {unmatched[:10]}" + (f" ... ({len(unmatched)} in all)" if len(unmatched) > 10 else ""))
+                raise DatasetError(
+                    f"{self.logs_dir}: no log, scene or frame {unmatched[:10]}"
+                    + (f" ... ({len(unmatched)} in all)" if len(unmatched) > 10 else "")
+                )
             infos = kept
         if token_set is not None:
             found = {i.key.frame_token for i in infos}
             missing = sorted(token_set - found)
             if missing:
-                raise DatasetError(f"{self.logs_dir}: {len(missing)} selected token(s) are not frames of the selection, "
-                                   f"e.g. {missing[:5]}")
+                raise DatasetError(
+                    f"{self.logs_dir}: {len(missing)} selected token(s) are not frames of the selection, e.g. {missing[:5]}"
+                )
             infos = [i for i in infos if i.key.frame_token in token_set]
         infos.sort(key=lambda i: (i.key.log, i.key.timestamp_us, i.key.frame_token))
         self._infos = {i.key.frame_token: i for i in infos}
@@ -352,8 +376,14 @@ class NavsimAdapter:
                 raise DatasetError(f"{where} ({token}): cams is not a mapping")
             raw = {k: f.get(k) for k in _KEPT_FIELDS}
             raw["cams"] = {c: cams.get(c) for c in self.cameras}
-            key = FrameKey(dataset=self.name, log=log_name, scene=scene, scene_token=scene_token,
-                           frame_token=token, timestamp_us=timestamp_us)
+            key = FrameKey(
+                dataset=self.name,
+                log=log_name,
+                scene=scene,
+                scene_token=scene_token,
+                frame_token=token,
+                timestamp_us=timestamp_us,
+            )
             out.append(_FrameInfo(key, path, raw))
         return out
 
@@ -388,21 +418,41 @@ class NavsimAdapter:
             if not isinstance(cam, Mapping):
                 raise FrameError(token, f"no {name} in the frame's cams", src, "load")
             try:
-                lidar_SE3_cam = SE3(np.asarray(cam.get("sensor2lidar_rotation"), dtype=np.float64),
-                                    np.asarray(cam.get("sensor2lidar_translation"), dtype=np.float64))
-                camera = PinholeCamera.from_K(name, np.asarray(cam.get("cam_intrinsic"), dtype=np.float64), width_px, height_px,
-                                              ego_SE3_lidar_top.compose(lidar_SE3_cam))
+                lidar_SE3_cam = SE3(
+                    np.asarray(cam.get("sensor2lidar_rotation"), dtype=np.float64),
+                    np.asarray(cam.get("sensor2lidar_translation"), dtype=np.float64),
+                )
+                camera = PinholeCamera.from_K(
+                    name,
+                    np.asarray(cam.get("cam_intrinsic"), dtype=np.float64),
+                    width_px,
+                    height_px,
+                    ego_SE3_lidar_top.compose(lidar_SE3_cam),
+                )
             except (GeometryError, TypeError, ValueError) as exc:
                 raise FrameError(token, f"{name} calibration (sensor2lidar_*, cam_intrinsic): {exc}", src, "load") from None
             path, relpath = self._blob(cam.get("data_path"), token, f"{name} image", src)
-            views.append(CameraView(camera=camera, image_path=path, image_relpath=relpath, timestamp_us=key.timestamp_us,
-                                    world_SE3_ego=world_SE3_ego))
+            views.append(
+                CameraView(
+                    camera=camera,
+                    image_path=path,
+                    image_relpath=relpath,
+                    timestamp_us=key.timestamp_us,
+                    world_SE3_ego=world_SE3_ego,
+                )
+            )
         lidar = None
         if raw.get("lidar_path"):
             path, relpath = self._blob(raw["lidar_path"], token, "LiDAR", src)
-            lidar = LidarSweep(name=LIDAR_NAME, path=path, relpath=relpath, timestamp_us=key.timestamp_us,
-                               ego_SE3_lidar=SE3.identity(), world_SE3_ego=world_SE3_ego,
-                               load=functools.partial(load_merged_pcd, path, token))
+            lidar = LidarSweep(
+                name=LIDAR_NAME,
+                path=path,
+                relpath=relpath,
+                timestamp_us=key.timestamp_us,
+                ego_SE3_lidar=SE3.identity(),
+                world_SE3_ego=world_SE3_ego,
+                load=functools.partial(load_merged_pcd, path, token),
+            )
         lights = raw.get("traffic_lights")
         lights = [] if lights is None else lights
         try:
@@ -411,7 +461,9 @@ class NavsimAdapter:
         except TypeError:
             ok = False
         if not ok:
-            raise FrameError(token, f"traffic_lights must be a list of (lane_connector_id, is_red), got {lights!r}"[:300], src, "load")
+            raise FrameError(
+                token, f"traffic_lights must be a list of (lane_connector_id, is_red), got {lights!r}"[:300], src, "load"
+            )
         metadata = {
             META_TRAFFIC_LIGHTS: lights,
             META_LOG_NAME: key.log,

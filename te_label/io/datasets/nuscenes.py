@@ -14,10 +14,10 @@ from typing import Sequence
 
 import numpy as np
 
-from te_label.io.datasets.lidar_io import load_nuscenes_bin
 from te_label.foundation.errors import DatasetError, FrameError
 from te_label.foundation.geometry import SE3, GeometryError, PinholeCamera
 from te_label.foundation.records import CameraView, Frame, FrameKey, LidarSweep
+from te_label.io.datasets.lidar_io import load_nuscenes_bin
 
 REQUIRED_TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "log")
 LIDAR_CHANNEL = "LIDAR_TOP"
@@ -86,7 +86,9 @@ class NuScenesAdapter:
         for sample in tables["sample"]:
             scene = scene_rows.get(sample["scene_token"])
             if scene is None:
-                raise DatasetError(f"{self._table_path('sample')}: sample {sample['token']} names unknown scene {sample['scene_token']}")
+                raise DatasetError(
+                    f"{self._table_path('sample')}: sample {sample['token']} names unknown scene {sample['scene_token']}"
+                )
             if scenes and scene["name"] not in scenes:
                 continue
             log = logs.get(scene["log_token"], {})
@@ -135,7 +137,9 @@ class NuScenesAdapter:
         try:
             return SE3.from_quat_wxyz(calib["rotation"], calib["translation"])
         except GeometryError as exc:
-            raise FrameError(frame_token, f"calibrated_sensor {calib['token']}: {exc}", self._table_path("calibrated_sensor"), "load") from None
+            raise FrameError(
+                frame_token, f"calibrated_sensor {calib['token']}: {exc}", self._table_path("calibrated_sensor"), "load"
+            ) from None
 
     def load_frame(self, key: FrameKey) -> Frame:
         rows = self._sensor_rows.get(key.frame_token, {})
@@ -143,15 +147,22 @@ class NuScenesAdapter:
         for channel in self.cameras:
             sd = rows.get(channel)
             if sd is None:
-                raise FrameError(key.frame_token, f"no {channel} keyframe in sample_data", self._table_path("sample_data"), "load")
+                raise FrameError(
+                    key.frame_token, f"no {channel} keyframe in sample_data", self._table_path("sample_data"), "load"
+                )
             calib = self._calib[sd["calibrated_sensor_token"]]
             try:
                 camera = PinholeCamera.from_K(
-                    channel, np.asarray(calib["camera_intrinsic"], dtype=np.float64),
-                    int(sd["width"]), int(sd["height"]), self._sensor_SE3(calib, key.frame_token),
+                    channel,
+                    np.asarray(calib["camera_intrinsic"], dtype=np.float64),
+                    int(sd["width"]),
+                    int(sd["height"]),
+                    self._sensor_SE3(calib, key.frame_token),
                 )
             except GeometryError as exc:
-                raise FrameError(key.frame_token, f"calibrated_sensor {calib['token']}: {exc}", self._table_path("calibrated_sensor"), "load") from None
+                raise FrameError(
+                    key.frame_token, f"calibrated_sensor {calib['token']}: {exc}", self._table_path("calibrated_sensor"), "load"
+                ) from None
             views.append(
                 CameraView(
                     camera=camera,

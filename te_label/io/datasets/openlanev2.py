@@ -94,7 +94,9 @@ class OpenLaneV2Adapter:
         if not by_segment:
             what = f" in split {version!r}" if version else ""
             what += f" for segments {list(scenes)}" if scenes else ""
-            raise DatasetError(f"not an OpenLane-V2 dataroot: no <split>/<segment>/info/<timestamp>.json{what} under {self.dataroot}")
+            raise DatasetError(
+                f"not an OpenLane-V2 dataroot: no <split>/<segment>/info/<timestamp>.json{what} under {self.dataroot}"
+            )
         if scenes:
             unknown = sorted(set(scenes) - {seg for _, seg in by_segment})
             if unknown:
@@ -146,7 +148,9 @@ class OpenLaneV2Adapter:
             try:
                 cam_key = self._camera_key(sensors, name)
             except KeyError:
-                raise FrameError(token, f"no camera {name!r} in the info's sensor object (has {sorted(sensors)})", path, "load") from None
+                raise FrameError(
+                    token, f"no camera {name!r} in the info's sensor object (has {sorted(sensors)})", path, "load"
+                ) from None
             cam = sensors[cam_key]
             try:
                 relpath = str(cam["image_path"])
@@ -154,7 +158,9 @@ class OpenLaneV2Adapter:
                 ego_SE3_cam = SE3(np.asarray(ext["rotation"], dtype=np.float64), np.asarray(ext["translation"], dtype=np.float64))
                 K = np.asarray(cam["intrinsic"]["K"], dtype=np.float64)
             except (KeyError, TypeError, ValueError, GeometryError) as exc:
-                raise FrameError(token, f"{cam_key} calibration (camera -> ego extrinsic, K) is missing or invalid: {exc}", path, "load") from None
+                raise FrameError(
+                    token, f"{cam_key} calibration (camera -> ego extrinsic, K) is missing or invalid: {exc}", path, "load"
+                ) from None
             image_path = root / relpath
             try:
                 with Image.open(image_path) as im:
@@ -170,8 +176,11 @@ class OpenLaneV2Adapter:
             if cam_key in FRONT_CAMERAS:
                 front_name = cam_key
                 distortion = cam["intrinsic"].get("distortion")
-            views.append(CameraView(camera=camera, image_path=image_path, image_relpath=relpath, timestamp_us=ts_us,
-                                    world_SE3_ego=world_SE3_ego))
+            views.append(
+                CameraView(
+                    camera=camera, image_path=image_path, image_relpath=relpath, timestamp_us=ts_us, world_SE3_ego=world_SE3_ego
+                )
+            )
         meta = info.get("meta_data") or {}
         metadata = {
             META_OLV2_INFO_PATH: str(path),

@@ -46,7 +46,7 @@ def run_folder_shards(run_dir: str | Path) -> tuple[Path, list[Path]]:
 
 def read_shard_metadata(path: Path) -> dict[str, str]:
     meta = pq.read_schema(path).metadata or {}
-    return {k.decode()[len(META_PREFIX):]: v.decode() for k, v in meta.items() if k.decode().startswith(META_PREFIX)}
+    return {k.decode()[len(META_PREFIX) :]: v.decode() for k, v in meta.items() if k.decode().startswith(META_PREFIX)}
 
 
 def read_table(paths: str | Path | Sequence[str | Path], columns: Sequence[str] | None = None) -> pa.Table:

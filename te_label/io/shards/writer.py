@@ -21,7 +21,9 @@ META_PREFIX = "te_label."
 TMP_SUFFIX = ".tmp"
 
 
-def shard_metadata(config_hash: str, shard_id: str, extra: Mapping[str, object] | None = None, schema_version: str = SCHEMA_VERSION) -> dict[bytes, bytes]:
+def shard_metadata(
+    config_hash: str, shard_id: str, extra: Mapping[str, object] | None = None, schema_version: str = SCHEMA_VERSION
+) -> dict[bytes, bytes]:
     meta = {
         "schema_version": schema_version,
         "version": __version__,
@@ -33,7 +35,9 @@ def shard_metadata(config_hash: str, shard_id: str, extra: Mapping[str, object] 
     return {f"{META_PREFIX}{k}".encode(): str(v).encode() for k, v in meta.items()}
 
 
-def records_table(records: Sequence[object], schema: pa.Schema = FRAME_SCHEMA, metadata: dict[bytes, bytes] | None = None) -> pa.Table:
+def records_table(
+    records: Sequence[object], schema: pa.Schema = FRAME_SCHEMA, metadata: dict[bytes, bytes] | None = None
+) -> pa.Table:
     table = pa.Table.from_pylist([to_row(r) for r in records], schema=schema)
     return table.replace_schema_metadata(metadata) if metadata else table
 
@@ -63,20 +67,41 @@ def write_table_atomic(path: Path, table: pa.Table) -> Path:
     return path
 
 
-def write_records(path: Path, records: Sequence[object], schema: pa.Schema, config_hash: str, shard_id: str,
-                  extra_metadata: Mapping[str, object] | None = None, schema_version: str = SCHEMA_VERSION) -> Path:
+def write_records(
+    path: Path,
+    records: Sequence[object],
+    schema: pa.Schema,
+    config_hash: str,
+    shard_id: str,
+    extra_metadata: Mapping[str, object] | None = None,
+    schema_version: str = SCHEMA_VERSION,
+) -> Path:
     return write_rows(path, [to_row(r) for r in records], schema, config_hash, shard_id, extra_metadata, schema_version)
 
 
-def write_rows(path: Path, rows: Sequence[dict], schema: pa.Schema, config_hash: str, shard_id: str,
-               extra_metadata: Mapping[str, object] | None = None, schema_version: str = SCHEMA_VERSION) -> Path:
+def write_rows(
+    path: Path,
+    rows: Sequence[dict],
+    schema: pa.Schema,
+    config_hash: str,
+    shard_id: str,
+    extra_metadata: Mapping[str, object] | None = None,
+    schema_version: str = SCHEMA_VERSION,
+) -> Path:
     """Rows already converted with ``to_row`` (e.g. in a worker process), written atomically."""
     table = pa.Table.from_pylist(list(rows), schema=schema).replace_schema_metadata(
-        shard_metadata(config_hash, shard_id, extra_metadata, schema_version))
+        shard_metadata(config_hash, shard_id, extra_metadata, schema_version)
+    )
     return write_table_atomic(path, table)
 
 
-def write_shard(path: Path, records: Sequence[FrameRecord], config_hash: str, shard_id: str, extra_metadata: Mapping[str, object] | None = None) -> Path:
+def write_shard(
+    path: Path,
+    records: Sequence[FrameRecord],
+    config_hash: str,
+    shard_id: str,
+    extra_metadata: Mapping[str, object] | None = None,
+) -> Path:
     """Write frame records to ``path`` atomically; a reader never sees a partial file."""
     return write_records(path, records, FRAME_SCHEMA, config_hash, shard_id, extra_metadata)
 

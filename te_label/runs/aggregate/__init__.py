@@ -24,5 +24,14 @@ from te_label.runs.aggregate.records import (
 from te_label.runs.aggregate.run import aggregate_run
 from te_label.runs.aggregate.states import LightHMM
 
-__all__ = ["aggregate_run", "AggregateConfig", "AggregateFrame", "AggregatedTE", "AGGREGATE_DIR", "AGGREGATE_SCHEMA",
-           "AGGREGATE_SCHEMA_VERSION", "aggregate_schema_json", "LightHMM"]
+__all__ = [
+    "aggregate_run",
+    "AggregateConfig",
+    "AggregateFrame",
+    "AggregatedTE",
+    "AGGREGATE_DIR",
+    "AGGREGATE_SCHEMA",
+    "AGGREGATE_SCHEMA_VERSION",
+    "aggregate_schema_json",
+    "LightHMM",
+]

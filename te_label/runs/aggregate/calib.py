@@ -126,7 +126,9 @@ class AdapterCalibration:
                 if np.abs(ego_SE3_cam.transform_points(cam) - ego).max() > FIT_TOLERANCE_M:
                     return self._reject(row, f"the adapter's {view.name} calibration does not reproduce the shard's centers")
             world_SE3_cam = view.world_SE3_ego.compose(ego_SE3_cam)
-            out[view.name] = CameraPose(world_SE3_cam, view.world_SE3_ego.inverse(), lidar_SE3_world, view.camera.fx_px, "adapter")
+            out[view.name] = CameraPose(
+                world_SE3_cam, view.world_SE3_ego.inverse(), lidar_SE3_world, view.camera.fx_px, "adapter"
+            )
         missing = {t["camera"] for t in row.get("tes") or ()} - set(out)
         if missing:
             return self._reject(row, f"the adapter has no camera {sorted(missing)}")
@@ -172,13 +174,16 @@ class SceneFit:
             ego_SE3_cam = self.ego_SE3_cam[camera]
             lidar_SE3_world = None
             with_lidar = [t for t in tes if t["camera"] == camera and t.get("center_lidar_m") is not None]
-            fit = fit_rigid(np.array([t["center_cam_m"] for t in with_lidar]).reshape(-1, 3),
-                            np.array([t["center_lidar_m"] for t in with_lidar]).reshape(-1, 3))
+            fit = fit_rigid(
+                np.array([t["center_cam_m"] for t in with_lidar]).reshape(-1, 3),
+                np.array([t["center_lidar_m"] for t in with_lidar]).reshape(-1, 3),
+            )
             world_SE3_cam = row_pose.compose(ego_SE3_cam)
             if fit is not None and fit[1] <= FIT_TOLERANCE_M:
                 lidar_SE3_world = fit[0].compose(world_SE3_cam.inverse())
-            out[camera] = CameraPose(world_SE3_cam, row_pose.inverse(), lidar_SE3_world,
-                                     self.fx_px.get(camera) or default_focal_px, "shard-fit")
+            out[camera] = CameraPose(
+                world_SE3_cam, row_pose.inverse(), lidar_SE3_world, self.fx_px.get(camera) or default_focal_px, "shard-fit"
+            )
         return out
 
 

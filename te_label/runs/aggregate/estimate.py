@@ -166,8 +166,12 @@ def _fit_rays(obs: Sequence[Observation], cfg: AggregateConfig) -> tuple[np.ndar
             chi2 = float(perp2[use_ray].sum() + along2[use_prior].sum())
             dof = int(2 * use_ray.sum() + use_prior[has_dir].sum() + 3 * use_prior[~has_dir].sum()) - 3
             keep = use_ray | (~has_dir & use_prior)
-            return (x, _inflate(cov, chi2, dof), [o.index for k, o in enumerate(obs) if keep[k]],
-                    [o.index for k, o in enumerate(obs) if not keep[k]])
+            return (
+                x,
+                _inflate(cov, chi2, dof),
+                [o.index for k, o in enumerate(obs) if keep[k]],
+                [o.index for k, o in enumerate(obs) if not keep[k]],
+            )
         if cand_perp.max() >= cand_along.max():
             k = int(np.argmax(cand_perp))
             use_ray[k] = False
@@ -202,7 +206,9 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
     if len(obs) == 1:
         o = obs[0]
         cov = o.cov(o.sigma_along_m)
-        return Estimate(o.p_world.copy(), cov, METHOD_SINGLE, (o.index,), (), int(o.is_lidar), _sigma_max(cov), None, None, None, None)
+        return Estimate(
+            o.p_world.copy(), cov, METHOD_SINGLE, (o.index,), (), int(o.is_lidar), _sigma_max(cov), None, None, None, None
+        )
     by_index = {o.index: o for o in obs}
     lidar = _fit_lidar(obs, cfg)
     if lidar is not None:
@@ -213,12 +219,28 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
         method = METHOD_MONO
     sup = [by_index[i] for i in supporting]
     residual, baseline, parallax = _geometry(sup, x)
-    if method == METHOD_MONO and baseline is not None and len(sup) >= 2 \
-            and baseline >= cfg.min_baseline_m and parallax >= cfg.min_parallax_deg:
+    if (
+        method == METHOD_MONO
+        and baseline is not None
+        and len(sup) >= 2
+        and baseline >= cfg.min_baseline_m
+        and parallax >= cfg.min_parallax_deg
+    ):
         method = METHOD_TRIANGULATED
     spread = float(np.sqrt(np.mean([np.sum((o.p_world - x) ** 2) for o in sup]))) if len(sup) > 1 else None
-    return Estimate(x, cov, method, tuple(supporting), tuple(outliers), sum(1 for o in sup if o.is_lidar), _sigma_max(cov),
-                    spread, residual, baseline, parallax)
+    return Estimate(
+        x,
+        cov,
+        method,
+        tuple(supporting),
+        tuple(outliers),
+        sum(1 for o in sup if o.is_lidar),
+        _sigma_max(cov),
+        spread,
+        residual,
+        baseline,
+        parallax,
+    )
 
 
 __all__ = ["Observation", "Estimate", "estimate_track"]

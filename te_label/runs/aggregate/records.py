@@ -109,4 +109,3 @@ def write_aggregate_schema(folder: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(aggregate_schema_json(), indent=2) + "\n")
     return path
-

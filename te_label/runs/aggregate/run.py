@@ -18,11 +18,8 @@ are deferred (reported, not written) until a later call finds the gap filled.
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import re
-import socket
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,14 +27,14 @@ from typing import Any, Callable, Iterator, Mapping, Optional
 
 import pyarrow.parquet as pq
 
+from te_label.foundation.errors import TELabelError
+from te_label.io.shards.reader import read_shard_metadata
+from te_label.io.shards.writer import TMP_SUFFIX, tmp_is_stale, write_records
+from te_label.pipeline.run_folder import RunFolder
 from te_label.runs.aggregate.calib import AdapterCalibration
 from te_label.runs.aggregate.config import AggregateConfig
 from te_label.runs.aggregate.records import AGGREGATE_DIR, AGGREGATE_SCHEMA, AGGREGATE_SCHEMA_VERSION, AggregateFrame
 from te_label.runs.aggregate.scene import AggregateStats, aggregate_scene
-from te_label.foundation.errors import OutputError, TELabelError
-from te_label.io.shards.reader import read_shard_metadata
-from te_label.pipeline.run_folder import RunFolder
-from te_label.io.shards.writer import TMP_SUFFIX, tmp_is_stale, write_records
 
 _KEY_COLUMNS = ["dataset", "log", "scene", "scene_token"]
 _SHARD_NAME = re.compile(r"^(?P<dataset>.+)-(?P<index>\d{5,})-(?P<digest>[0-9a-f]+)$")
@@ -64,8 +61,6 @@ class _File:
     needed: bool = False
 
 
-
-
 def _output_is_current(path: Path, src: _File, agg_hash: str) -> bool:
     if not path.is_file():
         return False
@@ -73,8 +68,12 @@ def _output_is_current(path: Path, src: _File, agg_hash: str) -> bool:
         meta = read_shard_metadata(path)
     except Exception:  # unreadable: recompute
         return False
-    return (meta.get("config_hash") == src.meta.get("config_hash") and meta.get("shard_id") == src.meta.get("shard_id")
-            and meta.get("aggregate_hash") == agg_hash and meta.get("source_rows") == str(src.rows))
+    return (
+        meta.get("config_hash") == src.meta.get("config_hash")
+        and meta.get("shard_id") == src.meta.get("shard_id")
+        and meta.get("aggregate_hash") == agg_hash
+        and meta.get("source_rows") == str(src.rows)
+    )
 
 
 def _open_calibration(folder: RunFolder, log: Callable[[str], None]) -> Optional[AdapterCalibration]:
@@ -108,8 +107,10 @@ def _plan(folder: RunFolder, files: list[_File], force: bool, agg_hash: str, out
         by_index = {f.index: f for f in files}
         missing = sorted(set(range(expected)) - set(by_index))
         if missing:
-            log(f"note: frames shard(s) with index {missing[:5]}{'...' if len(missing) > 5 else ''} are not written yet; "
-                "files whose scenes continue into them are deferred")
+            log(
+                f"note: frames shard(s) with index {missing[:5]}{'...' if len(missing) > 5 else ''} are not written yet; "
+                "files whose scenes continue into them are deferred"
+            )
         for m in missing:
             before, after = by_index.get(m - 1), by_index.get(m + 1)
             if before is not None and before.last is not None:
@@ -145,8 +146,9 @@ def _segments(files: list[_File]) -> Iterator[list[tuple[int, _File]]]:
         yield seg
 
 
-def aggregate_run(run_dir: Path, *, force: bool = False, log: Callable[[str], None] = print,
-                  config: Optional[AggregateConfig] = None) -> dict:
+def aggregate_run(
+    run_dir: Path, *, force: bool = False, log: Callable[[str], None] = print, config: Optional[AggregateConfig] = None
+) -> dict:
     """Write ``RUN/aggregate/`` for a labelled run folder; returns the summary (also in ``RUN/aggregate.json``)."""
     t0 = time.perf_counter()
     cfg = config or AggregateConfig()
@@ -169,8 +171,16 @@ def aggregate_run(run_dir: Path, *, force: bool = False, log: Callable[[str], No
     for p in paths:
         keys = pq.read_table(p, columns=_KEY_COLUMNS).to_pylist()
         m = _SHARD_NAME.match(p.stem)
-        files.append(_File(p, read_shard_metadata(p), len(keys), sequence_key(keys[0]) if keys else None,
-                           sequence_key(keys[-1]) if keys else None, int(m["index"]) if m else None))
+        files.append(
+            _File(
+                p,
+                read_shard_metadata(p),
+                len(keys),
+                sequence_key(keys[0]) if keys else None,
+                sequence_key(keys[-1]) if keys else None,
+                int(m["index"]) if m else None,
+            )
+        )
     _plan(folder, files, force, agg_hash, out_dir, log)
     stats = AggregateStats()
     written = 0
@@ -183,16 +193,28 @@ def aggregate_run(run_dir: Path, *, force: bool = False, log: Callable[[str], No
     skipped = sum(1 for f in files if not f.todo)
     deferred = [f.path.name for f in files if f.todo and f.deferred]
     summary = {
-        "folder": str(out_dir), "files": len(files), "files_written": written, "files_skipped": skipped,
-        "files_deferred": deferred, "files_removed": removed, "aggregate_hash": agg_hash,
-        "elapsed_s": round(time.perf_counter() - t0, 3), **stats.as_dict(),
+        "folder": str(out_dir),
+        "files": len(files),
+        "files_written": written,
+        "files_skipped": skipped,
+        "files_deferred": deferred,
+        "files_removed": removed,
+        "aggregate_hash": agg_hash,
+        "elapsed_s": round(time.perf_counter() - t0, 3),
+        **stats.as_dict(),
     }
     folder.write_json(SUMMARY_FILE, summary)
     return summary
 
 
-def _run_segment(seg: list[tuple[int, _File]], out_dir: Path, cfg: AggregateConfig, agg_hash: str,
-                 calibration: Optional[AdapterCalibration], stats: AggregateStats) -> int:
+def _run_segment(
+    seg: list[tuple[int, _File]],
+    out_dir: Path,
+    cfg: AggregateConfig,
+    agg_hash: str,
+    calibration: Optional[AdapterCalibration],
+    stats: AggregateStats,
+) -> int:
     """Stream the files of one contiguous segment; returns the number of files written."""
     results: dict[int, dict[int, AggregateFrame]] = {k: {} for k, _ in seg}
     files = dict(seg)
@@ -215,10 +237,22 @@ def _run_segment(seg: list[tuple[int, _File]], out_dir: Path, cfg: AggregateConf
             if len(results[k]) == f.rows and k in done_reading:
                 if f.todo and not f.deferred:
                     frames = [results[k][i] for i in range(f.rows)]
-                    extra = {"config": f.meta.get("config", "{}"), "aggregate": cfg.hashed(), "aggregate_hash": agg_hash,
-                             "source_rows": str(f.rows), "source_file": f.path.name}
-                    write_records(out_dir / f.path.name, frames, AGGREGATE_SCHEMA, f.meta.get("config_hash", ""),
-                                  f.meta.get("shard_id", f.path.stem), extra, AGGREGATE_SCHEMA_VERSION)
+                    extra = {
+                        "config": f.meta.get("config", "{}"),
+                        "aggregate": cfg.hashed(),
+                        "aggregate_hash": agg_hash,
+                        "source_rows": str(f.rows),
+                        "source_file": f.path.name,
+                    }
+                    write_records(
+                        out_dir / f.path.name,
+                        frames,
+                        AGGREGATE_SCHEMA,
+                        f.meta.get("config_hash", ""),
+                        f.meta.get("shard_id", f.path.stem),
+                        extra,
+                        AGGREGATE_SCHEMA_VERSION,
+                    )
                     n += 1
                 del results[k]
         return n

@@ -21,6 +21,8 @@ from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
 
+from te_label.foundation.geometry import SE3
+from te_label.foundation.records.classes import LIGHT
 from te_label.runs.aggregate.calib import AdapterCalibration, CameraPose, SceneFit, pose_from_row
 from te_label.runs.aggregate.config import AggregateConfig
 from te_label.runs.aggregate.estimate import Estimate, Observation, estimate_track
@@ -37,8 +39,6 @@ from te_label.runs.aggregate.records import (
     AggregatedTE,
     AggregateFrame,
 )
-from te_label.foundation.geometry import SE3
-from te_label.foundation.records.classes import LIGHT
 
 _BIG = 1e12
 
@@ -70,10 +70,17 @@ class AggregateStats:
             return round(a / b, 4) if b else None
 
         return {
-            "scenes": self.scenes, "frames": self.frames, "observations": self.observations, "tracks": self.tracks,
-            "frame_fallback": dict(sorted(self.frame_fallback.items())), "calibration": dict(sorted(self.calibration.items())),
-            "methods": dict(sorted(self.methods.items())), "track_methods": dict(sorted(self.track_methods.items())),
-            "outlier_observations": self.outliers, "track_merges": self.merges, "lights_changed_by_smoothing": self.lights_smoothed,
+            "scenes": self.scenes,
+            "frames": self.frames,
+            "observations": self.observations,
+            "tracks": self.tracks,
+            "frame_fallback": dict(sorted(self.frame_fallback.items())),
+            "calibration": dict(sorted(self.calibration.items())),
+            "methods": dict(sorted(self.methods.items())),
+            "track_methods": dict(sorted(self.track_methods.items())),
+            "outlier_observations": self.outliers,
+            "track_merges": self.merges,
+            "lights_changed_by_smoothing": self.lights_smoothed,
             "annotation_id_agreement": {
                 "consecutive_track_pairs": self.track_pairs,
                 "same_id_given_same_track": ratio(self.track_pairs_same_id, self.track_pairs),
@@ -107,7 +114,9 @@ def _box_long_side_px(te: Mapping[str, Any]) -> float:
     return float(max(b["x_max_px"] - b["x_min_px"], b["y_max_px"] - b["y_min_px"]))
 
 
-def _sigmas(cfg: AggregateConfig, te: Mapping[str, Any], range_m: float, range_mono_m: float, fx_px: float) -> tuple[float, float, float, bool]:
+def _sigmas(
+    cfg: AggregateConfig, te: Mapping[str, Any], range_m: float, range_mono_m: float, fx_px: float
+) -> tuple[float, float, float, bool]:
     """sigma_perp, sigma_along (of the single-frame point), sigma_mono (of the mono point), is_lidar."""
     sigma_px = cfg.pixel_sigma_px + cfg.pixel_sigma_box_frac * _box_long_side_px(te)
     perp = float(np.hypot(range_m * sigma_px / fx_px, cfg.pose_sigma_m))
@@ -122,8 +131,17 @@ def _sigmas(cfg: AggregateConfig, te: Mapping[str, Any], range_m: float, range_m
     return perp, along, mono, is_lidar
 
 
-def _observation(cfg: AggregateConfig, index: int, step: int, frame_index: int, te_index: int, te: Mapping[str, Any],
-                 time_s: float, pose: SE3, view: Optional[CameraPose]) -> Observation:
+def _observation(
+    cfg: AggregateConfig,
+    index: int,
+    step: int,
+    frame_index: int,
+    te_index: int,
+    te: Mapping[str, Any],
+    time_s: float,
+    pose: SE3,
+    view: Optional[CameraPose],
+) -> Observation:
     p_cam = np.asarray(te["center_cam_m"], dtype=np.float64)
     range_m = float(np.linalg.norm(p_cam))
     ref, depth = te.get("reference_depth_m"), float(te["depth_m"])
@@ -143,10 +161,24 @@ def _observation(cfg: AggregateConfig, index: int, step: int, frame_index: int, 
     if view is None:
         mono = float(np.hypot(cfg.mono_sigma_rel * range_m, cfg.pose_sigma_m))
     return Observation(
-        index=index, step=step, frame_index=frame_index, te_index=te_index, time_s=time_s, kind=te["kind"],
-        class_id=int(te["class_id"]), te_id=str(te["te_id"]), p_world=p_world, p_mono_world=p_mono,
-        origin_world=origin, dir_world=direction, range_m=range_m, is_lidar=is_lidar, sigma_perp_m=perp,
-        sigma_along_m=along, sigma_mono_m=mono, sigma_assoc_along_m=max(along, cfg.assoc_depth_sigma_rel * range_m),
+        index=index,
+        step=step,
+        frame_index=frame_index,
+        te_index=te_index,
+        time_s=time_s,
+        kind=te["kind"],
+        class_id=int(te["class_id"]),
+        te_id=str(te["te_id"]),
+        p_world=p_world,
+        p_mono_world=p_mono,
+        origin_world=origin,
+        dir_world=direction,
+        range_m=range_m,
+        is_lidar=is_lidar,
+        sigma_perp_m=perp,
+        sigma_along_m=along,
+        sigma_mono_m=mono,
+        sigma_assoc_along_m=max(along, cfg.assoc_depth_sigma_rel * range_m),
     )
 
 
@@ -235,36 +267,63 @@ def _smooth(track: _Track, cfg: AggregateConfig) -> dict[int, int]:
     return {o.index: majority for o in obs}
 
 
-def _single(te: Mapping[str, Any], cfg: AggregateConfig, fallback: Optional[str], track_id: Optional[int],
-            pose: Optional[SE3]) -> AggregatedTE:
+def _single(
+    te: Mapping[str, Any], cfg: AggregateConfig, fallback: Optional[str], track_id: Optional[int], pose: Optional[SE3]
+) -> AggregatedTE:
     p_cam = np.asarray(te["center_cam_m"], dtype=np.float64)
     r = float(np.linalg.norm(p_cam))
     perp, along, _, is_lidar = _sigmas(cfg, te, r, r, cfg.default_focal_px)
     state = LIGHT_STATES.get(int(te["class_id"])) if te["kind"] == LIGHT else None
     world = None if pose is None else _vec(pose.transform_points(np.asarray(te["center_ego_m"], dtype=np.float64)))
     return AggregatedTE(
-        te_id=str(te["te_id"]), camera=te["camera"], class_id=int(te["class_id"]), kind=te["kind"], track_id=track_id,
-        method=METHOD_SINGLE, fallback=fallback, role=ROLE_SUPPORTING,
-        center_cam_m=_vec(te["center_cam_m"]), center_ego_m=_vec(te["center_ego_m"]),
+        te_id=str(te["te_id"]),
+        camera=te["camera"],
+        class_id=int(te["class_id"]),
+        kind=te["kind"],
+        track_id=track_id,
+        method=METHOD_SINGLE,
+        fallback=fallback,
+        role=ROLE_SUPPORTING,
+        center_cam_m=_vec(te["center_cam_m"]),
+        center_ego_m=_vec(te["center_ego_m"]),
         center_lidar_m=None if te.get("center_lidar_m") is None else _vec(te["center_lidar_m"]),
-        agg_center_cam_m=_vec(te["center_cam_m"]), agg_center_ego_m=_vec(te["center_ego_m"]),
+        agg_center_cam_m=_vec(te["center_cam_m"]),
+        agg_center_ego_m=_vec(te["center_ego_m"]),
         agg_center_lidar_m=None if te.get("center_lidar_m") is None else _vec(te["center_lidar_m"]),
-        agg_center_world_m=world, uncertainty_m=max(perp, along), spread_m=None, residual_m=None, baseline_m=None,
-        parallax_deg=None, num_observations=1, num_supporting=1, num_lidar_supporting=int(is_lidar),
-        raw_state=state, smoothed_state=state, smoothed_class_id=int(te["class_id"]),
+        agg_center_world_m=world,
+        uncertainty_m=max(perp, along),
+        spread_m=None,
+        residual_m=None,
+        baseline_m=None,
+        parallax_deg=None,
+        num_observations=1,
+        num_supporting=1,
+        num_lidar_supporting=int(is_lidar),
+        raw_state=state,
+        smoothed_state=state,
+        smoothed_class_id=int(te["class_id"]),
     )
 
 
 def _frame(row: Mapping[str, Any], fallback: Optional[str], calibration: str, tes: Sequence[AggregatedTE]) -> AggregateFrame:
     return AggregateFrame(
-        frame_token=row["frame_token"], dataset=row["dataset"], log=row["log"], scene=row["scene"],
-        scene_token=row["scene_token"], timestamp_us=int(row["timestamp_us"]), status=row["status"], fallback=fallback,
-        calibration=calibration, num_tes=len(tes), tes=tuple(tes),
+        frame_token=row["frame_token"],
+        dataset=row["dataset"],
+        log=row["log"],
+        scene=row["scene"],
+        scene_token=row["scene_token"],
+        timestamp_us=int(row["timestamp_us"]),
+        status=row["status"],
+        fallback=fallback,
+        calibration=calibration,
+        num_tes=len(tes),
+        tes=tuple(tes),
     )
 
 
-def aggregate_scene(rows: Sequence[Mapping[str, Any]], cfg: AggregateConfig, calibration: Optional[AdapterCalibration],
-                    stats: AggregateStats) -> list[AggregateFrame]:
+def aggregate_scene(
+    rows: Sequence[Mapping[str, Any]], cfg: AggregateConfig, calibration: Optional[AdapterCalibration], stats: AggregateStats
+) -> list[AggregateFrame]:
     """The aggregate rows of one scene's frames rows (plain dicts as the shards hold them), in input order."""
     stats.scenes += 1
     stats.frames += len(rows)
@@ -303,8 +362,9 @@ def aggregate_scene(rows: Sequence[Mapping[str, Any]], cfg: AggregateConfig, cal
         for i, te in enumerate(row["tes"]):
             t_us = _camera_time_us(row, te["camera"])
             step_keys.append((t_us, k, te["camera"]))
-            observations.append(_observation(cfg, len(observations), -1, k, i, te, t_us / 1e6, poses[k],
-                                             v.get(te["camera"]) if v else None))
+            observations.append(
+                _observation(cfg, len(observations), -1, k, i, te, t_us / 1e6, poses[k], v.get(te["camera"]) if v else None)
+            )
     step_index = {key: s for s, key in enumerate(sorted(set(step_keys)))}
     for o, key in zip(observations, step_keys):
         o.step = step_index[key]
@@ -348,7 +408,9 @@ def aggregate_scene(rows: Sequence[Mapping[str, Any]], cfg: AggregateConfig, cal
     return [out[k] for k in range(len(rows))]
 
 
-def _count_id_pairs(observations: Sequence[Observation], assigned: Mapping[int, tuple], posed: Sequence[int], stats: AggregateStats) -> None:
+def _count_id_pairs(
+    observations: Sequence[Observation], assigned: Mapping[int, tuple], posed: Sequence[int], stats: AggregateStats
+) -> None:
     by_frame: dict[int, dict[str, Observation]] = {}
     for o in observations:
         by_frame.setdefault(o.frame_index, {})[o.te_id] = o
@@ -362,8 +424,15 @@ def _count_id_pairs(observations: Sequence[Observation], assigned: Mapping[int, 
             stats.id_pairs_same_track += assigned[oa.index][0] == assigned[ob.index][0]
 
 
-def _element(te: Mapping[str, Any], o: Observation, track_id: int, track: _Track, smoothed_class: int, pose: SE3,
-             view: Optional[CameraPose]) -> AggregatedTE:
+def _element(
+    te: Mapping[str, Any],
+    o: Observation,
+    track_id: int,
+    track: _Track,
+    smoothed_class: int,
+    pose: SE3,
+    view: Optional[CameraPose],
+) -> AggregatedTE:
     e = track.estimate
     light = te["kind"] == LIGHT and 0 <= int(te["class_id"]) <= 3
     if e.method == METHOD_SINGLE:
@@ -383,17 +452,32 @@ def _element(te: Mapping[str, Any], o: Observation, track_id: int, track: _Track
             agg_ego = _vec(pose.inverse().transform_points(x))
         fallback = None
     return AggregatedTE(
-        te_id=str(te["te_id"]), camera=te["camera"], class_id=int(te["class_id"]), kind=te["kind"], track_id=track_id,
-        method=e.method, fallback=fallback,
+        te_id=str(te["te_id"]),
+        camera=te["camera"],
+        class_id=int(te["class_id"]),
+        kind=te["kind"],
+        track_id=track_id,
+        method=e.method,
+        fallback=fallback,
         role=ROLE_SUPPORTING if o.index in e.supporting else ROLE_OUTLIER if o.index in e.outliers else ROLE_UNUSED,
-        center_cam_m=_vec(te["center_cam_m"]), center_ego_m=_vec(te["center_ego_m"]),
+        center_cam_m=_vec(te["center_cam_m"]),
+        center_ego_m=_vec(te["center_ego_m"]),
         center_lidar_m=None if te.get("center_lidar_m") is None else _vec(te["center_lidar_m"]),
-        agg_center_cam_m=agg_cam, agg_center_ego_m=agg_ego, agg_center_lidar_m=agg_lidar, agg_center_world_m=world,
-        uncertainty_m=float(e.uncertainty_m), spread_m=e.spread_m, residual_m=e.residual_m, baseline_m=e.baseline_m,
-        parallax_deg=e.parallax_deg, num_observations=len(track.obs), num_supporting=len(e.supporting),
+        agg_center_cam_m=agg_cam,
+        agg_center_ego_m=agg_ego,
+        agg_center_lidar_m=agg_lidar,
+        agg_center_world_m=world,
+        uncertainty_m=float(e.uncertainty_m),
+        spread_m=e.spread_m,
+        residual_m=e.residual_m,
+        baseline_m=e.baseline_m,
+        parallax_deg=e.parallax_deg,
+        num_observations=len(track.obs),
+        num_supporting=len(e.supporting),
         num_lidar_supporting=e.num_lidar_supporting,
         raw_state=LIGHT_STATES[int(te["class_id"])] if light else None,
-        smoothed_state=LIGHT_STATES[smoothed_class] if light else None, smoothed_class_id=int(smoothed_class),
+        smoothed_state=LIGHT_STATES[smoothed_class] if light else None,
+        smoothed_class_id=int(smoothed_class),
     )
 
 

@@ -32,8 +32,8 @@ from typing import TYPE_CHECKING, Optional, Sequence
 
 import numpy as np
 
-from te_label.stages.depth import BoxDepth
 from te_label.foundation.errors import ConfigError, FrameError
+from te_label.stages.depth import BoxDepth
 
 if TYPE_CHECKING:
     from te_label.foundation.geometry import PinholeCamera
@@ -129,8 +129,13 @@ class DepthMap:
         return DepthMap(d, self.is_z_depth, self.is_metric, self.source_width_px, self.source_height_px)
 
 
-def sample_boxes(depth_map: DepthMap, camera: "PinholeCamera", detections: Sequence["Detection2D"],
-                 reference_sample: str = "center", inner_fraction: float = 0.5) -> list[BoxDepth]:
+def sample_boxes(
+    depth_map: DepthMap,
+    camera: "PinholeCamera",
+    detections: Sequence["Detection2D"],
+    reference_sample: str = "center",
+    inner_fraction: float = 0.5,
+) -> list[BoxDepth]:
     """Both samples per box; ``depth_m`` is the one named by ``reference_sample`` (z-depth)."""
     if not detections:
         return []
@@ -164,22 +169,35 @@ class DepthMapCache:
                 meta = json.loads(str(data["meta"]))
                 if meta.get("format") != CACHE_FORMAT:
                     return None
-                return DepthMap(data["depth"].astype(np.float32), bool(meta["is_z_depth"]), bool(meta["is_metric"]),
-                                int(meta["source_width_px"]), int(meta["source_height_px"]))
+                return DepthMap(
+                    data["depth"].astype(np.float32),
+                    bool(meta["is_z_depth"]),
+                    bool(meta["is_metric"]),
+                    int(meta["source_width_px"]),
+                    int(meta["source_height_px"]),
+                )
         except (OSError, ValueError, KeyError):  # unreadable or partial: recompute and overwrite
             return None
 
     def save(self, dataset: str, frame_token: str, camera: str, depth_map: DepthMap) -> Path:
         p = self.path(dataset, frame_token, camera)
         p.parent.mkdir(parents=True, exist_ok=True)
-        meta = {"format": CACHE_FORMAT, "is_z_depth": depth_map.is_z_depth, "is_metric": depth_map.is_metric,
-                "source_width_px": depth_map.source_width_px, "source_height_px": depth_map.source_height_px,
-                "model_key": self.model_key}
+        meta = {
+            "format": CACHE_FORMAT,
+            "is_z_depth": depth_map.is_z_depth,
+            "is_metric": depth_map.is_metric,
+            "source_width_px": depth_map.source_width_px,
+            "source_height_px": depth_map.source_height_px,
+            "model_key": self.model_key,
+        }
         tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
         try:
             with tmp.open("wb") as fh:
-                np.savez_compressed(fh, depth=np.clip(depth_map.depth_m, -FLOAT16_MAX_M, FLOAT16_MAX_M).astype(np.float16),
-                                    meta=np.array(json.dumps(meta, sort_keys=True)))
+                np.savez_compressed(
+                    fh,
+                    depth=np.clip(depth_map.depth_m, -FLOAT16_MAX_M, FLOAT16_MAX_M).astype(np.float16),
+                    meta=np.array(json.dumps(meta, sort_keys=True)),
+                )
             os.replace(tmp, p)
         finally:
             if tmp.exists():
@@ -211,8 +229,12 @@ def load_rgb(view: "CameraView", frame_token: str) -> np.ndarray:
         raise FrameError(frame_token, f"{view.name} image cannot be decoded: {exc}", view.image_path, "depth") from None
     cam = view.camera
     if rgb.shape[:2] != (cam.height_px, cam.width_px):
-        raise FrameError(frame_token, f"{view.name} image is {rgb.shape[1]}x{rgb.shape[0]} but the calibration says "
-                         f"{cam.width_px}x{cam.height_px}", view.image_path, "depth")
+        raise FrameError(
+            frame_token,
+            f"{view.name} image is {rgb.shape[1]}x{rgb.shape[0]} but the calibration says {cam.width_px}x{cam.height_px}",
+            view.image_path,
+            "depth",
+        )
     return rgb
 
 
@@ -244,8 +266,9 @@ class DenseDepthBackend:
     provides_reference = True
     max_batch = 8
 
-    def __init__(self, *, cache_dir: Optional[str] = None, reference_sample: str = "center", inner_fraction: float = 0.5,
-                 **_: object) -> None:
+    def __init__(
+        self, *, cache_dir: Optional[str] = None, reference_sample: str = "center", inner_fraction: float = 0.5, **_: object
+    ) -> None:
         if reference_sample not in REFERENCE_SAMPLES:
             raise ConfigError(f"depth.reference_sample must be one of {list(REFERENCE_SAMPLES)}, got {reference_sample!r}")
         if not 0.0 < float(inner_fraction) <= 1.0:
@@ -283,8 +306,12 @@ class DenseDepthBackend:
                 try:
                     maps = self.predict_maps([images[i] for i in chunk], [views[i] for i in chunk])
                 except (RuntimeError, ValueError) as exc:  # e.g. out of GPU memory, a bad input size
-                    raise FrameError(token, f"depth backend {self.name} failed on {[views[i].name for i in chunk]}: {exc}",
-                                     views[chunk[0]].image_path, "depth") from None
+                    raise FrameError(
+                        token,
+                        f"depth backend {self.name} failed on {[views[i].name for i in chunk]}: {exc}",
+                        views[chunk[0]].image_path,
+                        "depth",
+                    ) from None
                 self.network_calls += 1
                 self.images_predicted += len(chunk)
                 for i, m in zip(chunk, maps):
@@ -305,7 +332,9 @@ class DenseDepthBackend:
                 maps[i] = m
         return [m for m in maps if m is not None]
 
-    def estimate_views(self, frame: "Frame", items: Sequence[tuple["CameraView", Sequence["Detection2D"]]]) -> list[list[BoxDepth]]:
+    def estimate_views(
+        self, frame: "Frame", items: Sequence[tuple["CameraView", Sequence["Detection2D"]]]
+    ) -> list[list[BoxDepth]]:
         """Reference depths for several cameras of a frame; the cameras go through the network together."""
         items = [(v, d) for v, d in items]
         with_boxes = [i for i, (_, d) in enumerate(items) if d]

@@ -28,8 +28,8 @@ from typing import TYPE_CHECKING, Optional, Sequence
 
 import numpy as np
 
-from te_label.stages.depth.dense import DenseDepthBackend, DepthMap, model_key, torch_device
 from te_label.foundation.errors import ConfigError
+from te_label.stages.depth.dense import DenseDepthBackend, DepthMap, model_key, torch_device
 
 if TYPE_CHECKING:
     from te_label.foundation.records import CameraView
@@ -40,8 +40,10 @@ RECOMMENDED = "depth-anything/Depth-Anything-V2-Metric-Outdoor-Small-hf"
 def resolve_model_source(model: Optional[str], backend: str, example: str) -> tuple[str, bool]:
     """(source, is_local): an existing path is local; ``org/name`` is a hub id; anything else is an error."""
     if not model:
-        raise ConfigError(f"depth backend {backend} needs a model (depth.model / --depth-model): a local folder "
-                          f"or a hub id you name, e.g. {example}")
+        raise ConfigError(
+            f"depth backend {backend} needs a model (depth.model / --depth-model): a local folder "
+            f"or a hub id you name, e.g. {example}"
+        )
     p = Path(model).expanduser()
     if p.exists():
         return str(p.resolve()), True
@@ -54,8 +56,9 @@ def resolve_model_source(model: Optional[str], backend: str, example: str) -> tu
 class DepthAnythingDepth(DenseDepthBackend):
     name = "depth-anything"
 
-    def __init__(self, model: Optional[str] = None, device: str = "cpu", cache_dir: Optional[str] = None,
-                 batch: int = 8, **options: object) -> None:
+    def __init__(
+        self, model: Optional[str] = None, device: str = "cpu", cache_dir: Optional[str] = None, batch: int = 8, **options: object
+    ) -> None:
         super().__init__(cache_dir=cache_dir, **options)
         source, local = resolve_model_source(model, self.name, RECOMMENDED)
         try:
@@ -63,7 +66,9 @@ class DepthAnythingDepth(DenseDepthBackend):
             from transformers import AutoImageProcessor, DepthAnythingForDepthEstimation
             from transformers.utils import logging as hf_logging
         except ImportError as exc:
-            raise ConfigError(f"depth backend {self.name} needs torch and transformers (pip install 'te-label[models]'): {exc}") from None
+            raise ConfigError(
+                f"depth backend {self.name} needs torch and transformers (pip install 'te-label[models]'): {exc}"
+            ) from None
         hf_logging.disable_progress_bar()
         self.device = torch_device(device, self.name)
         try:
@@ -71,12 +76,15 @@ class DepthAnythingDepth(DenseDepthBackend):
             self.model = DepthAnythingForDepthEstimation.from_pretrained(source, local_files_only=local)
         except (OSError, ValueError) as exc:
             where = f"folder {source}" if local else f"hub id {source!r}"
-            raise ConfigError(f"depth backend {self.name}: cannot load a Depth Anything model and its image processor "
-                              f"from {where}: {exc}") from None
+            raise ConfigError(
+                f"depth backend {self.name}: cannot load a Depth Anything model and its image processor from {where}: {exc}"
+            ) from None
         kind = getattr(self.model.config, "depth_estimation_type", "relative")
         if kind != "metric":
-            raise ConfigError(f"depth backend {self.name}: {source} is a {kind} Depth Anything model (it predicts "
-                              f"relative inverse depth); use a metric checkpoint, e.g. {RECOMMENDED}")
+            raise ConfigError(
+                f"depth backend {self.name}: {source} is a {kind} Depth Anything model (it predicts "
+                f"relative inverse depth); use a metric checkpoint, e.g. {RECOMMENDED}"
+            )
         self.model.to(self.device).eval()
         self.max_depth_m = float(self.model.config.max_depth)
         self.max_batch = max(1, int(batch)) if self.device.type == "cuda" else 1  # batching does not help on CPU
@@ -91,5 +99,7 @@ class DepthAnythingDepth(DenseDepthBackend):
         with torch.inference_mode():
             depth = self.model(pixel_values=pixel_values).predicted_depth  # (B, h, w) metres
         depth = depth.float().cpu().numpy()
-        return [DepthMap(d, is_z_depth=True, is_metric=True, source_width_px=img.shape[1], source_height_px=img.shape[0])
-                for d, img in zip(depth, images)]
+        return [
+            DepthMap(d, is_z_depth=True, is_metric=True, source_width_px=img.shape[1], source_height_px=img.shape[0])
+            for d, img in zip(depth, images)
+        ]

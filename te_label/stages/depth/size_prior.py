@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from te_label.stages.depth import BoxDepth
 from te_label.foundation.records import LIGHT, CameraView, Detection2D, Frame, te_class
+from te_label.stages.depth import BoxDepth
 
 DEFAULT_LIGHT_LONG_SIDE_M = 0.90
 DEFAULT_SIGN_LONG_SIDE_M = 0.75
@@ -21,7 +21,12 @@ DEFAULT_SIGN_LONG_SIDE_M = 0.75
 class SizePriorDepth:
     name = "size-prior"
 
-    def __init__(self, light_long_side_m: float = DEFAULT_LIGHT_LONG_SIDE_M, sign_long_side_m: float = DEFAULT_SIGN_LONG_SIDE_M, **_: object) -> None:
+    def __init__(
+        self,
+        light_long_side_m: float = DEFAULT_LIGHT_LONG_SIDE_M,
+        sign_long_side_m: float = DEFAULT_SIGN_LONG_SIDE_M,
+        **_: object,
+    ) -> None:
         self.light_long_side_m = float(light_long_side_m)
         self.sign_long_side_m = float(sign_long_side_m)
 

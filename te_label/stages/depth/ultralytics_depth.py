@@ -28,8 +28,8 @@ from typing import TYPE_CHECKING, Optional, Sequence
 
 import numpy as np
 
-from te_label.stages.depth.dense import DenseDepthBackend, DepthMap, model_key, torch_device
 from te_label.foundation.errors import ConfigError
+from te_label.stages.depth.dense import DenseDepthBackend, DepthMap, model_key, torch_device
 
 if TYPE_CHECKING:
     from te_label.foundation.records import CameraView
@@ -40,12 +40,22 @@ DEFAULT_IMGSZ = 640
 class UltralyticsDepth(DenseDepthBackend):
     name = "ultralytics-depth"
 
-    def __init__(self, model: Optional[str] = None, device: str = "cpu", cache_dir: Optional[str] = None,
-                 imgsz: Optional[int] = None, metric: Optional[bool] = None, batch: int = 8, **options: object) -> None:
+    def __init__(
+        self,
+        model: Optional[str] = None,
+        device: str = "cpu",
+        cache_dir: Optional[str] = None,
+        imgsz: Optional[int] = None,
+        metric: Optional[bool] = None,
+        batch: int = 8,
+        **options: object,
+    ) -> None:
         super().__init__(cache_dir=cache_dir, **options)
         if not model:
-            raise ConfigError(f"depth backend {self.name} needs a model (depth.model / --depth-model): a *-depth.yaml "
-                              "(random weights) or a depth .pt file on disk")
+            raise ConfigError(
+                f"depth backend {self.name} needs a model (depth.model / --depth-model): a *-depth.yaml "
+                "(random weights) or a depth .pt file on disk"
+            )
         path = Path(model).expanduser()
         if model.endswith(".pt") and not path.is_file():
             raise ConfigError(f"depth backend {self.name}: weights file {model} does not exist (weights are never downloaded)")
@@ -58,7 +68,9 @@ class UltralyticsDepth(DenseDepthBackend):
 
             YOLO = ultralytics_module().YOLO  # offline settings before Ultralytics' first import
         except ImportError as exc:
-            raise ConfigError(f"depth backend {self.name} needs ultralytics and torch (pip install 'te-label[models]'): {exc}") from None
+            raise ConfigError(
+                f"depth backend {self.name} needs ultralytics and torch (pip install 'te-label[models]'): {exc}"
+            ) from None
         self.device = torch_device(device, self.name)
         try:
             yolo = YOLO(str(path) if path.exists() else model, task="depth")
@@ -99,5 +111,7 @@ class UltralyticsDepth(DenseDepthBackend):
         if isinstance(out, dict):
             out = out["depth"]
         depth = out.float().cpu().numpy().reshape(len(images), out.shape[-2], out.shape[-1])
-        return [DepthMap(d, is_z_depth=True, is_metric=self.is_metric, source_width_px=img.shape[1], source_height_px=img.shape[0])
-                for d, img in zip(depth, images)]
+        return [
+            DepthMap(d, is_z_depth=True, is_metric=self.is_metric, source_width_px=img.shape[1], source_height_px=img.shape[0])
+            for d, img in zip(depth, images)
+        ]

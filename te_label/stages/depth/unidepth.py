@@ -17,15 +17,17 @@ from typing import TYPE_CHECKING, Optional, Sequence
 
 import numpy as np
 
-from te_label.stages.depth.dense import DenseDepthBackend, DepthMap, model_key, torch_device
 from te_label.foundation.errors import ConfigError
+from te_label.stages.depth.dense import DenseDepthBackend, DepthMap, model_key, torch_device
 
 if TYPE_CHECKING:
     from te_label.foundation.records import CameraView
 
-INSTALL_HINT = ("install it from https://github.com/lpiccinelli-eth/UniDepth (git clone, then `pip install -e UniDepth` "
-                "with -c constraints.txt; it is not on PyPI and is CC BY-NC 4.0), or choose another backend: "
-                "--depth-backend depth-anything | ultralytics-depth | size-prior")
+INSTALL_HINT = (
+    "install it from https://github.com/lpiccinelli-eth/UniDepth (git clone, then `pip install -e UniDepth` "
+    "with -c constraints.txt; it is not on PyPI and is CC BY-NC 4.0), or choose another backend: "
+    "--depth-backend depth-anything | ultralytics-depth | size-prior"
+)
 EXAMPLE = "lpiccinelli/unidepth-v2-vitl14"
 
 
@@ -33,21 +35,23 @@ def import_unidepth():
     try:
         return importlib.import_module("unidepth.models")
     except ImportError as exc:
-        raise ConfigError(f"depth backend unidepth needs the `unidepth` package, which cannot be imported ({exc}); "
-                          f"{INSTALL_HINT}") from None
+        raise ConfigError(
+            f"depth backend unidepth needs the `unidepth` package, which cannot be imported ({exc}); {INSTALL_HINT}"
+        ) from None
 
 
 class UniDepthDepth(DenseDepthBackend):
     name = "unidepth"
 
-    def __init__(self, model: Optional[str] = None, device: str = "cpu", cache_dir: Optional[str] = None,
-                 batch: int = 8, **options: object) -> None:
+    def __init__(
+        self, model: Optional[str] = None, device: str = "cpu", cache_dir: Optional[str] = None, batch: int = 8, **options: object
+    ) -> None:
         super().__init__(cache_dir=cache_dir, **options)
         models = import_unidepth()
         from te_label.stages.depth.depth_anything import resolve_model_source
 
         source, _ = resolve_model_source(model, self.name, EXAMPLE)
-        cls = getattr(models, "UniDepthV2", None) or getattr(models, "UniDepthV1")
+        cls = getattr(models, "UniDepthV2", None) or models.UniDepthV1
         self.device = torch_device(device, self.name)
         try:
             self.model = cls.from_pretrained(source).to(self.device).eval()
@@ -64,5 +68,7 @@ class UniDepthDepth(DenseDepthBackend):
         with torch.inference_mode():
             depth = self.model.infer(rgb, K)["depth"]  # (B, 1, H, W) metres, z-depth
         depth = depth.float().cpu().numpy().reshape(len(images), depth.shape[-2], depth.shape[-1])
-        return [DepthMap(d, is_z_depth=True, is_metric=True, source_width_px=img.shape[1], source_height_px=img.shape[0])
-                for d, img in zip(depth, images)]
+        return [
+            DepthMap(d, is_z_depth=True, is_metric=True, source_width_px=img.shape[1], source_height_px=img.shape[0])
+            for d, img in zip(depth, images)
+        ]

@@ -16,8 +16,7 @@ class BoxSource(Protocol):
     name: str
     cameras: tuple[str, ...]  # cameras the source labels
 
-    def boxes_for(self, frame: "Frame") -> Optional[list["Detection2D"]]:
-        ...
+    def boxes_for(self, frame: "Frame") -> Optional[list["Detection2D"]]: ...
 
 
 def validated(frame: "Frame", detections: list["Detection2D"], path: object, where: list[str]) -> list["Detection2D"]:

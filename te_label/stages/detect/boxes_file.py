@@ -18,9 +18,9 @@ import math
 from pathlib import Path
 from typing import Optional
 
-from te_label.stages.detect import validated
 from te_label.foundation.errors import ConfigError, DatasetError, FrameError
 from te_label.foundation.records import Box2D, Detection2D, Frame, UnknownClassError, te_class, te_class_by_name
+from te_label.stages.detect import validated
 
 BOX_FIELDS = ("x_min", "y_min", "x_max", "y_max")
 COLUMNS = ("frame_token", "camera", *BOX_FIELDS, "class_id", "class_name", "score", "te_id", "error")
@@ -126,11 +126,18 @@ class BoxesFile:
 def _parquet_schema():
     import pyarrow as pa
 
-    return pa.schema([
-        ("frame_token", pa.string()), ("camera", pa.string()),
-        *[(k, pa.float64()) for k in BOX_FIELDS],
-        ("class_id", pa.int64()), ("class_name", pa.string()), ("score", pa.float64()), ("te_id", pa.string()), ("error", pa.string()),
-    ])
+    return pa.schema(
+        [
+            ("frame_token", pa.string()),
+            ("camera", pa.string()),
+            *[(k, pa.float64()) for k in BOX_FIELDS],
+            ("class_id", pa.int64()),
+            ("class_name", pa.string()),
+            ("score", pa.float64()),
+            ("te_id", pa.string()),
+            ("error", pa.string()),
+        ]
+    )
 
 
 def check_output(path: str | Path) -> Path:

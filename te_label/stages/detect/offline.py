@@ -45,7 +45,9 @@ def config_dir() -> Path:
     """The folder given to Ultralytics as ``YOLO_CONFIG_DIR`` (created; writable)."""
     if os.environ.get("YOLO_CONFIG_DIR"):
         return Path(os.environ["YOLO_CONFIG_DIR"]).expanduser()
-    base = os.environ.get("TE_LABEL_CACHE_DIR") or os.path.join(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache", "te-label")
+    base = os.environ.get("TE_LABEL_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache", "te-label"
+    )
     folder = Path(base).expanduser() / "ultralytics"
     if not _writable(folder):
         folder = Path(tempfile.mkdtemp(prefix="te-label-ultralytics-"))

@@ -11,10 +11,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Optional
 
-from te_label.stages.detect import validated
 from te_label.foundation.errors import DatasetError, FrameError
-from te_label.foundation.records import Box2D, Detection2D, Frame, te_class, UnknownClassError
+from te_label.foundation.records import Box2D, Detection2D, Frame, UnknownClassError, te_class
 from te_label.io.datasets.openlanev2_info import read_info as read_info_json
+from te_label.stages.detect import validated
 
 
 class OpenLaneV2Boxes:

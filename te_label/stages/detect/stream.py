@@ -39,8 +39,13 @@ class DetectSummary:
 
     def as_dict(self) -> dict:
         return {
-            "frames": self.frames, "images": self.images, "boxes": self.boxes, "frames_with_errors": self.frames_with_errors,
-            "errors": self.errors[:100], "elapsed_s": round(self.elapsed_s, 3), "model_s": round(self.model_s, 3),
+            "frames": self.frames,
+            "images": self.images,
+            "boxes": self.boxes,
+            "frames_with_errors": self.frames_with_errors,
+            "errors": self.errors[:100],
+            "elapsed_s": round(self.elapsed_s, 3),
+            "model_s": round(self.model_s, 3),
             "wait_for_decode_s": round(self.wait_s, 3),
             "images_per_s": round(self.images / self.elapsed_s, 3) if self.elapsed_s > 0 else None,
             "boxes_per_class": self.per_class,
@@ -51,13 +56,24 @@ def error_message(exc: FrameError) -> str:
     """The error without its leading ``frame <token>: `` (the row names the frame)."""
     text = str(exc)
     prefix = f"frame {exc.frame_token}: "
-    return text[len(prefix):] if text.startswith(prefix) else text
+    return text[len(prefix) :] if text.startswith(prefix) else text
 
 
 def rows_for(token: str, camera: str, raw, error: Optional[str] = None) -> list[dict]:
     """Boxes-file rows of one camera image: one per box, one null row when none, or an error row."""
-    null = {"frame_token": token, "camera": camera, "x_min": None, "y_min": None, "x_max": None, "y_max": None,
-            "class_id": None, "class_name": None, "score": None, "te_id": None, "error": None}
+    null = {
+        "frame_token": token,
+        "camera": camera,
+        "x_min": None,
+        "y_min": None,
+        "x_max": None,
+        "y_max": None,
+        "class_id": None,
+        "class_name": None,
+        "score": None,
+        "te_id": None,
+        "error": None,
+    }
     if error is not None:
         return [dict(null, error=error)]
     if raw is None or not len(raw):
@@ -66,9 +82,21 @@ def rows_for(token: str, camera: str, raw, error: Optional[str] = None) -> list[
     for i in range(len(raw)):
         x1, y1, x2, y2 = (round(float(v), 2) for v in raw.xyxy[i])
         cid = int(raw.class_ids[i])
-        out.append({"frame_token": token, "camera": camera, "x_min": x1, "y_min": y1, "x_max": x2, "y_max": y2,
-                    "class_id": cid, "class_name": TE_CLASSES[cid].name, "score": round(float(raw.scores[i]), 5),
-                    "te_id": f"{camera}:{i}", "error": None})
+        out.append(
+            {
+                "frame_token": token,
+                "camera": camera,
+                "x_min": x1,
+                "y_min": y1,
+                "x_max": x2,
+                "y_max": y2,
+                "class_id": cid,
+                "class_name": TE_CLASSES[cid].name,
+                "score": round(float(raw.scores[i]), 5),
+                "te_id": f"{camera}:{i}",
+                "error": None,
+            }
+        )
     return out
 
 
@@ -209,4 +237,3 @@ def detect_frames(
             raise
     summary.elapsed_s = time.perf_counter() - t0
     return summary
-

@@ -70,11 +70,15 @@ def class_map(names: dict, model_ref: object) -> dict[int, int]:
     if unmapped or not mapping:
         hint = ""
         if names and all(str(v) == str(k) for k, v in dict(names).items()):
-            hint = (" (placeholder names of a model built from a yaml: add `names:` with the TE names to the yaml, "
-                    "e.g. te_label.stages.detect.yolo.te_model_yaml, or train one with te-label train-detector)")
+            hint = (
+                " (placeholder names of a model built from a yaml: add `names:` with the TE names to the yaml, "
+                "e.g. te_label.stages.detect.yolo.te_model_yaml, or train one with te-label train-detector)"
+            )
         shown = ", ".join(unmapped[:20]) + (f", ... ({len(unmapped)} in all)" if len(unmapped) > 20 else "")
-        raise ConfigError(f"model {model_ref}: class names that are not TE classes: {shown or 'none at all'}; "
-                          f"the TE classes are {list(TE_NAMES)}{hint}")
+        raise ConfigError(
+            f"model {model_ref}: class names that are not TE classes: {shown or 'none at all'}; "
+            f"the TE classes are {list(TE_NAMES)}{hint}"
+        )
     return mapping
 
 
@@ -115,9 +119,11 @@ def resolve_model(ref: str | Path) -> str:
         return str(p.resolve())
     if p.suffix.lower() in (".yaml", ".yml") and len(p.parts) == 1 and _ultralytics_cfg_yaml(p.name) is not None:
         return p.name  # an Ultralytics model yaml (random weights)
-    raise ConfigError(f"model {s} does not exist on disk (te-label never downloads weights; give a weights file, "
-                      f"an Ultralytics model yaml such as yolo26n.yaml, a built-in model ({', '.join(BUILTIN_MODELS)}), "
-                      "or train one with te-label train-detector)")
+    raise ConfigError(
+        f"model {s} does not exist on disk (te-label never downloads weights; give a weights file, "
+        f"an Ultralytics model yaml such as yolo26n.yaml, a built-in model ({', '.join(BUILTIN_MODELS)}), "
+        "or train one with te-label train-detector)"
+    )
 
 
 def card_path(weights: str | Path) -> Path:
@@ -230,7 +236,7 @@ class Letterboxed:
 
     def to_image(self, xyxy: np.ndarray) -> np.ndarray:
         """Boxes in network pixels -> image pixels, clipped to the image."""
-        out = (np.asarray(xyxy, dtype=np.float64) - [self.left_px, self.top_px, self.left_px, self.top_px])
+        out = np.asarray(xyxy, dtype=np.float64) - [self.left_px, self.top_px, self.left_px, self.top_px]
         out /= [self.ratio_x, self.ratio_y, self.ratio_x, self.ratio_y]
         out[:, [0, 2]] = out[:, [0, 2]].clip(0, self.width_px)
         out[:, [1, 3]] = out[:, [1, 3]].clip(0, self.height_px)
@@ -267,8 +273,15 @@ class RawBoxes:
         return len(self.scores)
 
 
-def fuse_boxes(per_scale: Sequence[RawBoxes], width: int, height: int, method: str = "wbf", iou_thr: float = 0.55,
-               conf: float = 0.0, max_det: int = 100) -> RawBoxes:
+def fuse_boxes(
+    per_scale: Sequence[RawBoxes],
+    width: int,
+    height: int,
+    method: str = "wbf",
+    iou_thr: float = 0.55,
+    conf: float = 0.0,
+    max_det: int = 100,
+) -> RawBoxes:
     """Fuse the boxes of several scales of one image, per class (``wbf`` or ``nms``)."""
     per_scale = [b for b in per_scale if len(b)]
     if not per_scale:
@@ -279,8 +292,12 @@ def fuse_boxes(per_scale: Sequence[RawBoxes], width: int, height: int, method: s
         norm = np.array([width, height, width, height], dtype=np.float64)
         boxes = [np.clip(b.xyxy / norm, 0.0, 1.0) for b in per_scale]
         xyxy, scores, labels = weighted_boxes_fusion(
-            boxes, [b.scores for b in per_scale], [b.class_ids for b in per_scale],
-            iou_thr=iou_thr, skip_box_thr=conf, conf_type="max",
+            boxes,
+            [b.scores for b in per_scale],
+            [b.class_ids for b in per_scale],
+            iou_thr=iou_thr,
+            skip_box_thr=conf,
+            conf_type="max",
         )
         xyxy = np.asarray(xyxy, dtype=np.float64) * norm
         out = RawBoxes(xyxy, np.asarray(scores, dtype=np.float64), np.asarray(labels).astype(np.int64))
@@ -291,8 +308,12 @@ def fuse_boxes(per_scale: Sequence[RawBoxes], width: int, height: int, method: s
         xyxy = np.concatenate([b.xyxy for b in per_scale])
         scores = np.concatenate([b.scores for b in per_scale])
         labels = np.concatenate([b.class_ids for b in per_scale])
-        keep = torchvision.ops.batched_nms(torch.as_tensor(xyxy, dtype=torch.float32), torch.as_tensor(scores, dtype=torch.float32),
-                                           torch.as_tensor(labels), iou_thr).numpy()
+        keep = torchvision.ops.batched_nms(
+            torch.as_tensor(xyxy, dtype=torch.float32),
+            torch.as_tensor(scores, dtype=torch.float32),
+            torch.as_tensor(labels),
+            iou_thr,
+        ).numpy()
         out = RawBoxes(xyxy[keep], scores[keep], labels[keep])
     else:
         raise ConfigError(f"unknown TTA fusion {method!r} (known: {list(TTA_FUSIONS)})")
@@ -355,7 +376,9 @@ def decode_bgr(view, frame_token: str) -> np.ndarray:
     cam = view.camera
     h, w = img.shape[:2]
     if (w, h) != (cam.width_px, cam.height_px):
-        raise FrameError(frame_token, f"{view.name} image is {w}x{h} but the calibration says {cam.width_px}x{cam.height_px}", path, "image")
+        raise FrameError(
+            frame_token, f"{view.name} image is {w}x{h} but the calibration says {cam.width_px}x{cam.height_px}", path, "image"
+        )
     return img
 
 
@@ -399,8 +422,10 @@ class YoloDetector:
         self.device = self._device(str(device))
         if model is None:
             model = BUILTIN_DEFAULT
-            warn(f"detector: no model given, using the built-in {BUILTIN_DEFAULT}, which only knows te-label's generated "
-                 "sample; real data needs weights trained on OpenLane-V2 with te-label train-detector (--model)")
+            warn(
+                f"detector: no model given, using the built-in {BUILTIN_DEFAULT}, which only knows te-label's generated "
+                "sample; real data needs weights trained on OpenLane-V2 with te-label train-detector (--model)"
+            )
         self.model_ref = str(model)
         self.model = load_yolo(model)
         self.class_ids = class_map(self.model.names, model)  # before any image is read
@@ -421,7 +446,9 @@ class YoloDetector:
         self.letterbox_in_workers = self.device.startswith("cuda")
         self.stride = max(32, int(max(getattr(self.model.model, "stride", [32]))))
         self.imgsz = max(self.stride, math.ceil(self.imgsz / self.stride) * self.stride)  # as Ultralytics rounds it
-        self.decode_workers = int(decode_workers or (CUDA_DEFAULT_DECODE_WORKERS if self.device.startswith("cuda") else CPU_DEFAULT_DECODE_WORKERS))
+        self.decode_workers = int(
+            decode_workers or (CUDA_DEFAULT_DECODE_WORKERS if self.device.startswith("cuda") else CPU_DEFAULT_DECODE_WORKERS)
+        )
         self.half = self.device.startswith("cuda")
 
     @staticmethod
@@ -438,14 +465,28 @@ class YoloDetector:
             raise ConfigError(f"unknown device {device!r} (use cpu, cuda, cuda:N or auto)")
         index = int(m.group(1) or m.group(2) or 0)
         if not torch.cuda.is_available() or index >= torch.cuda.device_count():
-            raise ConfigError(f"device {device!r} is not available (CUDA devices: {torch.cuda.device_count() if torch.cuda.is_available() else 0})")
+            raise ConfigError(
+                f"device {device!r} is not available (CUDA devices: {torch.cuda.device_count() if torch.cuda.is_available() else 0})"
+            )
         return f"cuda:{index}"
 
     def settings(self) -> dict:
-        return {"model": self.model_ref, "model_card": self.card.get("name"), "imgsz": self.imgsz, "conf": self.conf, "iou": self.iou, "max_det": self.max_det,
-                "device": self.device, "half": self.half, "batch": self.batch, "decode_workers": self.decode_workers, "tta_scales": list(self.tta_scales) if self.tta_scales else None,
-                "tta_fusion": self.tta_fusion if self.tta_scales else None, "tta_iou": self.tta_iou if self.tta_scales else None,
-                "classes": {int(k): str(v) for k, v in self.model.names.items()}}
+        return {
+            "model": self.model_ref,
+            "model_card": self.card.get("name"),
+            "imgsz": self.imgsz,
+            "conf": self.conf,
+            "iou": self.iou,
+            "max_det": self.max_det,
+            "device": self.device,
+            "half": self.half,
+            "batch": self.batch,
+            "decode_workers": self.decode_workers,
+            "tta_scales": list(self.tta_scales) if self.tta_scales else None,
+            "tta_fusion": self.tta_fusion if self.tta_scales else None,
+            "tta_iou": self.tta_iou if self.tta_scales else None,
+            "classes": {int(k): str(v) for k, v in self.model.names.items()},
+        }
 
     # -- inference ------------------------------------------------------------------------
 
@@ -460,8 +501,17 @@ class YoloDetector:
     def _predict(self, boxed: Sequence[Letterboxed], imgsz: int) -> list[RawBoxes]:
         """Boxes in image pixels of letterboxed images of one input size."""
         extra = {"quantize": 16} if self.half else {}
-        results = self.model.predict([b.pixels for b in boxed], imgsz=imgsz, conf=self.conf, iou=self.iou, max_det=self.max_det,
-                                     device=self.device, verbose=False, save=False, **extra)
+        results = self.model.predict(
+            [b.pixels for b in boxed],
+            imgsz=imgsz,
+            conf=self.conf,
+            iou=self.iou,
+            max_det=self.max_det,
+            device=self.device,
+            verbose=False,
+            save=False,
+            **extra,
+        )
         out = []
         for r, lb in zip(results, boxed):
             b = r.boxes
@@ -494,8 +544,13 @@ class YoloDetector:
             per_scale = [self._predict([p[k] for p in chunk], size) for k, size in enumerate(sizes)]
             for i, p in enumerate(chunk):
                 w, h = p[0].width_px, p[0].height_px
-                raw = per_scale[0][i] if not self.tta_scales else fuse_boxes(
-                    [per_scale[k][i] for k in range(len(sizes))], w, h, self.tta_fusion, self.tta_iou, self.conf, self.max_det)
+                raw = (
+                    per_scale[0][i]
+                    if not self.tta_scales
+                    else fuse_boxes(
+                        [per_scale[k][i] for k in range(len(sizes))], w, h, self.tta_fusion, self.tta_iou, self.conf, self.max_det
+                    )
+                )
                 out.append(sanitize(raw, w, h))
         return out
 
@@ -506,7 +561,9 @@ class YoloDetector:
     @staticmethod
     def detections(camera: str, raw: RawBoxes) -> list[Detection2D]:
         return [
-            Detection2D(camera, Box2D(*(float(v) for v in raw.xyxy[i])), int(raw.class_ids[i]), float(raw.scores[i]), f"{camera}:{i}")
+            Detection2D(
+                camera, Box2D(*(float(v) for v in raw.xyxy[i])), int(raw.class_ids[i]), float(raw.scores[i]), f"{camera}:{i}"
+            )
             for i in range(len(raw))
         ]
 

@@ -64,8 +64,9 @@ def _fallback(reference_m: Optional[float], lidar_depth_m: Optional[float]) -> O
     return None if reference_m is None else FusedDepth(float(reference_m), DEPTH_MONO, lidar_depth_m, 0)
 
 
-def fuse_reference(lidar_depths_m: np.ndarray, reference_m: Optional[float], params: FusionParams,
-                   points_cam_m: Optional[np.ndarray] = None) -> Optional[FusedDepth]:
+def fuse_reference(
+    lidar_depths_m: np.ndarray, reference_m: Optional[float], params: FusionParams, points_cam_m: Optional[np.ndarray] = None
+) -> Optional[FusedDepth]:
     if reference_m is None:
         raise ValueError("the reference fusion rule needs a monocular reference depth (depth backend 'none' gives none)")
     depths = np.asarray(lidar_depths_m, dtype=np.float64)
@@ -79,8 +80,9 @@ def fuse_reference(lidar_depths_m: np.ndarray, reference_m: Optional[float], par
     return FusedDepth(float(np.median(depths[band])), DEPTH_LIDAR, closest, int(band.sum()))
 
 
-def fuse_lidar_median(lidar_depths_m: np.ndarray, reference_m: Optional[float], params: FusionParams,
-                      points_cam_m: Optional[np.ndarray] = None) -> Optional[FusedDepth]:
+def fuse_lidar_median(
+    lidar_depths_m: np.ndarray, reference_m: Optional[float], params: FusionParams, points_cam_m: Optional[np.ndarray] = None
+) -> Optional[FusedDepth]:
     depths = np.asarray(lidar_depths_m, dtype=np.float64)
     if depths.size == 0:
         return _fallback(reference_m, None)
@@ -88,8 +90,9 @@ def fuse_lidar_median(lidar_depths_m: np.ndarray, reference_m: Optional[float], 
     return FusedDepth(median, DEPTH_LIDAR, median, int(depths.size))
 
 
-def fuse_mono(lidar_depths_m: np.ndarray, reference_m: Optional[float], params: FusionParams,
-              points_cam_m: Optional[np.ndarray] = None) -> Optional[FusedDepth]:
+def fuse_mono(
+    lidar_depths_m: np.ndarray, reference_m: Optional[float], params: FusionParams, points_cam_m: Optional[np.ndarray] = None
+) -> Optional[FusedDepth]:
     if reference_m is None:
         raise ValueError("the mono fusion rule needs a monocular reference depth (depth backend 'none' gives none)")
     return FusedDepth(float(reference_m), DEPTH_MONO, _closest(np.asarray(lidar_depths_m, dtype=np.float64), reference_m), 0)
@@ -129,8 +132,9 @@ def dbscan(points: np.ndarray, eps_m: float, min_points: int) -> np.ndarray:
     return labels
 
 
-def fuse_lidar_cluster(lidar_depths_m: np.ndarray, reference_m: Optional[float], params: FusionParams,
-                       points_cam_m: Optional[np.ndarray] = None) -> Optional[FusedDepth]:
+def fuse_lidar_cluster(
+    lidar_depths_m: np.ndarray, reference_m: Optional[float], params: FusionParams, points_cam_m: Optional[np.ndarray] = None
+) -> Optional[FusedDepth]:
     depths = np.asarray(lidar_depths_m, dtype=np.float64)
     if depths.size == 0:
         return _fallback(reference_m, None)

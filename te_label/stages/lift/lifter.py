@@ -13,12 +13,12 @@ from typing import Optional, Sequence, Union
 
 import numpy as np
 
-from te_label.stages.depth import BoxDepth, DepthBackend, provides_reference
 from te_label.foundation.errors import FrameError
-from te_label.stages.lift.fuse import FUSION_METHODS, NEEDS_POINTS, NEEDS_REFERENCE, FusionParams
-from te_label.stages.lift.project import ProjectedPoints, project_to_camera
 from te_label.foundation.records import BoxError, CameraView, Detection2D, Frame, TrafficElement3D, te_class
 from te_label.foundation.records.te3d import UNLIFTED_NO_LIDAR, UnliftedTE
+from te_label.stages.depth import BoxDepth, DepthBackend, provides_reference
+from te_label.stages.lift.fuse import FUSION_METHODS, NEEDS_POINTS, NEEDS_REFERENCE, FusionParams
+from te_label.stages.lift.project import ProjectedPoints, project_to_camera
 
 
 def _vec(p: np.ndarray) -> tuple[float, float, float]:
@@ -29,7 +29,9 @@ def _opt(x: Optional[float]) -> Optional[float]:
     return None if x is None else float(x)
 
 
-def _references(frame: Frame, backend: DepthBackend, items: list[tuple[CameraView, list[Detection2D]]]) -> list[list[Optional[BoxDepth]]]:
+def _references(
+    frame: Frame, backend: DepthBackend, items: list[tuple[CameraView, list[Detection2D]]]
+) -> list[list[Optional[BoxDepth]]]:
     """One reference per box, per camera; the backend is called once per frame when it can batch cameras."""
     if not provides_reference(backend):
         return [[None] * len(dets) for _, dets in items]
@@ -40,14 +42,22 @@ def _references(frame: Frame, backend: DepthBackend, items: list[tuple[CameraVie
         refs = [backend.estimate(frame, view, dets) for view, dets in items]
     for (view, dets), r in zip(items, refs):
         if len(r) != len(dets):
-            raise FrameError(frame.key.frame_token, f"depth backend {backend.name} returned {len(r)} depths for {len(dets)} "
-                             f"{view.name} boxes", view.image_path, "depth")
+            raise FrameError(
+                frame.key.frame_token,
+                f"depth backend {backend.name} returned {len(r)} depths for {len(dets)} {view.name} boxes",
+                view.image_path,
+                "depth",
+            )
     return [list(r) for r in refs]
 
 
 def _region(dets: Sequence[Detection2D]) -> tuple[float, float, float, float]:
-    return (min(d.box.x_min_px for d in dets), min(d.box.y_min_px for d in dets),
-            max(d.box.x_max_px for d in dets), max(d.box.y_max_px for d in dets))
+    return (
+        min(d.box.x_min_px for d in dets),
+        min(d.box.y_min_px for d in dets),
+        max(d.box.x_max_px for d in dets),
+        max(d.box.y_max_px for d in dets),
+    )
 
 
 def lift_frame(
@@ -67,11 +77,16 @@ def lift_frame(
     try:
         fuse = FUSION_METHODS[params.method]
     except KeyError:
-        raise FrameError(token, f"unknown fusion method {params.method!r} (known: {sorted(FUSION_METHODS)})", stage="lift") from None
+        raise FrameError(
+            token, f"unknown fusion method {params.method!r} (known: {sorted(FUSION_METHODS)})", stage="lift"
+        ) from None
     has_reference = provides_reference(backend)
     if not has_reference and params.method in NEEDS_REFERENCE:
-        raise FrameError(token, f"fusion method {params.method} needs a reference depth, but depth backend {backend.name} gives none",
-                         stage="lift")
+        raise FrameError(
+            token,
+            f"fusion method {params.method} needs a reference depth, but depth backend {backend.name} gives none",
+            stage="lift",
+        )
     want_points = params.method in NEEDS_POINTS
 
     by_camera: dict[str, list[int]] = {}
@@ -92,7 +107,9 @@ def lift_frame(
                 te_class(det.class_id)
             except (BoxError, ValueError) as exc:
                 raise FrameError(token, f"{cam_name} box {i} (te_id {det.te_id!r}): {exc}", view.image_path, "boxes") from None
-            dets.append(Detection2D(det.camera, box, det.class_id, det.score, det.te_id if det.te_id is not None else f"{cam_name}:{i}"))
+            dets.append(
+                Detection2D(det.camera, box, det.class_id, det.score, det.te_id if det.te_id is not None else f"{cam_name}:{i}")
+            )
         items.append((view, dets))
 
     refs_per_camera = _references(frame, backend, items)
@@ -105,8 +122,9 @@ def lift_frame(
         if points_lidar is not None and frame.lidar is not None:
             cam_SE3_lidar = frame.cam_SE3_lidar(cam_name)
             lidar_SE3_cam = cam_SE3_lidar.inverse()
-            projected = project_to_camera(points_lidar, cam_SE3_lidar, cam, params.min_depth_m, region_px=_region(dets),
-                                          keep_points_cam=want_points)
+            projected = project_to_camera(
+                points_lidar, cam_SE3_lidar, cam, params.min_depth_m, region_px=_region(dets), keep_points_cam=want_points
+            )
         centers_uv = np.array([d.box.center_px for d in dets], dtype=np.float64).reshape(-1, 2)
         rays_z = cam.ray_dirs_cam(centers_uv)[:, 2]
 
@@ -115,12 +133,20 @@ def lift_frame(
             ref_z: Optional[float] = None
             if ref is not None:
                 if not ref.is_metric:
-                    raise FrameError(token, f"depth backend {backend.name} gives relative depth; a metric reference is needed",
-                                     view.image_path, "depth")
+                    raise FrameError(
+                        token,
+                        f"depth backend {backend.name} gives relative depth; a metric reference is needed",
+                        view.image_path,
+                        "depth",
+                    )
                 ref_z = ref.depth_m if ref.is_z_depth else ref.depth_m * rays_z[j]
                 if not np.isfinite(ref_z) or ref_z <= 0:
-                    raise FrameError(token, f"depth backend {backend.name} returned depth {ref_z} for {cam_name} box {i} "
-                                     f"(te_id {det.te_id!r})", view.image_path, "depth")
+                    raise FrameError(
+                        token,
+                        f"depth backend {backend.name} returned depth {ref_z} for {cam_name} box {i} (te_id {det.te_id!r})",
+                        view.image_path,
+                        "depth",
+                    )
             if projected is not None:
                 inside = projected.in_box(det.box.x_min_px, det.box.y_min_px, det.box.x_max_px, det.box.y_max_px)
                 depths = projected.depth_m[inside]
@@ -141,9 +167,17 @@ def lift_frame(
         for j, (i, det, ref, ref_z, n_points, fused) in enumerate(fused_list):
             cls = te_class(det.class_id)
             if fused is None:
-                results[i] = UnliftedTE(te_id=str(det.te_id), camera=cam_name, class_id=cls.class_id, class_name=cls.name,
-                                        kind=cls.kind, score=float(det.score), box=det.box, num_lidar_points=int(n_points),
-                                        reason=UNLIFTED_NO_LIDAR)
+                results[i] = UnliftedTE(
+                    te_id=str(det.te_id),
+                    camera=cam_name,
+                    class_id=cls.class_id,
+                    class_name=cls.name,
+                    kind=cls.kind,
+                    score=float(det.score),
+                    box=det.box,
+                    num_lidar_points=int(n_points),
+                    reason=UNLIFTED_NO_LIDAR,
+                )
                 continue
             k = row_of[j]
             results[i] = TrafficElement3D(

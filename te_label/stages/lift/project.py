@@ -41,8 +41,9 @@ class ProjectedPoints:
         return (u >= x_min) & (u <= x_max) & (v >= y_min) & (v <= y_max)
 
 
-def frustum_planes_lidar(cam_SE3_lidar: SE3, camera: PinholeCamera, min_depth_m: float,
-                         region_px: Optional[tuple[float, float, float, float]] = None) -> tuple[np.ndarray, np.ndarray]:
+def frustum_planes_lidar(
+    cam_SE3_lidar: SE3, camera: PinholeCamera, min_depth_m: float, region_px: Optional[tuple[float, float, float, float]] = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(3, 5) normals and (5,) offsets: a LiDAR point p is inside when ``p @ G + g > 0`` for all 5.
 
     Planes, in the camera frame (q = R p + t), with the margins: near ``q_z - (min_depth_m - m)``,
@@ -50,13 +51,15 @@ def frustum_planes_lidar(cam_SE3_lidar: SE3, camera: PinholeCamera, min_depth_m:
     """
     u0, v0, u1, v1 = region_px if region_px is not None else (0.0, 0.0, float(camera.width_px), float(camera.height_px))
     fx, fy, cx, cy, s = camera.fx_px, camera.fy_px, camera.cx_px, camera.cy_px, SIDE_MARGIN_PX
-    a_cam = np.array([
-        [0.0, 0.0, 1.0],
-        [fx, 0.0, cx - u0 + s],
-        [-fx, 0.0, u1 - cx + s],
-        [0.0, fy, cy - v0 + s],
-        [0.0, -fy, v1 - cy + s],
-    ])
+    a_cam = np.array(
+        [
+            [0.0, 0.0, 1.0],
+            [fx, 0.0, cx - u0 + s],
+            [-fx, 0.0, u1 - cx + s],
+            [0.0, fy, cy - v0 + s],
+            [0.0, -fy, v1 - cy + s],
+        ]
+    )
     d_cam = np.array([-(min_depth_m - NEAR_MARGIN_M), 0.0, 0.0, 0.0, 0.0])
     R, t = cam_SE3_lidar.rotation, cam_SE3_lidar.translation
     G = (a_cam @ R).T  # a . (R p + t) = (R^T a) . p + a . t
@@ -64,8 +67,13 @@ def frustum_planes_lidar(cam_SE3_lidar: SE3, camera: PinholeCamera, min_depth_m:
     return G, g
 
 
-def frustum_cull(points_lidar: np.ndarray, cam_SE3_lidar: SE3, camera: PinholeCamera, min_depth_m: float,
-                 region_px: Optional[tuple[float, float, float, float]] = None) -> np.ndarray:
+def frustum_cull(
+    points_lidar: np.ndarray,
+    cam_SE3_lidar: SE3,
+    camera: PinholeCamera,
+    min_depth_m: float,
+    region_px: Optional[tuple[float, float, float, float]] = None,
+) -> np.ndarray:
     """Rows of the sweep that may project into the image (or region) in front of the camera (a superset)."""
     G, g = frustum_planes_lidar(cam_SE3_lidar, camera, min_depth_m, region_px)
     dtype = np.float32 if points_lidar.dtype == np.float32 else np.float64
@@ -86,9 +94,15 @@ def frustum_cull(points_lidar: np.ndarray, cam_SE3_lidar: SE3, camera: PinholeCa
     return rows[keep]
 
 
-def project_to_camera(points_lidar: np.ndarray, cam_SE3_lidar: SE3, camera: PinholeCamera, min_depth_m: float = 1.0,
-                      region_px: Optional[tuple[float, float, float, float]] = None, keep_points_cam: bool = False,
-                      cull: bool = True) -> ProjectedPoints:
+def project_to_camera(
+    points_lidar: np.ndarray,
+    cam_SE3_lidar: SE3,
+    camera: PinholeCamera,
+    min_depth_m: float = 1.0,
+    region_px: Optional[tuple[float, float, float, float]] = None,
+    keep_points_cam: bool = False,
+    cull: bool = True,
+) -> ProjectedPoints:
     """Points in front of the camera (z > min_depth_m) that land in the image.
 
     ``region_px`` (x_min, y_min, x_max, y_max) culls further to a window of the image (e.g. the union

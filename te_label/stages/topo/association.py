@@ -50,7 +50,9 @@ class TEPosition:
     facing_xy: Optional[tuple[float, float]] = None  # None: faces the ego origin
 
 
-def associate(lanes: Sequence[Lane], tes: Sequence[TEPosition], params: AssociationParams = AssociationParams()) -> list[LCTEEdge]:
+def associate(
+    lanes: Sequence[Lane], tes: Sequence[TEPosition], params: AssociationParams = AssociationParams()
+) -> list[LCTEEdge]:
     """Geometric LCTE edges (``source = geometric``), in TE order then lane order."""
     cos_facing = math.cos(math.radians(params.facing_max_deg))
     ends = []

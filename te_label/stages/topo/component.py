@@ -193,13 +193,16 @@ class TopologyComponent:
         if graph is None:
             why = None
             if self._index is None:  # not a missing file: nothing told the stage where topology lives
-                why = (f"frame {record.frame_token}: no topology source: dataset {record.dataset} frames carry none and the topo "
-                       "stage has no OpenLane-V2 folder (run `te-label topo RUN --openlanev2 DIR`)")
+                why = (
+                    f"frame {record.frame_token}: no topology source: dataset {record.dataset} frames carry none and the topo "
+                    "stage has no OpenLane-V2 folder (run `te-label topo RUN --openlanev2 DIR`)"
+                )
             return self._row(record, TOPO_NO_ANNOTATION, why, source, path)
         return self.describe(record, graph, annotated, source, path, encode=encode)
 
-    def describe(self, record: FrameRecord, graph: LaneGraph, lcte_annotated: bool, source: str, path: Optional[str],
-                 encode: bool = True) -> TopologyRecord:
+    def describe(
+        self, record: FrameRecord, graph: LaneGraph, lcte_annotated: bool, source: str, path: Optional[str], encode: bool = True
+    ) -> TopologyRecord:
         """The row of a frame whose lane graph is known; ``encode=False`` leaves the embedding to the caller."""
         opts = self.options
         lifted = {te.te_id: te for te in record.tes} if record.status != STATUS_ERROR else {}
@@ -226,29 +229,75 @@ class TopologyComponent:
         enc = self.encoder if encode else None
         vec = tuple(float(x) for x in enc.encode_one(sentence)) if enc is not None else None
         governing = tuple(
-            GoverningTE(g.te_id, g.class_id, te_class(g.class_id).name, te_class(g.class_id).kind, g.lane_id, g.edge_source, g.te_id in lifted)
+            GoverningTE(
+                g.te_id,
+                g.class_id,
+                te_class(g.class_id).name,
+                te_class(g.class_id).kind,
+                g.lane_id,
+                g.edge_source,
+                g.te_id in lifted,
+            )
             for g in sub.governing
         )
         return TopologyRecord(
-            dataset=record.dataset, frame_token=record.frame_token, scene_token=record.scene_token, timestamp_us=record.timestamp_us,
-            status=TOPO_OK, error=None, source=source, source_path=path,
-            centerlines=tuple(Centerline(l.lane_id, tuple((float(p[0]), float(p[1]), float(p[2])) for p in l.points_ego_m),
-                                         l.is_intersection_or_connector) for l in graph.lanes),
+            dataset=record.dataset,
+            frame_token=record.frame_token,
+            scene_token=record.scene_token,
+            timestamp_us=record.timestamp_us,
+            status=TOPO_OK,
+            error=None,
+            source=source,
+            source_path=path,
+            centerlines=tuple(
+                Centerline(
+                    l.lane_id,
+                    tuple((float(p[0]), float(p[1]), float(p[2])) for p in l.points_ego_m),
+                    l.is_intersection_or_connector,
+                )
+                for l in graph.lanes
+            ),
             lclc=tuple(LaneLaneEdge(a, b) for a, b in graph.lclc),
             lcte=tuple(LaneTEEdge(e.lane_id, e.te_id, e.source, float(e.score)) for e in annotated_edges + geometric),
             lane_graph_known=graph.lane_graph_known,
-            ego_lane_id=sub.ego_lane_id, ego_lane_distance_m=sub.ego_lane_distance_m,
+            ego_lane_id=sub.ego_lane_id,
+            ego_lane_distance_m=sub.ego_lane_distance_m,
             connected=tuple(ConnectedLane(c.lane_id, c.hops, c.direction, float(c.heading_change_deg)) for c in sub.connected),
-            governing=governing, governing_te_ids=tuple(g.te_id for g in governing), governing_source=used_source if sub.ego_lane_id else None,
-            association=assoc, sentence=sentence, encoder=None if enc is None else enc.name, embedding_dim=None if vec is None else len(vec), embedding=vec,
+            governing=governing,
+            governing_te_ids=tuple(g.te_id for g in governing),
+            governing_source=used_source if sub.ego_lane_id else None,
+            association=assoc,
+            sentence=sentence,
+            encoder=None if enc is None else enc.name,
+            embedding_dim=None if vec is None else len(vec),
+            embedding=vec,
         )
 
     def _row(self, record: FrameRecord, status: str, error: Optional[str], source: str, path: Optional[str]) -> TopologyRecord:
         return TopologyRecord(
-            dataset=record.dataset, frame_token=record.frame_token, scene_token=record.scene_token, timestamp_us=record.timestamp_us,
-            status=status, error=error, source=source, source_path=path, centerlines=(), lclc=(), lcte=(), lane_graph_known=False,
-            ego_lane_id=None, ego_lane_distance_m=None, connected=(), governing=(), governing_te_ids=(), governing_source=None,
-            association=None, sentence=None, encoder=None, embedding_dim=None, embedding=None,
+            dataset=record.dataset,
+            frame_token=record.frame_token,
+            scene_token=record.scene_token,
+            timestamp_us=record.timestamp_us,
+            status=status,
+            error=error,
+            source=source,
+            source_path=path,
+            centerlines=(),
+            lclc=(),
+            lcte=(),
+            lane_graph_known=False,
+            ego_lane_id=None,
+            ego_lane_distance_m=None,
+            connected=(),
+            governing=(),
+            governing_te_ids=(),
+            governing_source=None,
+            association=None,
+            sentence=None,
+            encoder=None,
+            embedding_dim=None,
+            embedding=None,
         )
 
 

@@ -196,7 +196,11 @@ def find_ego_lane(lanes: Sequence[Lane]) -> Optional[tuple[str, float]]:
         seg = xy[k + 1] - xy[k]
         misalign = abs(math.atan2(seg[1], seg[0])) if np.linalg.norm(seg) > 0 else math.pi
         key = (d, misalign, order, lane.lane_id)
-        if best is None or d < best[0] - TIE_TOLERANCE_M or (abs(d - best[0]) <= TIE_TOLERANCE_M and (misalign, order) < (best[1], best[2])):
+        if (
+            best is None
+            or d < best[0] - TIE_TOLERANCE_M
+            or (abs(d - best[0]) <= TIE_TOLERANCE_M and (misalign, order) < (best[1], best[2]))
+        ):
             best = key
     if best is None:
         return None
@@ -223,8 +227,12 @@ def connected_lanes(graph: LaneGraph, ego_lane_id: str, max_depth: int = 1) -> l
     return out
 
 
-def extract(graph: LaneGraph, lcte: Optional[Sequence[LCTEEdge]] = None, max_depth: int = 1,
-            straight_threshold_deg: float = STRAIGHT_THRESHOLD_DEG) -> EgoSubgraph:
+def extract(
+    graph: LaneGraph,
+    lcte: Optional[Sequence[LCTEEdge]] = None,
+    max_depth: int = 1,
+    straight_threshold_deg: float = STRAIGHT_THRESHOLD_DEG,
+) -> EgoSubgraph:
     """The ego-centric subgraph of a frame (see the module docstring).
 
     ``lcte`` overrides the graph's own LCTE edges (e.g. geometric ones).
@@ -263,12 +271,33 @@ def extract(graph: LaneGraph, lcte: Optional[Sequence[LCTEEdge]] = None, max_dep
         _, e = first_lane[te_id]
         governing.append(Governing(te_id, classes[te_id], e.lane_id, e.source))
     d_out = None if ego_d != ego_d else ego_d  # NaN: the hinted lane has no geometry
-    return EgoSubgraph(bool(graph.lanes) or graph.ego_lane_hint is not None, graph.lane_graph_known, ego_id, d_out,
-                       tuple(connected), tuple(governing))
+    return EgoSubgraph(
+        bool(graph.lanes) or graph.ego_lane_hint is not None,
+        graph.lane_graph_known,
+        ego_id,
+        d_out,
+        tuple(connected),
+        tuple(governing),
+    )
 
 
 __all__ = [
-    "Lane", "TEInfo", "LCTEEdge", "LaneGraph", "Connected", "Governing", "EgoSubgraph", "extract", "find_ego_lane",
-    "connected_lanes", "direction_word", "wrap_deg", "point_polyline_distance", "STRAIGHT_THRESHOLD_DEG", "STRAIGHT",
-    "LEFT", "RIGHT", "DIRECTION_ORDER",
+    "Lane",
+    "TEInfo",
+    "LCTEEdge",
+    "LaneGraph",
+    "Connected",
+    "Governing",
+    "EgoSubgraph",
+    "extract",
+    "find_ego_lane",
+    "connected_lanes",
+    "direction_word",
+    "wrap_deg",
+    "point_polyline_distance",
+    "STRAIGHT_THRESHOLD_DEG",
+    "STRAIGHT",
+    "LEFT",
+    "RIGHT",
+    "DIRECTION_ORDER",
 ]

@@ -118,7 +118,7 @@ class TopologyRecord:
     embedding: Optional[tuple[Float32, ...]] = None
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def topology_record_type(embedding_dim: int = DEFAULT_EMBEDDING_DIM) -> type:
     """``TopologyRecord`` with the embedding typed as fixed_size_list<float32>[embedding_dim].
 
@@ -127,13 +127,29 @@ def topology_record_type(embedding_dim: int = DEFAULT_EMBEDDING_DIM) -> type:
     if embedding_dim < 1:
         raise ValueError(f"embedding_dim must be >= 1, got {embedding_dim}")
     fixed = tuple.__class_getitem__((Float32,) * embedding_dim)
-    namespace = {"__annotations__": {"embedding": Optional[fixed]}, "embedding": None, "__module__": __name__,
-                 "__doc__": f"TopologyRecord with a {embedding_dim}-d float32 embedding (schema only)."}
+    namespace = {
+        "__annotations__": {"embedding": Optional[fixed]},
+        "embedding": None,
+        "__module__": __name__,
+        "__doc__": f"TopologyRecord with a {embedding_dim}-d float32 embedding (schema only).",
+    }
     return dataclass(frozen=True)(type(f"TopologyRecordD{embedding_dim}", (TopologyRecord,), namespace))
 
 
 __all__ = [
-    "Centerline", "LaneLaneEdge", "LaneTEEdge", "ConnectedLane", "GoverningTE", "AssociationAgreement", "TopologyRecord",
-    "topology_record_type", "TOPO_SCHEMA_VERSION", "DEFAULT_EMBEDDING_DIM", "TOPO_OK", "TOPO_NO_ANNOTATION", "TOPO_ERROR",
-    "EDGE_ANNOTATION", "EDGE_GEOMETRIC",
+    "Centerline",
+    "LaneLaneEdge",
+    "LaneTEEdge",
+    "ConnectedLane",
+    "GoverningTE",
+    "AssociationAgreement",
+    "TopologyRecord",
+    "topology_record_type",
+    "TOPO_SCHEMA_VERSION",
+    "DEFAULT_EMBEDDING_DIM",
+    "TOPO_OK",
+    "TOPO_NO_ANNOTATION",
+    "TOPO_ERROR",
+    "EDGE_ANNOTATION",
+    "EDGE_GEOMETRIC",
 ]

@@ -66,8 +66,20 @@ def topology_sentence(sub: EgoSubgraph) -> str:
         return head + TAIL_GRAPH_UNKNOWN
     if not sub.connected:
         return head + TAIL_NO_CONNECTED
-    return head + TAIL_CONNECTED.format(count=len(sub.connected), directions=direction_phrase([c.direction for c in sub.connected]))
+    return head + TAIL_CONNECTED.format(
+        count=len(sub.connected), directions=direction_phrase([c.direction for c in sub.connected])
+    )
 
 
-__all__ = ["topology_sentence", "te_phrase", "direction_phrase", "english_list", "NO_LANE", "HEAD_TES", "HEAD_NO_TE",
-           "TAIL_CONNECTED", "TAIL_NO_CONNECTED", "TAIL_GRAPH_UNKNOWN"]
+__all__ = [
+    "topology_sentence",
+    "te_phrase",
+    "direction_phrase",
+    "english_list",
+    "NO_LANE",
+    "HEAD_TES",
+    "HEAD_NO_TE",
+    "TAIL_CONNECTED",
+    "TAIL_NO_CONNECTED",
+    "TAIL_GRAPH_UNKNOWN",
+]

@@ -22,7 +22,6 @@ and annotated LCTE edges to it; successors are unknown (``lane_graph_known`` Fal
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Mapping, Optional
 
@@ -30,12 +29,12 @@ import numpy as np
 
 from te_label.foundation.errors import DatasetError, FrameError
 from te_label.foundation.records.classes import UnknownClassError, te_class
-from te_label.stages.topo.graph import Lane, LaneGraph, LCTEEdge, TEInfo
-from te_label.stages.topo.records import EDGE_ANNOTATION
 
 # the Frame.metadata keys and the info reader live with the adapters that fill them (re-exported here)
 from te_label.io.datasets.metadata import META_B2D_EGO_LANE, META_B2D_TES, META_OLV2_ANNOTATION, META_OLV2_INFO_PATH  # noqa: E402,F401
 from te_label.io.datasets.openlanev2_info import read_info  # noqa: E402,F401
+from te_label.stages.topo.graph import Lane, LaneGraph, LCTEEdge, TEInfo
+from te_label.stages.topo.records import EDGE_ANNOTATION
 
 EDGE_THRESHOLD = 0.5
 
@@ -53,8 +52,9 @@ def _matrix(value: Any, rows: int, cols: int, what: str, token: str, path: objec
             return None  # lanes and TEs but no matrix: not annotated
         return np.zeros((rows, cols))
     if m.shape != (rows, cols):
-        raise FrameError(token, f"OpenLane-V2 {what} has shape {m.shape}, expected ({rows}, {cols}) from the lane and TE lists",
-                         path, "topo")
+        raise FrameError(
+            token, f"OpenLane-V2 {what} has shape {m.shape}, expected ({rows}, {cols}) from the lane and TE lists", path, "topo"
+        )
     if not np.all(np.isfinite(m)):
         raise FrameError(token, f"OpenLane-V2 {what} holds non-finite values", path, "topo")
     return m
@@ -70,10 +70,16 @@ def graph_from_openlanev2(annotation: Mapping[str, Any], frame_token: str, path:
     for i, lc in enumerate(raw_lanes):
         try:
             lane_id = str(lc["id"])
-            lanes.append(Lane(lane_id, np.asarray(lc["points"], dtype=np.float64), bool(lc.get("is_intersection_or_connector", False))))
+            lanes.append(
+                Lane(lane_id, np.asarray(lc["points"], dtype=np.float64), bool(lc.get("is_intersection_or_connector", False)))
+            )
         except (KeyError, TypeError, ValueError) as exc:
-            raise FrameError(frame_token, f"lane_centerline {i} (id {lc.get('id') if isinstance(lc, dict) else None!r}) is malformed: {exc}",
-                             path, "topo") from None
+            raise FrameError(
+                frame_token,
+                f"lane_centerline {i} (id {lc.get('id') if isinstance(lc, dict) else None!r}) is malformed: {exc}",
+                path,
+                "topo",
+            ) from None
     tes = []
     for k, te in enumerate(raw_tes):
         try:
@@ -109,7 +115,9 @@ def graph_from_bench2drive(metadata: Mapping[str, Any]) -> LaneGraph:
     infos = tuple(TEInfo(t.te_id, t.class_id) for t in tes if t.class_id is not None)
     edges = ()
     if ego_lane is not None:
-        edges = tuple(LCTEEdge(str(ego_lane), t.te_id, EDGE_ANNOTATION, 1.0) for t in tes if t.class_id is not None and t.affects_ego)
+        edges = tuple(
+            LCTEEdge(str(ego_lane), t.te_id, EDGE_ANNOTATION, 1.0) for t in tes if t.class_id is not None and t.affects_ego
+        )
     return LaneGraph((), (), infos, edges, lane_graph_known=False, ego_lane_hint=None if ego_lane is None else str(ego_lane))
 
 
@@ -140,5 +148,13 @@ class OpenLaneV2Index:
         return None
 
 
-__all__ = ["graph_from_openlanev2", "graph_from_bench2drive", "OpenLaneV2Index", "read_info", "META_OLV2_ANNOTATION",
-           "META_OLV2_INFO_PATH", "META_B2D_TES", "META_B2D_EGO_LANE"]
+__all__ = [
+    "graph_from_openlanev2",
+    "graph_from_bench2drive",
+    "OpenLaneV2Index",
+    "read_info",
+    "META_OLV2_ANNOTATION",
+    "META_OLV2_INFO_PATH",
+    "META_B2D_TES",
+    "META_B2D_EGO_LANE",
+]
