@@ -36,7 +36,7 @@ def arrow_type(tp: Any) -> pa.DataType:
     tp, _ = _unwrap_optional(tp)
     if tp in _SCALARS:
         return _SCALARS[tp]
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return pa.struct(schema_fields(tp))
     if get_origin(tp) is tuple:
         args = get_args(tp)
@@ -80,7 +80,7 @@ def to_row(record: Any) -> Any:
     return record
 
 
-def from_row(cls: type, row: dict) -> Any:
+def from_row(cls: type, row: dict[str, Any]) -> Any:
     """Rebuild a record from a row (the inverse of ``to_row``)."""
     hints = get_type_hints(cls)
     kwargs = {}
@@ -95,7 +95,7 @@ def _from_value(tp: Any, value: Any) -> Any:
     tp, _ = _unwrap_optional(tp)
     if value is None:
         return None
-    if dataclasses.is_dataclass(tp):
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
         return from_row(tp, value)
     if get_origin(tp) is tuple:
         args = get_args(tp)
@@ -104,10 +104,10 @@ def _from_value(tp: Any, value: Any) -> Any:
     return value
 
 
-def schema_to_json(schema: pa.Schema) -> dict:
+def schema_to_json(schema: pa.Schema) -> dict[str, Any]:
     """A stable, readable description of a schema (checked in under ``schemas/``)."""
 
-    def describe(field: pa.Field) -> dict:
+    def describe(field: pa.Field) -> dict[str, Any]:
         d: dict[str, Any] = {"name": field.name, "nullable": field.nullable}
         t = field.type
         if pa.types.is_struct(t):

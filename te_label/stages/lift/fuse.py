@@ -72,7 +72,7 @@ def fuse_reference(
     depths = np.asarray(lidar_depths_m, dtype=np.float64)
     if depths.size == 0:
         return FusedDepth(float(reference_m), DEPTH_MONO, None, 0)
-    closest = _closest(depths, reference_m)
+    closest = float(depths[np.argmin(np.abs(depths - reference_m))])  # the LiDAR depth closest to the reference
     tolerance = max(params.tolerance_abs_m, params.tolerance_rel * reference_m)
     if abs(closest - reference_m) > tolerance:
         return FusedDepth(float(reference_m), DEPTH_MONO, closest, 0)
@@ -144,13 +144,14 @@ def fuse_lidar_cluster(
     labels = dbscan(pts, params.cluster_eps_m, params.cluster_min_points)
     if labels.max(initial=-1) < 0:
         return _fallback(reference_m, None)
-    best = None
+    best: Optional[tuple[float, float, int]] = None
     for c in range(int(labels.max()) + 1):
         members = labels == c
         centroid = pts[members].mean(axis=0)
         dist = float(np.linalg.norm(centroid))
         if best is None or dist < best[0]:
             best = (dist, float(centroid[2]), int(members.sum()))
+    assert best is not None  # labels.max() >= 0: at least one cluster
     _, depth, support = best
     return FusedDepth(depth, DEPTH_LIDAR, depth, support)
 

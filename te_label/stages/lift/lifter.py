@@ -160,7 +160,7 @@ def lift_frame(
         lifted = [j for j, f in enumerate(fused_list) if f[5] is not None]
         row_of = {j: k for k, j in enumerate(lifted)}
         if lifted:
-            z = np.array([fused_list[j][5].depth_m for j in lifted], dtype=np.float64)
+            z = np.array([f.depth_m for j in lifted if (f := fused_list[j][5]) is not None], dtype=np.float64)
             p_cam = cam.backproject(centers_uv[lifted], z)
             p_ego = cam.ego_SE3_cam.transform_points(p_cam).reshape(-1, 3)
             p_lidar = lidar_SE3_cam.transform_points(p_cam).reshape(-1, 3) if lidar_SE3_cam is not None else None
