@@ -284,7 +284,7 @@ def _held_out_images(sample6, held_out):
 
 
 def test_tta_fused_boxes_are_well_formed(trained, sample6, held_out):
-    from te_label.consumers.evaluation.detect import iou_matrix
+    from te_label.foundation.geometry.boxes import iou_matrix
     from te_label.stages.detect.yolo import fuse_boxes, scaled_imgsz
 
     scales = (0.7, 1.0, 1.4)
@@ -321,7 +321,7 @@ def test_tta_upscaling_recalls_small_tes_that_one_scale_misses(trained, sample6,
     """Constructed case: at imgsz 960 (0.6 of the native 1600) small TEs (<= 40 px tall) fall below
     what the model learned to see; adding the 1.4x scale (imgsz 1344) recovers them (measured:
     2 of 71 at 1.0x, 18 with TTA)."""
-    from te_label.consumers.evaluation.detect import iou_matrix
+    from te_label.foundation.geometry.boxes import iou_matrix
     from te_label.stages.detect.yolo import fuse_boxes
 
     _, truth = held_out
@@ -399,7 +399,7 @@ def test_pseudo_labels_add_confident_boxes_that_no_label_covers(trained, tmp_pat
     confident boxes come back as labels on the real TEs; boxes a label already covers are not added."""
     from PIL import Image
 
-    from te_label.consumers.evaluation.detect import iou_matrix
+    from te_label.foundation.geometry.boxes import iou_matrix
     from te_label.training.dataset import read_label
     from te_label.training.train import TrainSettings, pseudo_label
 

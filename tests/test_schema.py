@@ -9,7 +9,7 @@ import pyarrow.parquet as pq
 from te_label import __version__
 from te_label.foundation.records import Box2D, CameraRef, FrameRecord, TrafficElement3D
 from te_label.foundation.records.arrow import from_row, schema_of, to_row
-from te_label.io.shards import FRAME_SCHEMA, SCHEMA_VERSION, frame_schema_json, write_shard
+from te_label.io.shards import FRAME_SCHEMA, SCHEMA_VERSION, frame_schema_json, write_records
 from te_label.io.shards.reader import read_frames, read_shard_metadata
 
 REPO = Path(__file__).resolve().parents[1]
@@ -77,7 +77,7 @@ def _record(token="f0", n=2):
 
 def test_rows_roundtrip_through_parquet(tmp_path):
     recs = [_record("a", 2), _record("b", 0)]
-    path = write_shard(tmp_path / "s.parquet", recs, "abc123", "nuscenes-00000-x")
+    path = write_records(tmp_path / "s.parquet", recs, FRAME_SCHEMA, "abc123", "nuscenes-00000-x")
     assert list(read_frames(path)) == recs
     meta = read_shard_metadata(path)
     assert meta["schema_version"] == SCHEMA_VERSION and meta["version"] == __version__

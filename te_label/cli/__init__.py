@@ -1,6 +1,8 @@
 """The te-label command line: parses options, builds a config, calls the runner.
 
-One module per command group registers its commands on ``app``. Domain errors map to exit
+One module per command group registers its commands on ``app``. Each command imports the library
+function it calls inside its body: `te-label --help` and the light commands then start without
+loading torch, Ultralytics or Ray (the `models` and `ray` extras). Domain errors map to exit
 codes (see ``te_label.foundation.errors``): 2 config, 3 dataset, 4 frame, 5 strict-mode failure,
 6 output folder conflict, 130 interrupted.
 """

@@ -28,7 +28,7 @@ def _scales(value: Optional[str]) -> Optional[tuple[float, ...]]:
 
 def detect_config(pipeline: Optional[Path], overrides: dict) -> tuple[dict, "object"]:
     """(dataset selection, DetectConfig) from the pipeline YAML's keys, the command line winning."""
-    from te_label.pipeline.config import DetectConfig, _build, read_pipeline_yaml
+    from te_label.pipeline.config import DetectConfig, build_section, read_pipeline_yaml
 
     values = read_pipeline_yaml(pipeline) if pipeline else {}
     selection = {k: values.get(k) for k in ("dataset", "version", "cameras", "scenes")}
@@ -41,7 +41,7 @@ def detect_config(pipeline: Optional[Path], overrides: dict) -> tuple[dict, "obj
             selection[k] = v
     if detect_values.get("tta_scales") == ():
         detect_values["tta_scales"] = None
-    cfg = _build(DetectConfig, detect_values, f"{pipeline or 'config'}.detect")
+    cfg = build_section(DetectConfig, detect_values, f"{pipeline or 'config'}.detect")
     selection["dataset"] = selection.get("dataset") or "nuscenes"
     cams = selection.get("cameras") or ("CAM_FRONT",)
     selection["cameras"] = tuple([cams] if isinstance(cams, str) else cams)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Callable, List, Optional
 
@@ -114,7 +113,8 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "topo": {"encoder": encoder},
                 "detect": {"model": detect_model},
                 "frames_per_shard": frames_per_shard,
-                "stages": split_values([stages]) if stages else None,
+                # `te-label lift`: just that stage (validated with the rest, like any option)
+                "stages": command_stages if command_stages != ("run",) else (split_values([stages]) if stages else None),
                 "workers": workers,
                 "device": device,
                 "executor": executor,
@@ -127,8 +127,6 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "progress": None if progress else False,
             }
             cfg = load_config(pipeline, overrides)
-            if command_stages != ("run",):  # `te-label lift`: just that stage
-                cfg = dataclasses.replace(cfg, stages=command_stages)
             summary = run_job(cfg)
             typer.echo(format_summary(summary.totals))
             typer.echo(

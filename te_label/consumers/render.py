@@ -344,9 +344,5 @@ class FrameRenderer:
             draw.ellipse([px - rad, py - rad, px + rad, py + rad], fill=color, outline=(0, 0, 0))
 
 
-def class_color(class_id: int) -> tuple[int, int, int]:
-    return CLASS_COLORS[class_id]
-
-
 def legend_items() -> list[tuple[str, tuple[int, int, int]]]:
     return [(c.name, CLASS_COLORS[c.class_id]) for c in TE_CLASSES]

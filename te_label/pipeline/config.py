@@ -18,7 +18,46 @@ from typing import Any, Mapping, Optional
 import yaml
 
 from te_label.foundation.errors import ConfigError
+from te_label.io.datasets.navsim import read_token_file
 from te_label.io.shards.schema import SCHEMA_VERSION
+from te_label.pipeline.components import COMPONENTS
+from te_label.stages.depth import BACKENDS
+from te_label.stages.lift.fuse import FUSION_METHODS, NEEDS_REFERENCE
+
+# Whether a field enters the config hash is declared on the field: ``unhashed(...)`` for what does
+# not change what is written (where files live, how fast or where a model runs, how the run is
+# shown); ``hashed_as_set(...)`` for an option whose presence, not its value, matters.
+_HASH = "te_label.hash"  # dataclass field metadata key: "no" (left out) or "set" (hashed as bool(value))
+
+
+def unhashed(default: Any = dataclasses.MISSING, **kwargs: Any) -> Any:
+    """A config field left out of the config hash."""
+    return field(default=default, metadata={_HASH: "no"}, **kwargs)
+
+
+def hashed_as_set(default: Any = None) -> Any:
+    """A config field hashed only as whether it is set (e.g. a cache folder: cached or not)."""
+    return field(default=default, metadata={_HASH: "set"})
+
+
+def _hashed(obj: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(obj):
+        rule = f.metadata.get(_HASH)
+        value = getattr(obj, f.name)
+        if rule == "no":
+            continue
+        if rule == "set":
+            out[f.name] = bool(value)
+        elif dataclasses.is_dataclass(value):
+            out[f.name] = _hashed(value)
+        else:
+            out[f.name] = _plain(value)
+    return out
+
+
+def _plain(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=list)) if isinstance(value, (tuple, list, dict)) else value
 
 
 @dataclass(frozen=True)
@@ -27,13 +66,13 @@ class DepthConfig:
     light_long_side_m: float = 0.90
     sign_long_side_m: float = 0.75
     model: Optional[str] = None  # network backends: a local folder / weights file, or a hub id the user names
-    device: str = "cpu"  # cpu | cuda | cuda:N | auto
-    cache_dir: Optional[str] = None  # dense maps cached here (float16) so re-lifting skips the network
+    device: str = unhashed("cpu")  # cpu | cuda | cuda:N | auto (where a model runs does not change what it labels)
+    cache_dir: Optional[str] = hashed_as_set(None)  # dense maps cached here (float16) so re-lifting skips the network
     reference_sample: str = "center"  # dense maps: the reference is the box-center sample, or "box-median" (inner box)
     inner_fraction: float = 0.5  # dense maps: the inner box is this fraction of the box's width and height
     metric: Optional[bool] = None  # declare a network's output metric (True) / relative (False); None: the backend knows
     imgsz: Optional[int] = None  # ultralytics-depth input size (default 640)
-    batch: int = 8  # dense networks on a GPU: cameras of a frame per forward pass (CPU: 1)
+    batch: int = unhashed(8)  # dense networks on a GPU: cameras of a frame per forward pass (CPU: 1)
 
 
 @dataclass(frozen=True)
@@ -44,12 +83,12 @@ class DetectConfig:
     conf: float = 0.25
     iou: float = 0.6
     max_det: int = 100
-    device: str = "cpu"  # cpu | cuda:N
+    device: str = unhashed("cpu")  # cpu | cuda:N
     tta_scales: Optional[tuple[float, ...]] = None  # multi-scale TTA, e.g. [0.7, 1.0, 1.4]; None: one scale
     tta_fusion: str = "wbf"  # how the scales' boxes are fused: wbf (weighted box fusion) | nms
     tta_iou: float = 0.55  # IoU at which boxes of different scales fuse
-    batch: Optional[int] = None  # images per model call; None: 1 on CPU, 16 on CUDA
-    decode_workers: Optional[int] = None  # threads decoding ahead of the model; None: 1 on CPU, 4 on CUDA
+    batch: Optional[int] = unhashed(None)  # images per model call; None: 1 on CPU, 16 on CUDA
+    decode_workers: Optional[int] = unhashed(None)  # threads decoding ahead of the model; None: 1 on CPU, 4 on CUDA
 
 
 @dataclass(frozen=True)
@@ -68,8 +107,8 @@ class TopoConfig:
     """The ``topo`` stage (te_label.stages.topo): ego-centric subgraph, sentence, optional embedding."""
 
     encoder: Optional[str] = "all-MiniLM-L6-v2"  # or a local BERT folder; "none": no embedding
-    encoder_device: str = "cpu"
-    encoder_batch: int = 32
+    encoder_device: str = unhashed("cpu")
+    encoder_batch: int = unhashed(32)
     max_depth: int = 1  # LCLC hops followed from the ego lane
     straight_threshold_deg: float = 30.0  # heading change up to this is "straight"
     lcte: str = "auto"  # annotation | geometric | auto (annotation where present)
@@ -91,9 +130,9 @@ class BevConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    out: str
+    out: str = unhashed()  # where files live does not change what is written
     dataset: str = "nuscenes"
-    dataroot: Optional[str] = None
+    dataroot: Optional[str] = unhashed(None)
     version: Optional[str] = None
     cameras: Optional[tuple[str, ...]] = None  # None: the dataset's front camera (CAM_FRONT, CAM_F0, ...)
     scenes: Optional[tuple[str, ...]] = None
@@ -101,48 +140,28 @@ class RunConfig:
     # a list, or for tokens the path of a token-list file: one token per line)
     logs: Optional[tuple[str, ...]] = None
     tokens: Optional[tuple[str, ...]] = None
-    limit: Optional[int] = None  # only the first N frames (trials)
+    limit: Optional[int] = unhashed(None)  # only the first N frames (trials; the shards carry their frames)
     box_source: str = "openlanev2"  # openlanev2 | boxes | detector (the detect stage)
-    openlanev2: Optional[str] = None
-    boxes: Optional[str] = None
+    openlanev2: Optional[str] = unhashed(None)
+    boxes: Optional[str] = unhashed(None)
     stages: tuple[str, ...] = ("lift",)
     detect: DetectConfig = field(default_factory=DetectConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     topo: TopoConfig = field(default_factory=TopoConfig)
-    bev: BevConfig = field(default_factory=BevConfig)
+    bev: BevConfig = unhashed(default_factory=BevConfig)  # read by the planner API, not written into shards
     frames_per_shard: int = 500
     # execution (none of it changes what is written)
-    workers: int = 1  # processes for the CPU stages (local) or actors (ray)
-    device: Optional[str] = None  # model stages: cpu, cuda:0, or cuda:0,cuda:1 (one worker per GPU)
-    executor: str = "local"  # local | ray
-    ray_address: Optional[str] = None
-    shard: Optional[str] = None  # "i/N": only every N-th unit starting at i (Slurm/Kubernetes arrays)
-    retries: int = 2  # a failed unit is retried this many times, then reported
-    aggregate: bool = True  # after labelling, place each static element once per scene (te-label aggregate)
-    strict: bool = False
-    force: bool = False
-    progress: bool = True
-
-    # fields that do not change what is written
-    _NOT_HASHED = (
-        "out",
-        "dataroot",
-        "openlanev2",
-        "boxes",
-        "limit",
-        "strict",
-        "force",
-        "progress",
-        "bev",
-        "workers",
-        "device",
-        "executor",
-        "ray_address",
-        "shard",
-        "retries",
-        "aggregate",
-    )
+    workers: int = unhashed(1)  # processes for the CPU stages (local) or actors (ray)
+    device: Optional[str] = unhashed(None)  # model stages: cpu, cuda:0, or cuda:0,cuda:1 (one worker per GPU)
+    executor: str = unhashed("local")  # local | ray
+    ray_address: Optional[str] = unhashed(None)
+    shard: Optional[str] = unhashed(None)  # "i/N": only every N-th unit starting at i (Slurm/Kubernetes arrays)
+    retries: int = unhashed(2)  # a failed unit is retried this many times, then reported
+    aggregate: bool = unhashed(True)  # after labelling, place each static element once per scene (te-label aggregate)
+    strict: bool = unhashed(False)
+    force: bool = unhashed(False)
+    progress: bool = unhashed(True)
 
     def validate(self) -> "RunConfig":
         if not self.out:
@@ -172,12 +191,9 @@ class RunConfig:
             raise ConfigError(f"frames_per_shard must be >= 1, got {self.frames_per_shard}")
         if self.limit is not None and self.limit < 1:
             raise ConfigError(f"limit must be >= 1, got {self.limit}")
-        from te_label.stages.lift.fuse import FUSION_METHODS
 
         if self.fusion.method not in FUSION_METHODS:
             raise ConfigError(f"unknown fusion method {self.fusion.method!r} (known: {sorted(FUSION_METHODS)})")
-        from te_label.stages.depth import BACKENDS
-        from te_label.stages.lift.fuse import NEEDS_REFERENCE
 
         if self.depth.backend not in BACKENDS:
             raise ConfigError(f"unknown depth backend {self.depth.backend!r}; known: {sorted(BACKENDS)}")
@@ -188,7 +204,6 @@ class RunConfig:
             )
         if self.cameras is not None and not self.cameras:
             raise ConfigError("at least one camera is required")
-        from te_label.pipeline.components import COMPONENTS
 
         known = {"detect", "lift", *COMPONENTS}
         unknown_stages = set(self.stages) - known
@@ -209,19 +224,15 @@ class RunConfig:
         return i, n
 
     def hashed_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        for k in self._NOT_HASHED:
-            d.pop(k, None)
-        d["topo"].pop("encoder_device", None)
-        d["topo"].pop("encoder_batch", None)
-        for section in ("detect", "depth"):  # where a model runs does not change what it labels
-            d[section].pop("device", None)
-            d[section].pop("decode_workers", None)
-        d["depth"]["cache_dir"] = bool(d["depth"]["cache_dir"])  # where maps are cached does not change the labels
-        d["depth"].pop("batch", None)  # images per model call: how fast, not what is labelled
-        d["detect"].pop("batch", None)
-        d["schema_version"] = SCHEMA_VERSION
-        return d
+        """What the config hash covers: every field not declared ``unhashed``, and the shard schema version."""
+        return {**_hashed(self), "schema_version": SCHEMA_VERSION}
+
+    def replace(self, **changes: Any) -> "RunConfig":
+        """A copy with ``changes`` (sections as mappings of their own changes), validated again."""
+        for name in list(changes):
+            if name in _SECTIONS and isinstance(changes[name], Mapping):
+                changes[name] = dataclasses.replace(getattr(self, name), **changes[name])
+        return dataclasses.replace(self, **changes).validate()
 
     def config_hash(self) -> str:
         blob = json.dumps(self.hashed_dict(), sort_keys=True, default=list).encode()
@@ -235,7 +246,9 @@ _SECTIONS = {"depth": DepthConfig, "fusion": FusionConfig, "detect": DetectConfi
 _TUPLES = ("cameras", "scenes", "logs", "tokens", "stages", "tta_scales", "lateral_range_m", "longitudinal_range_m")
 
 
-def _build(cls: type, values: Mapping[str, Any], where: str) -> Any:
+def build_section(cls: type, values: Mapping[str, Any], where: str) -> Any:
+    """A config dataclass (``RunConfig`` or one of its sections) from a mapping; unknown keys are errors
+    naming ``where`` (e.g. ``pipelines/detect.yaml.detect``)."""
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - names)
     if unknown:
@@ -243,7 +256,7 @@ def _build(cls: type, values: Mapping[str, Any], where: str) -> Any:
     kwargs = {}
     for k, v in values.items():
         if k in _SECTIONS and isinstance(v, Mapping):
-            v = _build(_SECTIONS[k], v, f"{where}.{k}")
+            v = build_section(_SECTIONS[k], v, f"{where}.{k}")
         elif k in _TUPLES and v is not None:
             v = tuple([v] if isinstance(v, str) else v)
         kwargs[k] = v
@@ -288,9 +301,7 @@ def load_config(pipeline: str | Path | None = None, overrides: Mapping[str, Any]
         values["box_source"] = "boxes"
     where = str(pipeline) if pipeline else "config"
     if isinstance(values.get("tokens"), (str, Path)):  # a token-list file
-        from te_label.io.datasets.navsim import read_token_file
-
         values["tokens"] = read_token_file(values["tokens"])
     if "out" not in values:
         raise ConfigError("an output folder is required (--out)")
-    return _build(RunConfig, values, where).validate()
+    return build_section(RunConfig, values, where).validate()

@@ -17,6 +17,7 @@ from collections import deque
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Iterable, Iterator, Optional, Sequence
 
+from te_label.foundation.errors import ConfigError
 from te_label.foundation.records import FrameKey
 from te_label.pipeline.config import RunConfig
 from te_label.pipeline.labeller import FrameResult, Worker
@@ -153,8 +154,6 @@ def run_shards_on_ray(cfg: RunConfig, plans: Sequence, write_unit, retries: int,
         import ray
         from ray.util import ActorPool
     except ImportError:
-        from te_label.foundation.errors import ConfigError
-
         raise ConfigError("--executor ray needs Ray: pip install 'te-label[ray]'") from None
 
     started_here = False

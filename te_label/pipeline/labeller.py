@@ -6,7 +6,6 @@ create one per process and feed it frame keys.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -116,9 +115,7 @@ def with_device(cfg: RunConfig, device: Optional[str]) -> RunConfig:
     """The config with its model stages on ``device`` (one GPU per worker process)."""
     if not device:
         return cfg
-    return dataclasses.replace(
-        cfg, detect=dataclasses.replace(cfg.detect, device=device), depth=dataclasses.replace(cfg.depth, device=device)
-    )
+    return cfg.replace(detect={"device": device}, depth={"device": device})
 
 
 def open_components(cfg: RunConfig) -> list[FrameComponent]:

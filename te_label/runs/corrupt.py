@@ -70,10 +70,6 @@ class CorruptionSpec:
             raise ConfigError(f"--drop is a fraction in [0, 1], got {self.drop}")
         return self
 
-    @property
-    def is_identity(self) -> bool:
-        return self.depth_noise == 0 and self.drop == 0 and self.false_positives == 0
-
 
 @dataclass(frozen=True)
 class CorruptionRow:

@@ -7,7 +7,6 @@ network does not run again.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -38,9 +37,7 @@ def fusion_variants(run_dir: str | Path, methods: Sequence[str], log: Callable[[
             out[m] = folder.path
             continue
         target = folder.fusion_dir(m)
-        cfg = dataclasses.replace(
-            base, out=str(target), fusion=dataclasses.replace(base.fusion, method=m), force=False, progress=False
-        ).validate()
+        cfg = base.replace(out=str(target), fusion={"method": m}, force=False, progress=False)
         log(f"lifting {folder.path} with fusion method {m} into {target}")
         run_job(cfg, log=log)
         out[m] = target

@@ -56,8 +56,3 @@ def write_schema_files(folder: Path) -> list[Path]:
         path.write_text(json.dumps(doc, indent=2) + "\n")
         paths.append(path)
     return paths
-
-
-def write_schema_file(folder: Path) -> Path:
-    """Write all schema files (see ``write_schema_files``); returns the frames schema's path."""
-    return write_schema_files(folder)[0]

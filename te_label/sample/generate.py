@@ -103,10 +103,6 @@ class SampleSummary:
     def tes(self) -> int:
         return self.num_tes
 
-    @property
-    def tes_with_lidar(self) -> int:
-        return self.num_tes_with_lidar
-
 
 def _rng(seed: int, *keys: int) -> np.random.Generator:
     return np.random.default_rng([seed, *keys])

@@ -31,6 +31,7 @@ from typing import Iterable, Optional, Sequence
 
 from te_label.foundation.errors import ConfigError, DatasetError
 from te_label.foundation.records.classes import NUM_CLASSES, TE_CLASSES, te_class
+from te_label.io.datasets.nuscenes import NuScenesAdapter
 
 FRONT_CAMERAS = ("CAM_FRONT", "ring_front_center")  # subset_B, subset_A
 
@@ -112,8 +113,6 @@ def from_openlanev2(root: str | Path, camera: Optional[str] = None) -> list[Labe
 def from_sample(sample_dir: str | Path, camera: str = "CAM_FRONT") -> list[LabelledImage]:
     """The built-in sample: every frame of its nuScenes dataroot, boxes from its truth.parquet."""
     import pyarrow.parquet as pq
-
-    from te_label.io.datasets.nuscenes import NuScenesAdapter
 
     sample_dir = Path(sample_dir).expanduser().resolve()
     truth_path = sample_dir / "truth.parquet"

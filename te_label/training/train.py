@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any, Callable, Optional
 
 from te_label.foundation.errors import ConfigError
+from te_label.foundation.geometry.boxes import iou_matrix
 from te_label.foundation.records.classes import TE_CLASSES
 from te_label.training.dataset import (
     LabelledImage,
@@ -180,7 +181,6 @@ def pseudo_label(weights: Path, base: list[tuple[Path, Path, list[Path]]], s: Tr
     """
     import numpy as np
 
-    from te_label.consumers.evaluation.detect import iou_matrix
     from te_label.stages.detect.yolo import YoloDetector, decode_image_file
 
     det = YoloDetector(str(weights), imgsz=s.imgsz, conf=s.pseudo_conf, device=device)

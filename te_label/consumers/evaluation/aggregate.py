@@ -20,7 +20,9 @@ from typing import Optional
 import numpy as np
 import pyarrow.parquet as pq
 
+from te_label.consumers.evaluation.lift3d import assign_truth, read_truth
 from te_label.foundation.errors import OutputError
+from te_label.io.shards.reader import run_folder_shards
 from te_label.runs.aggregate.records import AGGREGATE_DIR
 
 RANGE_BINS_M = ((0.0, 15.0), (15.0, 30.0), (30.0, 60.0), (60.0, float("inf")))
@@ -44,8 +46,6 @@ def _stats(single: list[float], agg: list[float]) -> dict:
 
 def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
     """Errors by range bin and method, and identity agreement (when the truth has ``element_id``)."""
-    from te_label.consumers.evaluation.lift3d import assign_truth, read_truth
-    from te_label.io.shards.reader import run_folder_shards
 
     run_dir = Path(run_dir)
     rows = read_truth(truth_path, ("frame_token", "te_id", "center_ego_m"), ("element_id",))

@@ -28,6 +28,11 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from te_label.foundation.errors import ConfigError, FrameError
+from te_label.foundation.records import FrameKey
+from te_label.io.datasets import open_adapter
+from te_label.io.datasets.nuscenes import find_version
+from te_label.stages.depth import open_depth_backend
+from te_label.stages.lift.project import project_to_camera
 
 ALIGN = ("none", "median")
 DESCRIPTION_ATTRIBUTES = {"night": ("night", "day"), "rain": ("rain", "dry")}
@@ -75,7 +80,6 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray) -> dict:
 
 def scene_descriptions(dataroot: str | Path, version: Optional[str]) -> dict[str, str]:
     """nuScenes scene token -> description (e.g. "Night, rain, ...")."""
-    from te_label.io.datasets.nuscenes import find_version
 
     root = Path(dataroot).expanduser().resolve()
     path = root / find_version(root, version) / "scene.json"
@@ -87,7 +91,6 @@ def scene_descriptions(dataroot: str | Path, version: Optional[str]) -> dict[str
 
 
 def attribute_getter(name: str, dataset: str, dataroot: str | Path, version: Optional[str]) -> Callable:
-    from te_label.foundation.records import FrameKey
 
     key_fields = {f.name for f in dataclasses.fields(FrameKey)}
     if name in key_fields:
@@ -107,7 +110,6 @@ def frame_depth_pairs(
     backend, frame, points_lidar: np.ndarray, min_depth_m: float, max_depth_m: float, allow_relative: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """(prediction, LiDAR) z-depths at the LiDAR pixels of every camera of a frame (valid pairs only)."""
-    from te_label.stages.lift.project import project_to_camera
 
     maps = backend.depth_maps(frame, list(frame.cameras))
     preds, gts = [], []
@@ -140,8 +142,6 @@ def evaluate_depth(
     backend=None,
     progress: Callable[[int, int], None] = lambda i, n: None,
 ) -> dict:
-    from te_label.io.datasets import open_adapter
-    from te_label.stages.depth import open_depth_backend
 
     if align not in ALIGN:
         raise ConfigError(f"align must be one of {list(ALIGN)}, got {align!r}")

@@ -30,8 +30,13 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from te_label.foundation.errors import ConfigError, DatasetError
+from te_label.foundation.errors import ConfigError, DatasetError, FrameError
+from te_label.foundation.geometry.boxes import iou_matrix
+from te_label.foundation.records import te_class, te_class_by_name
 from te_label.foundation.records.classes import TE_CLASSES
+from te_label.io.datasets import open_adapter
+from te_label.stages.detect.boxes_file import BOX_FIELDS, read_rows
+from te_label.stages.detect.openlanev2 import OpenLaneV2Boxes
 
 Image = tuple[str, str]  # (frame_token, camera)
 IOU_THRESHOLDS = np.linspace(0.5, 0.95, 10)
@@ -63,8 +68,6 @@ def _is_null(v: object) -> bool:
 
 def read_boxes_file(path: str | Path) -> Boxes:
     """A boxes file (``te-label detect`` output, or any in that format) as boxes and the images it covers."""
-    from te_label.foundation.records import te_class, te_class_by_name
-    from te_label.stages.detect.boxes_file import BOX_FIELDS, read_rows
 
     path = Path(path).expanduser().resolve()
     if not path.is_file():
@@ -118,9 +121,6 @@ def read_sample_truth(path: str | Path) -> Boxes:
 def read_openlanev2_truth(
     root: str | Path, dataroot: str | Path, dataset: str = "nuscenes", version: Optional[str] = None
 ) -> Boxes:
-    from te_label.foundation.errors import FrameError
-    from te_label.io.datasets import open_adapter
-    from te_label.stages.detect.openlanev2 import OpenLaneV2Boxes
 
     olv2 = OpenLaneV2Boxes(root)
     adapter = open_adapter(dataset, str(dataroot), version=version, cameras=olv2.cameras)
@@ -159,19 +159,6 @@ def read_truth(
 
 
 # --- matching and AP -------------------------------------------------------------------------
-
-
-def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of boxes ``a`` (N, 4) and ``b`` (M, 4), xyxy, as pycocotools computes it (w = x2 - x1)."""
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    ix = np.clip(np.minimum(a[:, None, 2], b[None, :, 2]) - np.maximum(a[:, None, 0], b[None, :, 0]), 0, None)
-    iy = np.clip(np.minimum(a[:, None, 3], b[None, :, 3]) - np.maximum(a[:, None, 1], b[None, :, 1]), 0, None)
-    inter = ix * iy
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    union = area_a[:, None] + area_b[None, :] - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
 
 
 def _coco_match(ious: np.ndarray, thresholds: np.ndarray) -> np.ndarray:

@@ -26,6 +26,7 @@ import numpy as np
 import pyarrow.parquet as pq
 
 from te_label.foundation.errors import ConfigError, OutputError
+from te_label.foundation.geometry.boxes import iou_matrix
 from te_label.io.shards.reader import read_shard_metadata, shard_files
 
 RANGE_BINS_M = ((0.0, 15.0), (15.0, 30.0), (30.0, 60.0), (60.0, float("inf")))
@@ -47,12 +48,6 @@ class Matched:
 
 def range_bin_name(lo: float, hi: float) -> str:
     return f"{lo:.0f}-{hi:.0f}m" if hi != float("inf") else f"{lo:.0f}m+"
-
-
-def match_truth(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple[list[Matched], int, int]:
-    """Matched elements, the number of truth elements in labelled frames, and unmatched predictions."""
-    matched, n_truth, unmatched, _ = _match(shards, truth_path)
-    return matched, n_truth, unmatched
 
 
 def read_truth(truth_path: str | Path, required: Sequence[str], optional: Sequence[str] = ()) -> list[dict]:
@@ -133,13 +128,8 @@ def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple
 
 
 def _box_iou(a: dict, t: dict) -> float:
-    ix = min(a["x_max_px"], t["x_max_px"]) - max(a["x_min_px"], t["x_min_px"])
-    iy = min(a["y_max_px"], t["y_max_px"]) - max(a["y_min_px"], t["y_min_px"])
-    if ix <= 0 or iy <= 0:
-        return 0.0
-    inter = ix * iy
-    area = lambda b: (b["x_max_px"] - b["x_min_px"]) * (b["y_max_px"] - b["y_min_px"])  # noqa: E731
-    return inter / (area(a) + area(t) - inter)
+    keys = ("x_min_px", "y_min_px", "x_max_px", "y_max_px")
+    return float(iou_matrix([a[k] for k in keys], [t[k] for k in keys])[0, 0])
 
 
 def _match_boxes(pairs: list[tuple[dict, Optional[dict]]], frame_truth: list[dict]) -> list[tuple[dict, Optional[dict]]]:

@@ -52,13 +52,6 @@ class Box2D:
             min(self.y_max_px, float(height_px)),
         )
 
-    def iou(self, other: "Box2D") -> float:
-        ix = max(0.0, min(self.x_max_px, other.x_max_px) - max(self.x_min_px, other.x_min_px))
-        iy = max(0.0, min(self.y_max_px, other.y_max_px) - max(self.y_min_px, other.y_min_px))
-        inter = ix * iy
-        union = self.area_px2 + other.area_px2 - inter
-        return inter / union if union > 0 else 0.0
-
 
 @dataclass(frozen=True)
 class Detection2D:

@@ -8,7 +8,7 @@ sensor frame, timestamps in microseconds.
 from __future__ import annotations
 
 import importlib
-from typing import TYPE_CHECKING, Iterator, Protocol, Sequence
+from typing import TYPE_CHECKING, Protocol
 
 from te_label.foundation.errors import ConfigError
 
@@ -43,8 +43,3 @@ def open_adapter(name: str, dataroot: str, **options) -> DatasetAdapter:
     module_name, cls_name = target.split(":")
     cls = getattr(importlib.import_module(module_name), cls_name)
     return cls(dataroot, **options)
-
-
-def iter_frames(adapter: DatasetAdapter, keys: Sequence["FrameKey"]) -> Iterator["Frame"]:
-    for key in keys:
-        yield adapter.load_frame(key)

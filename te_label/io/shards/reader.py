@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterable, Iterator, Sequence
+from typing import Iterator, Sequence
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -61,8 +61,3 @@ def read_frames(paths: str | Path | Sequence[str | Path]) -> Iterator[FrameRecor
     for f in shard_files(paths):
         for row in pq.read_table(f).to_pylist():
             yield from_row(FrameRecord, row)
-
-
-def iter_tables(paths: Iterable[Path], columns: Sequence[str] | None = None) -> Iterator[pa.Table]:
-    for f in paths:
-        yield pq.read_table(f, columns=columns)

@@ -13,9 +13,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from te_label import __version__
-from te_label.foundation.records import FrameRecord
 from te_label.foundation.records.arrow import to_row
-from te_label.io.shards.schema import FRAME_SCHEMA, SCHEMA_VERSION
+from te_label.io.shards.schema import SCHEMA_VERSION
 
 META_PREFIX = "te_label."
 TMP_SUFFIX = ".tmp"
@@ -33,13 +32,6 @@ def shard_metadata(
     for k, v in (extra or {}).items():
         meta[k] = v if isinstance(v, str) else json.dumps(v, sort_keys=True)
     return {f"{META_PREFIX}{k}".encode(): str(v).encode() for k, v in meta.items()}
-
-
-def records_table(
-    records: Sequence[object], schema: pa.Schema = FRAME_SCHEMA, metadata: dict[bytes, bytes] | None = None
-) -> pa.Table:
-    table = pa.Table.from_pylist([to_row(r) for r in records], schema=schema)
-    return table.replace_schema_metadata(metadata) if metadata else table
 
 
 def write_table_atomic(path: Path, table: pa.Table) -> Path:
@@ -93,17 +85,6 @@ def write_rows(
         shard_metadata(config_hash, shard_id, extra_metadata, schema_version)
     )
     return write_table_atomic(path, table)
-
-
-def write_shard(
-    path: Path,
-    records: Sequence[FrameRecord],
-    config_hash: str,
-    shard_id: str,
-    extra_metadata: Mapping[str, object] | None = None,
-) -> Path:
-    """Write frame records to ``path`` atomically; a reader never sees a partial file."""
-    return write_records(path, records, FRAME_SCHEMA, config_hash, shard_id, extra_metadata)
 
 
 _TMP_NAME = re.compile(r"^\.(?P<name>.+\.(?:parquet|json))\.(?P<host>.+)-(?P<pid>\d+)" + re.escape(TMP_SUFFIX) + "$")

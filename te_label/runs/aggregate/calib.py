@@ -25,7 +25,9 @@ from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 
+from te_label.foundation.errors import TELabelError
 from te_label.foundation.geometry import SE3, GeometryError
+from te_label.foundation.records import FrameKey
 
 FIT_TOLERANCE_M = 1e-3
 MIN_SPREAD_M = 0.05  # second singular value of the centered points: not collinear
@@ -101,8 +103,6 @@ class AdapterCalibration:
         self._warned = False
 
     def views(self, row: Mapping[str, Any], row_pose: SE3) -> Optional[dict[str, CameraPose]]:
-        from te_label.foundation.errors import TELabelError
-        from te_label.foundation.records import FrameKey
 
         key = FrameKey(row["dataset"], row["log"], row["scene"], row["scene_token"], row["frame_token"], int(row["timestamp_us"]))
         try:

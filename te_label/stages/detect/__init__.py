@@ -8,6 +8,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Optional, Protocol
 
+from te_label.foundation.errors import ConfigError, FrameError
+from te_label.foundation.records import BoxError, Detection2D
+
 if TYPE_CHECKING:
     from te_label.foundation.records import Detection2D, Frame
 
@@ -24,9 +27,6 @@ def validated(frame: "Frame", detections: list["Detection2D"], path: object, whe
 
     ``where[i]`` says where detection i comes from (e.g. "traffic_element 3", "row 17").
     """
-    from te_label.foundation.errors import FrameError
-    from te_label.foundation.records import BoxError, Detection2D
-
     out = []
     for det, w in zip(detections, where):
         try:
@@ -42,6 +42,8 @@ def validated(frame: "Frame", detections: list["Detection2D"], path: object, whe
 
 
 def open_box_source(kind: str, path: str, **options) -> BoxSource:
+    # each source is imported when asked for: the detector imports Ultralytics and torch (the
+    # `models` extra), and the box sources import this module for ``validated``
     if kind == "openlanev2":
         from te_label.stages.detect.openlanev2 import OpenLaneV2Boxes
 
@@ -54,6 +56,4 @@ def open_box_source(kind: str, path: str, **options) -> BoxSource:
         from te_label.stages.detect.boxes_file import BoxesFile
 
         return BoxesFile(path, **options)
-    from te_label.foundation.errors import ConfigError
-
     raise ConfigError(f"unknown box source {kind!r} (known: openlanev2, boxes, detector)")

@@ -77,9 +77,6 @@ class BoxesFile:
                 raise DatasetError(f"boxes file {self.path} row {i + 1}: needs a frame_token ({row!r})")
             self._rows.setdefault(str(row["frame_token"]), []).append((i + 1, row))
 
-    def frame_tokens(self) -> set[str]:
-        return set(self._rows)
-
     def boxes_for(self, frame: Frame) -> Optional[list[Detection2D]]:
         rows = self._rows.get(frame.key.frame_token)
         if rows is None:
