@@ -1,8 +1,8 @@
 """The te-label command line: parses options, builds a config, calls the runner.
 
-One module per command group registers its commands on ``app``. Domain errors map to exit
-codes (see ``te_label.foundation.errors``): 2 config, 3 dataset, 4 frame, 5 strict-mode failure,
-6 output folder conflict, 130 interrupted.
+One module per command group registers its commands on ``app``, each in a help panel (``PANEL_*``
+below). Domain errors map to exit codes; every code is defined in ``te_label.foundation.errors``
+(the table in docs/cli.md is generated from it).
 """
 
 from __future__ import annotations
@@ -14,7 +14,14 @@ from typing import Any, Callable, List, Optional
 
 import typer
 
-from te_label.foundation.errors import TELabelError
+from te_label.foundation.errors import EXIT_INTERRUPTED, TELabelError
+
+# ``te-label --help`` groups the commands in these panels (``rich_help_panel=`` on each registration)
+PANEL_LABEL = "Label"  # make labels: run, lift, detect, topo, aggregate
+PANEL_EVALUATE = "Evaluate"  # measure labels, depth and detections against a truth
+PANEL_INSPECT = "Inspect"  # look at a labelled run: counts, images, an HTML report
+PANEL_TRAIN = "Train"  # train the TE detector
+PANEL_TOOLS = "Tools"  # the sample, schemas, dataset converters, corrupted copies, the version
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Offline 3D traffic-element labels for driving datasets.")
 
@@ -32,7 +39,7 @@ def guard(fn: Callable[[], "int | None"]) -> None:
         raise typer.Exit(exc.exit_code) from None
     except KeyboardInterrupt:
         echo_err("interrupted: written shards are kept; rerun the same command to resume")
-        raise typer.Exit(130) from None
+        raise typer.Exit(EXIT_INTERRUPTED) from None
     raise typer.Exit(code)
 
 
@@ -50,6 +57,10 @@ def write_json(path: Path, data: Any) -> None:
 
 # command groups (each registers on ``app`` when imported)
 from te_label.cli import aggregate, consume, depth, detect, label, tools, topo  # noqa: E402,F401
+
+# panels in this order in --help (rich lists them in the order of their first command)
+PANELS = (PANEL_LABEL, PANEL_EVALUATE, PANEL_INSPECT, PANEL_TRAIN, PANEL_TOOLS)
+app.registered_commands.sort(key=lambda c: PANELS.index(c.rich_help_panel))
 
 
 def main() -> None:

@@ -8,10 +8,10 @@ from typing import Optional
 
 import typer
 
-from te_label.cli import app, echo_err, guard
+from te_label.cli import PANEL_LABEL, app, echo_err, guard
 
 
-@app.command("aggregate")
+@app.command("aggregate", rich_help_panel=PANEL_LABEL)
 def aggregate_cmd(
     run_dir: Path = typer.Argument(..., help="A labelled run folder (shards/ and config.json)."),
     force: bool = typer.Option(False, "--force", help="Recompute the aggregate tables that exist."),

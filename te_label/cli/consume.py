@@ -12,10 +12,10 @@ from typing import List, Optional
 
 import typer
 
-from te_label.cli import app, guard, write_json
+from te_label.cli import PANEL_INSPECT, PANEL_TOOLS, app, guard, write_json
 
 
-@app.command("stats")
+@app.command("stats", rich_help_panel=PANEL_INSPECT)
 def stats_cmd(
     run_dir: Path = typer.Argument(..., help="A run folder (or its shards/ folder)."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of the table."),
@@ -40,7 +40,7 @@ def stats_cmd(
     guard(go)
 
 
-@app.command("render")
+@app.command("render", rich_help_panel=PANEL_INSPECT)
 def render_cmd(
     run_dir: Path = typer.Argument(..., help="A run folder (its config.json names the dataroot)."),
     frame: Optional[List[str]] = typer.Option(None, "--frame", help="Frame token(s) to draw; repeat or comma-separate."),
@@ -75,7 +75,7 @@ def render_cmd(
     guard(go)
 
 
-@app.command("report")
+@app.command("report", rich_help_panel=PANEL_INSPECT)
 def report_cmd(
     run_dir: Path = typer.Argument(..., help="A run folder (its config.json names the dataroot)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Report folder (default RUN/report/)."),
@@ -97,7 +97,7 @@ def report_cmd(
     guard(go)
 
 
-@app.command("corrupt")
+@app.command("corrupt", rich_help_panel=PANEL_TOOLS)
 def corrupt_cmd(
     run_dir: Path = typer.Argument(..., help="The clean run folder."),
     out_dir: Path = typer.Argument(..., help="Folder for the corrupted shards."),

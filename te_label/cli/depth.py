@@ -7,10 +7,10 @@ from typing import List, Optional
 
 import typer
 
-from te_label.cli import app, echo_err, guard, split_values, write_json
+from te_label.cli import PANEL_EVALUATE, app, echo_err, guard, split_values, write_json
 
 
-@app.command("eval-depth")
+@app.command("eval-depth", rich_help_panel=PANEL_EVALUATE)
 def eval_depth_cmd(
     dataroot: Path = typer.Option(..., "--dataroot", help="Dataset root (the nuScenes dataroot)."),
     depth_backend: Optional[str] = typer.Option(

@@ -9,7 +9,7 @@ from typing import List, Optional
 
 import typer
 
-from te_label.cli import app, guard, write_json
+from te_label.cli import PANEL_EVALUATE, PANEL_LABEL, PANEL_TRAIN, app, guard, write_json
 from te_label.cli import split_values as _split
 
 
@@ -50,7 +50,7 @@ def detect_config(pipeline: Optional[Path], overrides: dict) -> tuple[dict, "obj
     return selection, cfg
 
 
-@app.command("detect")
+@app.command("detect", rich_help_panel=PANEL_LABEL)
 def detect_cmd(
     out: Path = typer.Option(
         ..., "--out", "-o", help="Boxes file to write (.jsonl, .json or .parquet), the format `te-label lift --boxes` reads."
@@ -177,7 +177,7 @@ def detect_cmd(
     guard(go)
 
 
-@app.command("train-detector")
+@app.command("train-detector", rich_help_panel=PANEL_TRAIN)
 def train_cmd(
     out: Path = typer.Option(..., "--out", "-o", help="Folder for the dataset, the runs, model.pt and train_report.json."),
     openlanev2: Optional[Path] = typer.Option(None, "--openlanev2", help="OpenLane-V2 folder (subset_A or subset_B layout)."),
@@ -265,7 +265,7 @@ def train_cmd(
     guard(go)
 
 
-@app.command("eval-detect")
+@app.command("eval-detect", rich_help_panel=PANEL_EVALUATE)
 def eval_cmd(
     predictions: Path = typer.Argument(..., help="Boxes file with scores (te-label detect output)."),
     truth: Path = typer.Option(

@@ -8,7 +8,7 @@ from typing import Callable, List, Optional
 
 import typer
 
-from te_label.cli import app, guard, split_values, write_json
+from te_label.cli import PANEL_LABEL, app, guard, split_values, write_json
 
 
 def _label_command(command_stages: tuple[str, ...]) -> Callable:
@@ -144,5 +144,9 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
     return command
 
 
-app.command("run", help="Chain the stages over a dataset (resumable: rerun to continue).")(_label_command(("run",)))
-app.command("lift", help="Lift 2D boxes (OpenLane-V2 or a boxes file) to 3D with LiDAR and depth.")(_label_command(("lift",)))
+app.command("run", help="Chain the stages over a dataset (resumable: rerun to continue).", rich_help_panel=PANEL_LABEL)(
+    _label_command(("run",))
+)
+app.command("lift", help="Lift 2D boxes (OpenLane-V2 or a boxes file) to 3D with LiDAR and depth.", rich_help_panel=PANEL_LABEL)(
+    _label_command(("lift",))
+)

@@ -9,10 +9,10 @@ from typing import List, Optional
 import typer
 
 from te_label import __version__
-from te_label.cli import app, echo_err, guard, write_json
+from te_label.cli import PANEL_EVALUATE, PANEL_INSPECT, PANEL_TOOLS, app, echo_err, guard, write_json
 
 
-@app.command("sample")
+@app.command("sample", rich_help_panel=PANEL_TOOLS)
 def sample_cmd(
     out_dir: Path = typer.Argument(..., help="Folder to write nuscenes/, openlanev2/ and truth.parquet into."),
     frames: int = typer.Option(20, "--frames", "-n", help="Number of keyframes."),
@@ -35,7 +35,7 @@ def sample_cmd(
     guard(go)
 
 
-@app.command("inspect")
+@app.command("inspect", rich_help_panel=PANEL_INSPECT)
 def inspect_cmd(
     run_dir: Path = typer.Argument(..., help="A run folder (or its shards/ folder, or shard files)."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
@@ -64,7 +64,7 @@ def inspect_cmd(
     guard(go)
 
 
-@app.command("eval-3d")
+@app.command("eval-3d", rich_help_panel=PANEL_EVALUATE)
 def eval3d_cmd(
     run_dirs: List[Path] = typer.Argument(
         ..., help="Run folder(s) with shards; several are compared (labelled by fusion method)."
@@ -136,7 +136,7 @@ def _aggregated_errors(run_dir: Path, truth: Path) -> Optional[dict]:
     return evaluate_aggregate(run_dir, truth)
 
 
-@app.command("schema")
+@app.command("schema", rich_help_panel=PANEL_TOOLS)
 def schema_cmd(folder: Path = typer.Argument(Path("schemas"), help="Folder to write the schema JSON into.")) -> None:
     """Write the shard schema derived from the records (checked in under schemas/)."""
 
@@ -150,7 +150,7 @@ def schema_cmd(folder: Path = typer.Argument(Path("schemas"), help="Folder to wr
     guard(go)
 
 
-@app.command("version")
+@app.command("version", rich_help_panel=PANEL_TOOLS)
 def version_cmd() -> None:
     """Print the te-label version."""
     typer.echo(__version__)

@@ -9,10 +9,10 @@ from typing import Optional
 
 import typer
 
-from te_label.cli import app, guard
+from te_label.cli import PANEL_LABEL, PANEL_TOOLS, app, guard
 
 
-@app.command("topo")
+@app.command("topo", rich_help_panel=PANEL_LABEL)
 def topo_cmd(
     run_dir: Path = typer.Argument(..., help="A labelled run folder (shards/ and config.json)."),
     openlanev2: Optional[Path] = typer.Option(None, "--openlanev2", help="OpenLane-V2 folder (default: the run's)."),
@@ -54,7 +54,7 @@ def topo_cmd(
     guard(go)
 
 
-@app.command("bench2drive-boxes")
+@app.command("bench2drive-boxes", rich_help_panel=PANEL_TOOLS)
 def bench2drive_boxes_cmd(
     dataroot: Path = typer.Argument(..., help="Bench2Drive root (route folders with anno/*.json.gz)."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for boxes.jsonl and truth.parquet."),

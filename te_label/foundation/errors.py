@@ -1,16 +1,37 @@
-"""Domain errors and the CLI exit codes they map to."""
+"""Domain errors and the CLI exit codes they map to.
+
+Every exit code of ``te-label`` is defined in this module: each error class carries its
+``exit_code`` (its docstring says when), and the codes that are not errors
+are in ``OTHER_EXIT_CODES``. ``scripts/exit_codes.py`` prints the table of docs/cli.md from
+them, and a test checks that the page and this module agree.
+"""
 
 from __future__ import annotations
 
+EXIT_OK = 0
+EXIT_INTERRUPTED = 130
+
+# the exit codes that are not errors, with their meaning (for the table in docs/cli.md)
+OTHER_EXIT_CODES = {
+    EXIT_OK: "The command finished. Frames that could not be labelled are recorded in their rows (`status` `error`) and counted in the summary.",
+    EXIT_INTERRUPTED: "Interrupted (Ctrl-C); the shards already written are kept, and rerunning the same command resumes.",
+}
+
 
 class TELabelError(Exception):
-    """Base of te-label's domain errors."""
+    """An error of te-label's with no more specific class.
+
+    An unexpected Python exception (a bug: please report it) also exits 1, with its traceback.
+    """
 
     exit_code = 1
 
 
 class ConfigError(TELabelError):
-    """The run configuration or a command-line option is invalid."""
+    """The run configuration or a command-line option is invalid.
+
+    Typer's own usage errors (an unknown option, a missing argument) exit 2 as well.
+    """
 
     exit_code = 2
 
@@ -24,7 +45,8 @@ class DatasetError(TELabelError):
 class FrameError(TELabelError):
     """One frame cannot be labelled (bad image, LiDAR file, calibration or boxes).
 
-    Recorded in that frame's shard row; the run goes on.
+    Where frames are processed in a batch it is recorded in that frame's row and the batch goes on;
+    the exit code is seen only where it escapes a command.
     """
 
     exit_code = 4
@@ -38,12 +60,21 @@ class FrameError(TELabelError):
 
 
 class StrictModeError(TELabelError):
-    """``--strict`` was given and at least one frame failed."""
+    """``--strict`` was given and a frame failed (the first failure stops the command)."""
 
     exit_code = 5
 
 
 class OutputError(TELabelError):
-    """The output folder holds shards of another configuration."""
+    """The output folder holds shards of another configuration, or a run folder lacks what the command reads.
+
+    E.g. a run folder without its run configuration or frames shards, given to a post-pass or consumer.
+    """
 
     exit_code = 6
+
+
+class UnitsFailedError(TELabelError):
+    """Some units failed after their retries; the others were written (``failed_units`` in ``run.json``)."""
+
+    exit_code = 7

@@ -21,7 +21,7 @@ from typing import Callable, Iterable, Optional, Sequence
 from tqdm import tqdm
 
 from te_label import __version__
-from te_label.foundation.errors import OutputError, StrictModeError, TELabelError
+from te_label.foundation.errors import OutputError, StrictModeError, UnitsFailedError  # noqa: F401 (UnitsFailedError re-exported)
 from te_label.foundation.records import STATUS_ERROR, FrameKey
 from te_label.foundation.records.arrow import schema_of
 from te_label.io.shards.reader import SHARD_DIR, read_shard_metadata
@@ -34,12 +34,6 @@ from te_label.pipeline.run_folder import RunFolder
 from te_label.pipeline.sources import open_sources
 from te_label.pipeline.summary import ShardSummary, summarize_shards
 from te_label.pipeline.timers import StageTimers
-
-
-class UnitsFailedError(TELabelError):
-    """Some units failed after their retries; the others were written."""
-
-    exit_code = 7
 
 
 @dataclass(frozen=True)
