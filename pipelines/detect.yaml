@@ -1,5 +1,5 @@
 # A dataset without TE boxes: a YOLO detector labels the front camera, then depth + LiDAR lift
-# the boxes (REFERENCE section 3). Set detect.model to your weights (te-label train-detector
+# the boxes. Set detect.model to your weights (te-label train-detector
 # writes OUT/model.pt); left null it is the built-in te-label-sample, which only knows te-label's
 # generated sample. The same `detect:` section drives `te-label detect --pipeline`.
 #   te-label detect --pipeline pipelines/detect.yaml --dataroot DATA/nuscenes --model model.pt --out boxes.jsonl

@@ -1,4 +1,4 @@
-# NAVSIM / OpenScene (REFERENCE sections 3-4): no TE boxes ship with it, so the detector labels the
+# NAVSIM / OpenScene: no TE boxes ship with it, so the detector labels the
 # front camera, then depth + the merged LiDAR lift the boxes; no topology. The NAVSIM
 # traffic_lights field (lane_connector_id, is_red) is written as-is to OUT/navsim/ (stage navsim-meta).
 #

@@ -1,4 +1,4 @@
-# nuScenes with OpenLane-V2 subset_B 2D TE boxes (REFERENCE section 3: no detector needed).
+# nuScenes with OpenLane-V2 subset_B 2D TE boxes (annotated in CAM_FRONT: no detector needed).
 # Every option here can be given on the command line, which wins:
 #   te-label run --pipeline pipelines/nuscenes.yaml --dataroot DATA/nuscenes --openlanev2 DATA/openlanev2 --out runs/nus
 dataset: nuscenes
@@ -18,7 +18,8 @@ fusion:
   min_depth_m: 1.0       # ignore LiDAR points closer than this to the camera
 frames_per_shard: 500
 # BEV heatmap targets read by te_label.consumers.planner (not part of the shards). Ego frame: x forward
-# (longitudinal), y left (lateral), metres; REFERENCE section 1's nuScenes grid, 0.5 m cells (60 x 60).
+# (longitudinal), y left (lateral), metres; the nuScenes grid of the planners
+# trained with these targets (lateral [-15, 15] m, longitudinal [0, 30] m), 0.5 m cells (60 x 60).
 bev:
   lateral_range_m: [-15.0, 15.0]
   longitudinal_range_m: [0.0, 30.0]

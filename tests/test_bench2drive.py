@@ -59,7 +59,7 @@ def test_golden_light_projects_onto_its_pixel(frames):
     np.testing.assert_allclose(p_cam, (3.0, -3.4, 19.2), atol=1e-9)  # OpenCV: right, down, forward
     uv, _ = view.camera.project_cam(p_cam[None, :])
     np.testing.assert_allclose(uv[0], GOLDEN_PIXEL_101, atol=1e-3)
-    # the REFERENCE recipe on the raw record: world2cam, then axes [y, -z, x], then K
+    # Bench2Drive's own recipe on the raw record: world2cam, then axes [y, -z, x], then K
     anno = json.load(__import__("gzip").open(f0.metadata["bench2drive.anno_path"], "rt"))
     raw = next(b for b in anno["bounding_boxes"] if b["id"] == "101")
     s = anno["sensors"]["CAM_FRONT"]

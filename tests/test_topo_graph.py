@@ -11,7 +11,7 @@ from te_label.stages.topo.association import AssociationParams, TEPosition, agre
 from te_label.stages.topo.graph import Lane, LaneGraph, LCTEEdge, TEInfo, direction_word, extract, find_ego_lane
 from te_label.stages.topo.sentence import NO_LANE, topology_sentence
 
-# REFERENCE section 1 / issue 5; the backticks there mark the filled slots.
+# The method's example sentence (issue 5), where backticks mark the filled slots (not part of it).
 REFERENCE_EXAMPLE = (
     "There are a green traffic_light, a green traffic_light ahead controlling the current ego-lane, "
     "which connects 1 straight centerline."

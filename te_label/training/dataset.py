@@ -10,7 +10,8 @@ that order and a trained model maps back by name.
 The held-out split follows the source's own ``val`` split when it has one, else whole
 segments/scenes are held out (never frames of a scene seen in training).
 
-Class balance (REFERENCE section 3) is by repeat factors, per image: ``r_c = clip(sqrt(t / f_c),
+Class balance (``unknown`` lights are about half of all labels and carry no planning information,
+so they are down-sampled; rare signs are over-sampled) is by repeat factors, per image: ``r_c = clip(sqrt(t / f_c),
 1, max_repeat)`` for a class present in a fraction ``f_c`` of the labelled training images, a
 fixed factor below 1 for ``unknown`` lights, and ``r_image = max_c r_c`` over its classes. The
 image is written ``floor(r) + [u < frac(r)]`` times (``u`` seeded), so an image of only

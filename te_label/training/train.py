@@ -1,4 +1,11 @@
-"""``te-label train-detector``: the reference TE detector recipe (REFERENCE section 3) on Ultralytics.
+"""``te-label train-detector``: the reference TE detector recipe on Ultralytics.
+
+The recipe is the one of the reference detector (trained on OpenLane-V2 front images), its parts
+in order of measured benefit: mosaic and mixup but no colour (HSV) augmentation, which destroys the
+light state, and no horizontal flip, which swaps turn_left/turn_right and slight_left/slight_right;
+class-balanced resampling; a higher weight on the classification loss (telling turn_left,
+no_left_turn and slight_left apart is the hard part); pseudo-labels for distant TEs the
+annotators missed; multi-scale TTA at detection time.
 
 1. Convert the annotations (OpenLane-V2 front camera, or the built-in sample) into an
    Ultralytics dataset with the 13 TE names (``te_label.training.dataset``), class-balanced by

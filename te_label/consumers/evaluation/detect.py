@@ -9,7 +9,7 @@ Metrics, per class and overall:
   IoU 0.50:0.05:0.95; the overall value is the mean over the classes that have ground truth.
 - precision and recall at the best-F1 operating point (IoU 0.5): per class, the score threshold
   that maximises F1 on that class's detections; overall, one threshold for all classes pooled.
-- OpenLane-V2 DET_t (REFERENCE section 4): per attribute, predictions in score order match the
+- OpenLane-V2 DET_t (the devkit's ``openlanev2/centerline/evaluation/evaluate.py``): per attribute, predictions in score order match the
   ground truth nearest to them in IoU distance (1 - IoU) if that distance is below 0.75 and
   that ground truth is still free; AP with 11-point interpolation; the mean over the 13
   attributes, an attribute with neither ground truth nor predictions scoring 1.

@@ -27,7 +27,8 @@ nine sign classes), ``kind`` (2: ``traffic_light``, ``road_sign``), or a mapping
 Grid configuration comes from the pipeline YAML's ``bev`` section (``lateral_range_m``,
 ``longitudinal_range_m``, ``resolution_m``, ``radius_cells``, ``channels``), or from a run folder's
 ``config.json``, or from the dataset's preset: nuScenes lateral [-15, 15] m x longitudinal
-[0, 30] m at 0.5 m; NAVSIM [-32, 32] x [0, 32] at 0.25 m (REFERENCE section 1).
+[0, 30] m at 0.5 m; NAVSIM [-32, 32] x [0, 32] at 0.25 m (the ranges the planners
+trained with these targets use; the Gaussian radius of 2 cells is CenterNet's).
 """
 
 from __future__ import annotations

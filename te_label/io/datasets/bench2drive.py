@@ -6,8 +6,8 @@ folder's parent, or one route), ``<route>/camera/rgb_front/%05d.jpg`` (``rgb_fro
 cameras) and ``<route>/lidar/%05d.laz``. Frames are the annotation files, at 10 Hz:
 ``timestamp_us = index * 100000`` from the route's start (the files carry no clock).
 
-Frames, converted here (REFERENCE section 4)
---------------------------------------------
+Frames, converted here
+----------------------
 CARLA's world and vehicle frames are left-handed: x forward, y right, z up. te-label's are
 right-handed (ego: x forward, y left, z up), so every CARLA vector is mirrored in y,
 ``F = diag(1, -1, 1)``, and every CARLA transform ``M`` becomes ``F M F``:

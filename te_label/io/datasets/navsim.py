@@ -9,7 +9,9 @@ Layout under the dataroot (the folder holding ``navsim_logs/`` and ``sensor_blob
 ``<split>`` is the adapter's ``version`` (``--dataset-version``: ``mini``, ``trainval``, ``test``,
 ...); by default the only split present under ``navsim_logs/``.
 
-Conventions converted here (REFERENCE section 4):
+Conventions converted here (the maintainers state the rear-axle origin of the merged cloud in navsim
+issue #71; the camera extrinsics are nuPlan's, copied unchanged by OpenScene's
+``DriveEngine/process_data/helpers/nuplan_cameras_utils.py``):
 
 - Ego frame: NAVSIM's, with its origin at the **centre of the rear axle**; x forward, y left,
   z up (the same axes as te-label's ego frame).

@@ -1,6 +1,6 @@
 """OpenLane-V2 on its own: frames from the per-frame info files (subset_A or subset_B layout).
 
-Layout (REFERENCE section 4): ``<dataroot>/<split>/<segment_id>/info/<timestamp>.json`` and the
+Layout: ``<dataroot>/<split>/<segment_id>/info/<timestamp>.json`` and the
 images at the info's ``sensor.<camera>.image_path``, relative to the dataroot (the folder that
 holds the split folders; a dataroot above it also works). ``<timestamp>-ls.json`` (map element
 bucket) files are ignored.

@@ -4,7 +4,7 @@ A network backend turns one camera image into a ``DepthMap``: the network's outp
 came out (not upsampled; it covers the whole image), what it holds (z-depth or ray length,
 metric or relative), and the size of the image it refers to. Everything after that is numpy.
 
-Per box the map is sampled twice (REFERENCE section 3): bilinearly at the box center
+Per box the map is sampled twice: bilinearly at the box center
 ``(u, v)`` (the method's reference ``D(u, v)``) and as the median over the map cells that
 overlap the inner box (the box shrunk to ``inner_fraction`` of its width and height around its
 center; a statistic that a single bad pixel or the background at the box border does not move). Which of the two is the

@@ -11,7 +11,8 @@ built model (Ultralytics itself gives yaml models placeholder names "0", "1", ..
 :func:`te_model_yaml` writes such a yaml from an Ultralytics one (``yolo26n.yaml``). A name that
 is neither a file on disk nor an Ultralytics model yaml is refused: nothing is downloaded.
 
-TTA (REFERENCE section 3): the image is run at each scale of ``tta_scales`` (e.g. 0.7 ... 1.4)
+TTA (the reference detector's: upscaling recalls small distant lights, downscaling helps large near
+markings): the image is run at each scale of ``tta_scales`` (e.g. 0.7 ... 1.4)
 by scaling the network input size (``imgsz * s``, a multiple of 32), without flips, and the
 boxes of all scales are fused per class: weighted box fusion (ensemble-boxes; coordinates
 score-weighted, score the cluster's maximum, so a TE found at one scale only keeps its score)

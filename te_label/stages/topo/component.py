@@ -107,10 +107,10 @@ def options_from(values: Mapping[str, Any] | None) -> TopoOptions:
 class TopologyComponent:
     """``FrameComponent`` for the ``topo`` stage (see the module docstring).
 
-    Built with no options (as the runner does today) it reads topology that the adapter passes in
-    ``Frame.metadata`` (OpenLane-V2 and Bench2Drive adapters) and embeds with the default encoder.
-    ``run_config`` (a ``RunConfig``) supplies ``openlanev2`` and, when the config has a ``topo``
-    section, the options.
+    The runner builds it with ``run_config`` (the run's ``RunConfig``), which supplies ``openlanev2``
+    (nuScenes frames are joined to that folder) and the ``topo`` section's options. Built with no
+    options it reads only the topology that the adapter passes in ``Frame.metadata`` (OpenLane-V2
+    and Bench2Drive adapters) and embeds with the default encoder.
     """
 
     name = "topology"  # the table: OUT/topology/<shard_id>.parquet

@@ -1,4 +1,8 @@
-"""Lane graphs and the method's ego-centric extraction (REFERENCE section 3).
+"""Lane graphs and the method's ego-centric extraction.
+
+The extraction: the centerline nearest the ego origin is the ego lane; LCLC is followed from it
+to the connected centerlines; the TEs that LCTE links to the ego lane and the connected ones are
+collected (restricting to this ego-centric subgraph beats using the global graph).
 
 A ``LaneGraph`` holds a frame's centerlines (3D polylines in the ego frame: x forward, y left,
 z up; metres), the directed lane -> lane edges (LCLC) and the lane -> TE edges (LCTE), all keyed by

@@ -1,12 +1,16 @@
-"""The method's topology sentence (REFERENCE section 1), filled from an ``EgoSubgraph``.
+"""The method's topology sentence, filled from an ``EgoSubgraph``.
+
+Planners encode this sentence with a frozen BERT-family encoder as an auxiliary input (encoding
+the subgraph as language, with BERT-base or the as good and a little faster DistilBERT, beats a
+graph network).
 
 Template (the slots are the TE phrases, the count and the direction words):
 
     There are {TE phrases} ahead controlling the current ego-lane, which connects {N} {directions} centerline.
 
 e.g. ``There are a green traffic_light, a green traffic_light ahead controlling the current ego-lane,
-which connects 1 straight centerline.`` (REFERENCE and the issue typeset the slots as code; the
-backticks mark the slots and are not part of the sentence.)
+which connects 1 straight centerline.`` (Where the template is quoted with its slots typeset as
+code, the backticks mark the slots and are not part of the sentence.)
 
 - A TE phrase is ``a {class name} {kind}``: ``a red traffic_light``, ``a no_right_turn road_sign``
   (always ``a``, as in the template); phrases are joined by ``", "`` in the frame's TE order.

@@ -1,6 +1,6 @@
 """Where a frame's lane graph comes from: OpenLane-V2 info files, Bench2Drive frame facts.
 
-OpenLane-V2 (``annotation`` of a per-frame info JSON, REFERENCE section 4): ``lane_centerline``
+OpenLane-V2 (``annotation`` of a per-frame info JSON ``{split}/{segment_id}/info/{timestamp}.json``): ``lane_centerline``
 (``id``, ``points`` (n, 3) in the ego frame, optional ``is_intersection_or_connector``),
 ``traffic_element`` (``id``, ``attribute``), ``topology_lclc`` (M x M) and ``topology_lcte``
 (M x N), rows and columns in list order. ``topology_lclc[i][j] = 1`` reads "lane i continues
