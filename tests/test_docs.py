@@ -108,7 +108,9 @@ def test_relative_links_resolve(page):
 def test_no_pointer_to_a_document_users_do_not_have():
     # the project's reference notes are not shipped: files must state the facts themselves
     needles = ("REFERENCE" + " section", "REFERENCE" + ".md")
-    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=REPO, capture_output=True, text=True).stdout.split()
+    files = subprocess.run(
+        ["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=REPO, capture_output=True, text=True
+    ).stdout.split()
     if not files:
         pytest.skip("not a git checkout: cannot list the project's files")
     hits = []
