@@ -14,7 +14,7 @@ and as each other colour with 0.035; a true ``unknown`` is seen as unknown with 
 colour with 0.05. The prior is uniform. With these numbers a one-frame flicker inside a constant
 run is overruled (keeping it costs an implausible jump or two cycle transitions), while a change
 that the following two frames confirm is kept. ``transition_matrix(0.5)`` prints the 2 Hz matrix
-(it is in the README).
+(it is in docs/aggregation.md).
 """
 
 from __future__ import annotations
