@@ -3,6 +3,7 @@ errors.py defines, relative links resolve, and no page points to a document user
 
 from __future__ import annotations
 
+import ast
 import importlib.util
 import re
 import subprocess
@@ -124,3 +125,50 @@ def test_no_pointer_to_a_document_users_do_not_have():
             continue
         hits += [f"{name}: {n}" for n in needles if n in text]
     assert not hits, hits
+
+
+def _module_file(parts: list[str]) -> Path | None:
+    base = REPO.joinpath(*parts)
+    for candidate in (base.with_suffix(".py"), base / "__init__.py"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _top_level_names(path: Path) -> set[str]:
+    names: set[str] = set()
+    for node in ast.parse(path.read_text()).body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            names.add(node.name)
+        elif isinstance(node, ast.Assign):
+            names.update(t.id for t in node.targets if isinstance(t, ast.Name))
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+            names.add(node.target.id)
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            names.update((a.asname or a.name).split(".")[0] for a in node.names)
+    return names
+
+
+@pytest.mark.parametrize("page", _pages(), ids=lambda p: p.relative_to(REPO).as_posix())
+def test_named_files_and_modules_exist(page):
+    """Paths (`te_label/...`, `tests/...`) and dotted names (`te_label.x.y.name`) in the docs exist.
+
+    CHANGELOG names old modules on purpose; `te_label.<key>` with one part after the package is a
+    Parquet metadata key (`te_label.config_hash`), not a module."""
+    if page.name == "CHANGELOG.md":
+        pytest.skip("the changelog names old module paths on purpose")
+    text = page.read_text()
+    for ref in re.findall(r"`((?:te_label|tests|scripts|benchmarks|schemas|pipelines)/[^`\s:<>*]*)`", text):
+        assert (REPO / ref).exists(), f"{page.name}: `{ref}` does not exist"
+    for ref in re.findall(r"`(te_label(?:\.[A-Za-z_]\w*)+)", text):
+        parts = ref.split(".")
+        if len(parts) == 2:
+            continue
+        for i in range(len(parts), 0, -1):
+            path = _module_file(parts[:i])
+            if path is not None:
+                break
+        rest = parts[i:]
+        assert path is not None and len(rest) <= 1, f"{page.name}: `{ref}` names no module"
+        if rest:
+            assert rest[0] in _top_level_names(path), f"{page.name}: `{ref}`: {path.relative_to(REPO)} defines no {rest[0]}"

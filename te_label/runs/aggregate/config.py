@@ -1,6 +1,6 @@
 """Settings of the aggregation: the observation noise model, gates, and triangulation guards.
 
-Every value is in the aggregate files' metadata (``te_label.runs.aggregate``); a file written with other
+Every value is in the aggregate files' metadata (``te_label.aggregate``); a file written with other
 settings is recomputed. Sigmas are 1-sigma, in metres unless named otherwise.
 
 Noise model of one observation (ray length ``r`` = distance from the camera, ``f`` = focal length):

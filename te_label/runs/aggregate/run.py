@@ -2,7 +2,7 @@
 
 For every frames shard ``RUN/shards/<name>.parquet`` it writes ``RUN/aggregate/<name>.parquet``
 (one row per frame, same order), atomically, with the frames shard's metadata (``config_hash``,
-``shard_id``, ``config``) plus ``te_label.runs.aggregate`` (the settings), ``te_label.aggregate_hash``
+``shard_id``, ``config``) plus ``te_label.aggregate`` (the settings), ``te_label.aggregate_hash``
 and ``te_label.source_rows``. A file is skipped when it exists with the same source and settings
 (``force`` recomputes all); files of frames shards that are gone are removed.
 
