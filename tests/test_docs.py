@@ -172,3 +172,15 @@ def test_named_files_and_modules_exist(page):
         assert path is not None and len(rest) <= 1, f"{page.name}: `{ref}` names no module"
         if rest:
             assert rest[0] in _top_level_names(path), f"{page.name}: `{ref}`: {path.relative_to(REPO)} defines no {rest[0]}"
+
+
+def test_cli_page_panel_table_equals_the_registered_commands():
+    from te_label.cli import PANELS, app
+
+    rows = re.findall(r"^\| (\w+) \| ((?:`[a-z0-9-]+`(?:, )?)+) \|", CLI_PAGE.read_text(), flags=re.M)
+    page = {panel: set(re.findall(r"`([a-z0-9-]+)`", cmds)) for panel, cmds in rows}
+    registered: dict[str, set[str]] = {}
+    for c in app.registered_commands:
+        registered.setdefault(c.rich_help_panel, set()).add(c.name)
+    assert list(page) == list(PANELS), "docs/cli.md's panel table lists other panels, or in another order, than --help"
+    assert page == registered, "docs/cli.md's panel table differs from the commands' rich_help_panel registrations"
