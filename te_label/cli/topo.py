@@ -59,7 +59,20 @@ def bench2drive_boxes_cmd(
     dataroot: Path = typer.Argument(..., help="Bench2Drive root (route folders with anno/*.json.gz)."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for boxes.jsonl and truth.parquet."),
     camera: str = typer.Option("CAM_FRONT", "--camera", help="Camera to project the native TEs into."),
-    scene: Optional[str] = typer.Option(None, "--scene", help="Only these routes (folder names), comma-separated."),
+    scene: Optional[str] = typer.Option(
+        None, "--scene", help="Only these routes (folder names or paths relative to DATAROOT), comma-separated."
+    ),
+    min_visible: float = typer.Option(
+        0.3, "--min-visible", help="Drop a light whose box the depth image shows less visible than this share (0: no test)."
+    ),
+    max_facing_deg: float = typer.Option(
+        60.0,
+        "--max-facing-deg",
+        help="Drop a light whose face (HD-map lane direction) is turned further than this from the camera.",
+    ),
+    maps: Optional[Path] = typer.Option(
+        None, "--maps", help="Folder of <Town>_HD_map.npz (default: a maps/ folder above the routes)."
+    ),
 ) -> None:
     """Project Bench2Drive's native 3D lights into a camera: a boxes file to lift and a truth table for eval-3d."""
 
@@ -67,8 +80,27 @@ def bench2drive_boxes_cmd(
         from te_label.io.datasets.bench2drive import export_native_boxes
 
         scenes = tuple(s.strip() for s in scene.split(",") if s.strip()) if scene else None
-        res = export_native_boxes(dataroot, out, camera=camera, scenes=scenes)
+        res = export_native_boxes(
+            dataroot,
+            out,
+            camera=camera,
+            scenes=scenes,
+            min_visible_fraction=min_visible,
+            max_facing_deg=max_facing_deg,
+            maps=maps,
+        )
         typer.echo(f"{res['frames']} frame(s), {res['boxes']} box(es) -> {res['boxes_path']}; truth -> {res['truth_path']}")
+        typer.echo("dropped: " + ", ".join(f"{n} {why}" for why, n in res["dropped"].items()))
+        h = res["heads"]
+        if h["one_box"]:
+            typer.echo(
+                f"heads: {h['one_box']} light(s) with the anno's one box (Bench2Drive's collector records one head per light "
+                f"actor; the others need light_boxes), {h['with_light_boxes']} with light_boxes"
+            )
+        for err in res["errors"]:
+            typer.echo(f"error: {err}", err=True)
+        if res["errors"]:
+            typer.echo(f"{len(res['errors'])} frame(s) failed and were skipped", err=True)
         return 0
 
     guard(go)

@@ -14,10 +14,16 @@ Joining a frame to its info file: the OpenLane-V2 adapter passes the annotation 
 ``OpenLaneV2Index`` finds the file by the CAM_FRONT timestamp and checks ``meta_data.source_id``
 against the scene token (subset_B), like the OpenLane-V2 box source.
 
-Bench2Drive (``Frame.metadata`` set by its adapter): per-frame annotations carry no lane geometry
-and no lane graph; the ego vehicle's ``road_id``/``lane_id`` name its lane, and a light or sign
-whose ``affects_ego`` is true governs it. That gives the ego lane (by identity, no centerline)
-and annotated LCTE edges to it; successors are unknown (``lane_graph_known`` False).
+Bench2Drive (``Frame.metadata`` set by its adapter): with the town's HD map
+(``bench2drive.map_graph``, built by ``te_label.io.datasets.bench2drive_map``) the frame's
+centerlines in the ego frame, LCLC from the map's ``Topology``, the ego lane of the anno's ego
+road/lane ids and LCTE from each light's trigger volume to the lanes ending at its stop line (a
+light with ``affects_ego`` that the map links to no lane is linked to the ego lane).
+Without a map the per-frame annotations carry no lane geometry and no lane graph; the ego
+vehicle's ``road_id``/``lane_id`` name its lane, and a light or sign whose ``affects_ego`` is true
+governs it (upstream sets it for one light only, and not while the ego waits at it). That gives
+the ego lane (by identity, no centerline) and annotated LCTE edges to it; successors are unknown
+(``lane_graph_known`` False).
 """
 
 from __future__ import annotations
@@ -31,7 +37,13 @@ from te_label.foundation.errors import DatasetError, FrameError
 from te_label.foundation.records.classes import UnknownClassError, te_class
 
 # the Frame.metadata keys and the info reader live with the adapters that fill them (re-exported here)
-from te_label.io.datasets.metadata import META_B2D_EGO_LANE, META_B2D_TES, META_OLV2_ANNOTATION, META_OLV2_INFO_PATH  # noqa: E402,F401
+from te_label.io.datasets.metadata import (  # noqa: F401
+    META_B2D_EGO_LANE,
+    META_B2D_MAP_GRAPH,
+    META_B2D_TES,
+    META_OLV2_ANNOTATION,
+    META_OLV2_INFO_PATH,
+)
 from te_label.io.datasets.openlanev2_info import read_info  # noqa: E402,F401
 from te_label.stages.topo.graph import Lane, LaneGraph, LCTEEdge, TEInfo
 from te_label.stages.topo.records import EDGE_ANNOTATION
@@ -109,10 +121,24 @@ def graph_from_openlanev2(annotation: Mapping[str, Any], frame_token: str, path:
 
 
 def graph_from_bench2drive(metadata: Mapping[str, Any]) -> LaneGraph:
-    """The partial lane graph of a Bench2Drive frame (see the module docstring)."""
+    """The lane graph of a Bench2Drive frame: from the HD map when the adapter found one, else
+    the partial graph of the frame facts (see the module docstring)."""
     ego_lane = metadata.get(META_B2D_EGO_LANE)
     tes = metadata.get(META_B2D_TES) or ()
     infos = tuple(TEInfo(t.te_id, t.class_id) for t in tes if t.class_id is not None)
+    mg = metadata.get(META_B2D_MAP_GRAPH)
+    if mg is not None:
+        known = {t.te_id for t in infos}
+        lanes = tuple(Lane(lane_id, pts, bool(junction)) for lane_id, pts, junction in mg.lanes)
+        edges = [LCTEEdge(lane_id, te_id, EDGE_ANNOTATION, 1.0) for lane_id, te_id in mg.lcte if te_id in known]
+        linked = {e.te_id for e in edges}
+        if mg.ego_lane_id is not None:  # a light upstream marks as affecting the ego that the map could not place
+            edges += [
+                LCTEEdge(mg.ego_lane_id, t.te_id, EDGE_ANNOTATION, 1.0)
+                for t in tes
+                if t.class_id is not None and t.affects_ego and t.te_id not in linked
+            ]
+        return LaneGraph(lanes, tuple(mg.lclc), infos, tuple(edges), lane_graph_known=True, ego_lane_hint=mg.ego_lane_id)
     edges = ()
     if ego_lane is not None:
         edges = tuple(
@@ -157,4 +183,5 @@ __all__ = [
     "META_OLV2_INFO_PATH",
     "META_B2D_TES",
     "META_B2D_EGO_LANE",
+    "META_B2D_MAP_GRAPH",
 ]
