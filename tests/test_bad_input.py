@@ -139,12 +139,10 @@ def test_bad_calibration(sample6_copy, tmp_path, mutate, needle):
 @pytest.mark.parametrize(
     "points,attribute,needle",
     [
-        ([[1500, 100], [1700, 140]], 1, "outside the 1600x900 image"),
-        ([[500, 100], [500, 140]], 1, "zero area"),
         ([[500, 100], [510, 140]], 13, "unknown traffic-element class id 13"),
         ([[500, 100], [510, 140]], -1, "unknown traffic-element class id -1"),
     ],
-    ids=["outside", "zero-area", "class-13", "class-minus-1"],
+    ids=["class-13", "class-minus-1"],
 )
 def test_bad_boxes(sample6_copy, tmp_path, points, attribute, needle):
     frame, info_path = _annotated_with_tes(sample6_copy)[0]
@@ -154,6 +152,25 @@ def test_bad_boxes(sample6_copy, tmp_path, points, attribute, needle):
     summary, rows = _run(sample6_copy, tmp_path / "o")
     _check_one_error(rows, summary, frame.key.frame_token, needle)
     assert str(info_path) in rows[frame.key.frame_token]["error"] or "CAM_FRONT" in rows[frame.key.frame_token]["error"]
+
+
+@pytest.mark.parametrize(
+    "points,reason",
+    [([[1500, 100], [1700, 140]], "box_outside_image"), ([[500, 100], [500, 140]], "box_zero_area")],
+    ids=["outside", "zero-area"],
+)
+def test_unliftable_truth_box_is_skipped_with_its_reason(sample6_copy, tmp_path, points, reason):
+    """A ground-truth box of zero area or outside the image: the frame is ok, that element is unlifted with a reason."""
+    frame, info_path = _annotated_with_tes(sample6_copy)[0]
+    info = json.loads(info_path.read_text())
+    tes = info["annotation"]["traffic_element"]
+    tes[0].update(points=points)
+    info_path.write_text(json.dumps(info))
+    summary, rows = _run(sample6_copy, tmp_path / "o")
+    row = rows[frame.key.frame_token]
+    assert row["status"] == "ok" and summary.num_errors == 0
+    assert [u["te_id"] for u in row["unlifted"]] == [str(tes[0]["id"])] and row["unlifted"][0]["reason"] == reason
+    assert sorted(t["te_id"] for t in row["tes"]) == sorted(str(t["id"]) for t in tes[1:])  # the others are lifted
 
 
 def test_strict_fails_with_exit_code(sample6_copy, tmp_path):

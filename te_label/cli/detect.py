@@ -276,13 +276,19 @@ def eval_cmd(
     version: Optional[str] = typer.Option(None, "--dataset-version", help="nuScenes version folder."),
     max_det: int = typer.Option(100, "--max-det", help="Detections per image and class counted (COCO maxDets)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON here."),
+    predicted_only: bool = typer.Option(
+        False,
+        "--predicted-only",
+        help="Evaluate only the annotated images the predictions cover "
+        "(default: an annotated image without a row counts with no detections, as DET_t needs).",
+    ),
 ) -> None:
     """mAP50, mAP50:95, P/R at best F1 (per class and overall) and OpenLane-V2 DET_t."""
 
     def go() -> int:
         from te_label.consumers.evaluation.detect import evaluate, format_report, write_report
 
-        report = evaluate(predictions, truth, dataroot, dataset, version, max_det)
+        report = evaluate(predictions, truth, dataroot, dataset, version, max_det, predicted_only)
         typer.echo(format_report(report))
         if json_out:
             write_report(report, json_out)

@@ -35,6 +35,9 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
         tokens: Optional[Path] = typer.Option(
             None, "--tokens", help="NAVSIM: only the frames of this token-list file (one token per line)."
         ),
+        subset: Optional[str] = typer.Option(
+            None, "--subset", help="OpenLane-V2: only subset A or B (the official segment-id ranges)."
+        ),
         limit: Optional[int] = typer.Option(None, "--limit", help="Only the first N frames."),
         depth_backend: Optional[str] = typer.Option(
             None,
@@ -102,6 +105,7 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "scenes": split_values(scene),
                 "logs": split_values(log),
                 "tokens": str(tokens) if tokens is not None else None,  # a token-list file
+                "subset": subset,
                 "limit": limit,
                 "depth": {
                     "backend": depth_backend,

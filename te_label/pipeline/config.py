@@ -27,7 +27,7 @@ from te_label.stages.lift.fuse import FUSION_METHODS, NEEDS_REFERENCE
 # Whether a field enters the config hash is declared on the field: ``unhashed(...)`` for what does
 # not change what is written (where files live, how fast or where a model runs, how the run is
 # shown); ``hashed_as_set(...)`` for an option whose presence, not its value, matters.
-_HASH = "te_label.hash"  # dataclass field metadata key: "no" (left out) or "set" (hashed as bool(value))
+_HASH = "te_label.hash"  # field metadata: "no" (left out), "set" (hashed as bool(value)), "if_set" (left out when None)
 
 
 def unhashed(default: Any = dataclasses.MISSING, **kwargs: Any) -> Any:
@@ -40,12 +40,17 @@ def hashed_as_set(default: Any = None) -> Any:
     return field(default=default, metadata={_HASH: "set"})
 
 
+def hashed_if_set(default: Any = None) -> Any:
+    """A config field hashed only when set (added after runs existed: runs without it keep their hash)."""
+    return field(default=default, metadata={_HASH: "if_set"})
+
+
 def _hashed(obj: Any) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for f in dataclasses.fields(obj):
         rule = f.metadata.get(_HASH)
         value = getattr(obj, f.name)
-        if rule == "no":
+        if rule == "no" or (rule == "if_set" and value is None):
             continue
         if rule == "set":
             out[f.name] = bool(value)
@@ -140,6 +145,7 @@ class RunConfig:
     # a list, or for tokens the path of a token-list file: one token per line)
     logs: Optional[tuple[str, ...]] = None
     tokens: Optional[tuple[str, ...]] = None
+    subset: Optional[str] = hashed_if_set(None)  # OpenLane-V2 only: A or B (the official segment-id ranges)
     limit: Optional[int] = unhashed(None)  # only the first N frames (trials; the shards carry their frames)
     box_source: str = "openlanev2"  # openlanev2 | boxes | detector (the detect stage)
     openlanev2: Optional[str] = unhashed(None)
@@ -179,6 +185,13 @@ class RunConfig:
         if (self.logs or self.tokens) and self.dataset != "navsim":
             raise ConfigError(
                 f"--log and --tokens select NAVSIM logs and frames (pipeline keys logs, tokens); dataset {self.dataset} selects with --scene"
+            )
+        if self.subset is not None and (
+            self.dataset != "openlanev2" or str(self.subset).upper().removeprefix("SUBSET_") not in ("A", "B")
+        ):
+            raise ConfigError(
+                f"subset selects OpenLane-V2 subset A or B (dataset openlanev2); got subset {self.subset!r} "
+                f"with dataset {self.dataset}"
             )
         if self.workers < 1:
             raise ConfigError(f"workers must be >= 1, got {self.workers}")

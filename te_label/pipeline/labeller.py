@@ -15,9 +15,11 @@ from te_label.foundation.records import (
     STATUS_NO_ANNOTATION,
     STATUS_OK,
     CameraRef,
+    Detection2D,
     Frame,
     FrameKey,
     FrameRecord,
+    te_class,
 )
 from te_label.foundation.records.arrow import to_row
 from te_label.foundation.records.te3d import UnliftedTE
@@ -30,6 +32,22 @@ from te_label.pipeline.timers import StageTimers
 from te_label.stages.depth import DepthBackend
 from te_label.stages.detect import BoxSource
 from te_label.stages.lift import FusionParams, lift_frame
+
+
+def _skipped(det: Detection2D) -> UnliftedTE:
+    """A box its source keeps but will not have lifted (``Detection2D.skip_reason``), as an unlifted element."""
+    c = te_class(det.class_id)
+    return UnliftedTE(
+        te_id=det.te_id or "",
+        camera=det.camera,
+        class_id=c.class_id,
+        class_name=c.name,
+        kind=c.kind,
+        score=float(det.score),
+        box=det.box,
+        num_lidar_points=0,
+        reason=str(det.skip_reason),
+    )
 
 
 class FrameLabeller:
@@ -60,10 +78,11 @@ class FrameLabeller:
             if frame.lidar is not None:
                 with self.timers("lidar"):
                     points = frame.lidar.load()
+            skipped = tuple(_skipped(d) for d in detections if d.skip_reason)
             with self.timers("lift"):
-                tes = lift_frame(frame, detections, self.depth, self.fusion, points)
+                tes = lift_frame(frame, [d for d in detections if not d.skip_reason], self.depth, self.fusion, points)
             lifted = tuple(t for t in tes if not isinstance(t, UnliftedTE))
-            unlifted = tuple(t for t in tes if isinstance(t, UnliftedTE))
+            unlifted = tuple(t for t in tes if isinstance(t, UnliftedTE)) + skipped
             return make_record(key, frame, STATUS_OK, None, lifted, unlifted), frame
         except FrameError as exc:
             return make_record(key, frame, STATUS_ERROR, str(exc), ()), frame

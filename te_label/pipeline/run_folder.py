@@ -156,6 +156,7 @@ class RunFolder:
             scenes=selection.pop("scenes", cfg.get("scenes")),
             logs=selection.pop("logs", cfg.get("logs")),
             tokens=cfg.get("tokens"),
+            subset=cfg.get("subset"),
             **selection,
         )
 

@@ -19,17 +19,22 @@ def open_dataset(
     scenes: Optional[Sequence[str]] = None,
     logs: Optional[Sequence[str]] = None,
     tokens: Optional[Sequence[str]] = None,
+    subset: Optional[str] = None,
     **options: Any,
 ) -> DatasetAdapter:
     """The one way to open a run's dataset: without cameras the adapter's own front camera; NAVSIM's
     logs/tokens passed only when set (the other adapters do not take them)."""
     selection: dict[str, Any] = {"cameras": tuple(cameras)} if cameras else {}
     selection.update({k: tuple(v) for k, v in (("logs", logs), ("tokens", tokens)) if v})
+    if subset:  # OpenLane-V2 only (validated)
+        selection["subset"] = subset
     return open_adapter(dataset, dataroot, version=version, scenes=tuple(scenes) if scenes else None, **selection, **options)
 
 
 def open_sources(cfg: RunConfig) -> tuple[DatasetAdapter, BoxSource, DepthBackend]:
-    adapter = open_dataset(cfg.dataset, cfg.dataroot, cfg.version, cfg.cameras, cfg.scenes, cfg.logs, cfg.tokens)
+    adapter = open_dataset(
+        cfg.dataset, cfg.dataroot, cfg.version, cfg.cameras, cfg.scenes, cfg.logs, cfg.tokens, subset=cfg.subset
+    )
     cameras = tuple(adapter.cameras)
     if cfg.box_source == "detector":
         boxes = open_box_source(

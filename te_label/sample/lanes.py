@@ -24,8 +24,10 @@ fits, the turn connectors and the cross street's exit lanes.
   most 2 m after it (the stop position at or before the TE; at an intersection the approach lane,
   also for far-side signals), when that end is at most 50 m before it. Connectors and exit lanes are never governed.
 - **Per frame** (``frame_annotation``): the lanes with a point inside the ego-frame range
-  x in [-50, 100] m, |y| <= 50 m (wider ahead than OpenLane-V2's +-50 m so that the lanes of TEs
-  up to 80 m ahead are in), as unclipped 11-point polylines in the ego frame at the camera time;
+  x in [-50, 50] m, |y| <= 25 m (the range real OpenLane-V2 annotations cover, so that topology
+  and association figures measured on the sample carry over: a TE further ahead than its lane's
+  start has no annotated lane, as in the real data), as unclipped 11-point polylines in the ego
+  frame at the camera time;
   ``topology_lclc`` (M x M, row = predecessor) and ``topology_lcte`` (M x N over the frame's
   annotated TEs, in their order).
 """
@@ -56,8 +58,8 @@ STOP_AHEAD_M = (20.0, 40.0)  # beyond the scene's last camera: approached, never
 EXIT_LENGTH_M = 60.0
 GOVERN_MAX_M = 50.0
 STOP_SLACK_M = 2.0  # a TE up to 2 m before a stop position (e.g. at the stop line) governs the lane ending there
-RANGE_X_M = (-50.0, 100.0)
-RANGE_Y_M = 50.0
+RANGE_X_M = (-50.0, 50.0)
+RANGE_Y_M = 25.0
 
 
 @dataclass(frozen=True, eq=False)

@@ -64,9 +64,9 @@ def _front_camera(info: dict, camera: Optional[str], path: Path) -> str:
     )
 
 
-def _olv2_image(root: Path, info_path: Path, info: dict, camera: str) -> Path:
+def _olv2_image(root: Path, info_path: Path, info: dict, camera: str, timestamp: int) -> Path:
     seg_dir = info_path.parent.parent
-    candidates = [seg_dir / "image" / camera / f"{info_path.stem}.jpg"]
+    candidates = [seg_dir / "image" / camera / f"{timestamp}.jpg"]
     rel = ((info.get("sensor") or {}).get(camera) or {}).get("image_path")
     if rel:
         candidates += [root / rel, root.parent / rel]
@@ -77,21 +77,32 @@ def _olv2_image(root: Path, info_path: Path, info: dict, camera: str) -> Path:
 
 
 def from_openlanev2(root: str | Path, camera: Optional[str] = None) -> list[LabelledImage]:
-    """Every OpenLane-V2 info file under ``root`` with its front image and TE boxes."""
+    """Every annotated OpenLane-V2 frame under ``root`` with its front image and TE boxes.
+
+    Frames are those of the adapter (``te_label.io.datasets.openlanev2_files``): a ``<timestamp>-ls.json``
+    (Map Element Bucket) is the same frame as its ``<timestamp>.json`` and is read only where that
+    file is absent; an info file without ``annotation`` (the test split) is left out.
+    """
+    from te_label.io.datasets.openlanev2_files import annotation_of, info_files
+
     root = Path(root).expanduser().resolve()
     if not root.is_dir():
         raise DatasetError(f"OpenLane-V2 folder does not exist: {root}")
     out = []
-    for path in sorted(root.rglob("info/*.json")):
+    for f in info_files(root):
+        path = f.path
         try:
             info = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
             raise DatasetError(f"OpenLane-V2 info file {path} cannot be read: {exc}") from None
         if not isinstance(info, dict):
             raise DatasetError(f"OpenLane-V2 info file {path} is not a JSON object")
+        annotation = annotation_of(info, path)
+        if annotation is None:
+            continue  # not annotated
         cam = _front_camera(info, camera, path)
         boxes = []
-        for i, te in enumerate((info.get("annotation") or {}).get("traffic_element") or []):
+        for i, te in enumerate((annotation if isinstance(annotation, dict) else {}).get("traffic_element") or []):
             try:
                 (x1, y1), (x2, y2) = te["points"]
                 cls = te_class(te["attribute"]).class_id
@@ -100,14 +111,20 @@ def from_openlanev2(root: str | Path, camera: Optional[str] = None) -> list[Labe
                     f"OpenLane-V2 info file {path}: traffic_element {i} (id {te.get('id')!r}) is malformed: {exc}"
                 ) from None
             boxes.append((cls, float(min(x1, x2)), float(min(y1, y2)), float(max(x1, x2)), float(max(y1, y2))))
-        rel = path.relative_to(root).parts
-        segment = str(info.get("segment_id") or path.parent.parent.name)
-        split = rel[0] if len(rel) >= 4 else None
+        segment = str(info.get("segment_id") or f.segment)
+        split = f.split
         out.append(
-            LabelledImage(f"{segment}_{path.stem}", _olv2_image(root, path, info, cam), segment, tuple(boxes), split, str(path))
+            LabelledImage(
+                f"{segment}_{f.timestamp}",
+                _olv2_image(root, path, info, cam, f.timestamp),
+                segment,
+                tuple(boxes),
+                split,
+                str(path),
+            )
         )
     if not out:
-        raise DatasetError(f"no OpenLane-V2 info files (<split>/<segment>/info/<timestamp>.json) under {root}")
+        raise DatasetError(f"no annotated OpenLane-V2 info files (<split>/<segment>/info/<timestamp>.json) under {root}")
     return out
 
 

@@ -9,15 +9,19 @@ Metrics, per class and overall:
   IoU 0.50:0.05:0.95; the overall value is the mean over the classes that have ground truth.
 - precision and recall at the best-F1 operating point (IoU 0.5): per class, the score threshold
   that maximises F1 on that class's detections; overall, one threshold for all classes pooled.
-- OpenLane-V2 DET_t (the devkit's ``openlanev2/centerline/evaluation/evaluate.py``): per attribute, predictions in score order match the
-  ground truth nearest to them in IoU distance (1 - IoU) if that distance is below 0.75 and
-  that ground truth is still free; AP with 11-point interpolation; the mean over the 13
-  attributes, an attribute with neither ground truth nor predictions scoring 1.
+- OpenLane-V2 DET_t, equal to the official devkit's number (``te_label.consumers.evaluation.det_t`` says how,
+  with file names): per frame and attribute each prediction takes its nearest ground truth by IoU
+  distance (1 - IoU, boxes as given, float32); in score order it is a TP when that distance is
+  below 0.75 (IoU > 0.25) and that ground truth is free; frames pooled in frame order and sorted by
+  score (equal scores in the order the devkit's pinned numpy sorts them); TP/FP, recall and
+  precision in float32; 11-point interpolated AP; an attribute with neither ground truth nor
+  predictions scores 1; DET_t is the mean over the 13 attributes.
 
-Ground truth: an OpenLane-V2 folder (joined to the dataset's frames through ``--dataroot``),
-the sample's ``truth.parquet``, or a boxes file. The images evaluated are those the
-predictions file covers (a row, even a null one, per image seen) that the ground truth
-annotates; an image the detector failed on (an error row) is evaluated with no detections.
+Ground truth: an OpenLane-V2 folder (joined to the dataset's frames through ``--dataroot``;
+boxes as given, info files without ``annotation`` not annotated), the sample's ``truth.parquet``,
+or a boxes file. The images evaluated are those the ground truth annotates (see ``evaluate``
+for those the predictions miss); an image the detector failed on (an error row) is evaluated
+with no detections. ``ring_front_center`` and ``CAM_FRONT`` name the same front camera.
 """
 
 from __future__ import annotations
@@ -127,15 +131,14 @@ def read_openlanev2_truth(
     out, images = [], set()
     for key in adapter.frame_keys():
         try:
-            dets = olv2.boxes_for(adapter.load_frame(key))
+            elements = olv2.truth_for(adapter.load_frame(key))
         except FrameError as exc:
             raise DatasetError(f"ground truth: {exc}") from None
-        if dets is None:
+        if elements is None:  # no info file, or one without annotation (the test split): not annotated
             continue
-        images.add((key.frame_token, olv2.camera))
-        for d in dets:
-            b = d.box
-            out.append(Box((key.frame_token, d.camera), d.class_id, (b.x_min_px, b.y_min_px, b.x_max_px, b.y_max_px)))
+        image = (key.frame_token, olv2.camera)
+        images.add(image)
+        out.extend(Box(image, class_id, xyxy) for class_id, xyxy, _ in elements)  # as given (the devkit's evaluation)
     return Boxes(out, images, set())
 
 
@@ -220,39 +223,21 @@ def _best_f1(scores: np.ndarray, tp: np.ndarray, n_gt: int) -> dict:
 
 
 def _olv2_ap(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> float:
-    """OpenLane-V2 traffic-element AP of one attribute over frames of (gt xyxy, pred xyxy, scores)."""
-    tps, confs, n_gt = [], [], 0
-    for gt, pred, score in frames:
-        n_gt += len(gt)
-        tp = np.zeros(len(pred))
-        if len(gt) and len(pred):
-            dist = 1.0 - iou_matrix(gt, pred)  # (G, P)
-            nearest, dmin = dist.argmin(0), dist.min(0)
-            covered = np.zeros(len(gt), dtype=bool)
-            for i in np.argsort(-score, kind="mergesort"):
-                if dmin[i] < OLV2_DISTANCE_THRESHOLD and not covered[nearest[i]]:
-                    covered[nearest[i]] = True
-                    tp[i] = 1
-        tps.append(tp)
-        confs.append(score)
-    tp_all = np.concatenate(tps) if tps else np.zeros(0)
-    if len(tp_all) == 0 and n_gt == 0:
-        return 1.0
-    order = np.argsort(-np.concatenate(confs), kind="mergesort")
-    tp_c = np.cumsum(tp_all[order])
-    fp_c = np.cumsum(1 - tp_all[order])
-    eps = np.finfo(np.float32).eps
-    recall = tp_c / max(n_gt, eps)
-    precision = tp_c / np.maximum(tp_c + fp_c, eps)
-    ap = 0.0
-    for thr in np.arange(0, 1 + 1e-3, 0.1):
-        sel = precision[recall >= thr]
-        ap += float(sel.max()) if sel.size else 0.0
-    return ap / 11
+    """OpenLane-V2 traffic-element AP of one attribute over frames of (gt xyxy, pred xyxy, scores), as the devkit computes it."""
+    from te_label.consumers.evaluation.det_t import attribute_ap
+
+    return float(attribute_ap(frames))
 
 
 def evaluate_boxes(truth: Sequence[Box], preds: Sequence[Box], images: Sequence[Image], max_det: int = 100) -> dict:
-    """The report for ``preds`` against ``truth`` over ``images`` (boxes on other images are ignored)."""
+    """The report for ``preds`` against ``truth`` over ``images`` (boxes on other images are ignored).
+
+    Images are taken in sorted order (for OpenLane-V2 frame tokens ``<split>/<segment>/<timestamp>``:
+    the order of the devkit's collections, its ``data_dict`` files list segments and timestamps
+    sorted); within an image, boxes keep their order in ``truth`` and ``preds``.
+    """
+    from te_label.consumers.evaluation.det_t import det_t
+
     images = sorted(set(images))
     index = {im: i for i, im in enumerate(images)}
     gt_by = {}
@@ -320,9 +305,25 @@ def evaluate_boxes(truth: Sequence[Box], preds: Sequence[Box], images: Sequence[
         "mAP50": float(np.mean([a[0] for a in coco_rows])) if coco_rows else None,
         "mAP50_95": float(np.mean([np.mean(a) for a in coco_rows])) if coco_rows else None,
         **op_all,
-        "DET_t": float(np.mean([r["olv2_ap"] for r in per_class])),
+        "DET_t": det_t([r["olv2_ap"] for r in per_class]),
     }
     return {"images": len(images), "overall": overall, "per_class": per_class}
+
+
+FRONT_ALIASES = {"ring_front_center": "CAM_FRONT"}  # subset_A's front camera is subset_B's CAM_FRONT (TEs live there only)
+
+
+def _front_named(boxes: Boxes) -> Boxes:
+    """The same boxes with the front camera under one name, so detections on either name meet the truth."""
+
+    def im(i: Image) -> Image:
+        return (i[0], FRONT_ALIASES.get(i[1], i[1]))
+
+    return Boxes(
+        [Box(im(b.image), b.class_id, b.xyxy, b.score) for b in boxes.boxes],
+        None if boxes.images is None else {im(i) for i in boxes.images},
+        {im(i) for i in boxes.errors},
+    )
 
 
 def evaluate(
@@ -332,21 +333,29 @@ def evaluate(
     dataset: str = "nuscenes",
     version: Optional[str] = None,
     max_det: int = 100,
+    predicted_only: bool = False,
 ) -> dict:
-    preds = read_boxes_file(pred_path)
-    truth = read_truth(truth_path, dataroot, dataset, version)
+    """The report of ``eval-detect``.
+
+    Images evaluated: every image the ground truth annotates. One the predictions file does not
+    cover (no row for it) counts as an image without detections, so that DET_t is the number the
+    devkit gives for the whole annotated set (the devkit itself refuses predictions that miss a
+    frame); ``predicted_only`` evaluates only the annotated images the predictions cover (e.g. a
+    trial on part of a split; not comparable with published numbers). The report says how many
+    there were either way. Predictions on images the truth does not annotate (e.g. info files
+    without ``annotation``) are left out.
+    """
+    preds = _front_named(read_boxes_file(pred_path))
+    truth = _front_named(read_truth(truth_path, dataroot, dataset, version))
     seen = preds.images or set()
-    if truth.images is None:  # complete truth (the sample's): every image the detector saw is annotated
-        images = seen
-        not_seen = {b.image for b in truth.boxes} - seen
-    else:
-        images = seen & truth.images
-        not_seen = truth.images - seen
-    if not images:
+    annotated = (seen | {b.image for b in truth.boxes}) if truth.images is None else truth.images
+    if not seen & annotated:
         raise DatasetError(
             f"no image of the predictions {pred_path} is annotated in the ground truth {truth_path} "
             "(different frames or cameras?)"
         )
+    not_seen = annotated - seen
+    images = (annotated & seen) if predicted_only else annotated
     report = evaluate_boxes(truth.boxes, preds.boxes, sorted(images), max_det)
     report.update(
         {
@@ -354,7 +363,8 @@ def evaluate(
             "truth": str(truth_path),
             "images_with_errors": len(preds.errors & images),
             "annotated_images_not_in_predictions": len(not_seen),
-            "predicted_images_not_annotated": len(seen - images),
+            "annotated_images_not_in_predictions_counted": bool(not_seen) and not predicted_only,
+            "predicted_images_not_annotated": len(seen - annotated),
             "max_det": max_det,
         }
     )
@@ -367,6 +377,14 @@ def format_report(report: dict) -> str:
 
     head = f"{'class':<14}{'gt':>6}{'pred':>7}  {'mAP50':>6} {'50:95':>6} {'P':>6} {'R':>6} {'F1':>6} {'conf':>6} {'DET_t':>6}"
     lines = [f"{report['images']} image(s); {report.get('images_with_errors', 0)} with a detection error", head, "-" * len(head)]
+    missing = report.get("annotated_images_not_in_predictions", 0)
+    if missing:
+        how = (
+            "counted with no detections"
+            if report.get("annotated_images_not_in_predictions_counted")
+            else "left out (--predicted-only)"
+        )
+        lines.insert(1, f"{missing} annotated image(s) have no row in the predictions: {how}")
     for r in report["per_class"]:
         lines.append(
             f"{r['class_name']:<14}{r['gt']:>6}{r['predictions']:>7}  {f(r['mAP50'])} {f(r['mAP50_95'])} {f(r['precision'])} "

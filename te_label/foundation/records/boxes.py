@@ -62,3 +62,6 @@ class Detection2D:
     class_id: int
     score: float = 1.0
     te_id: Optional[str] = None
+    # set by a box source for an annotated box kept as given but not to be lifted (e.g. box_zero_area,
+    # box_outside_image): the labeller lists it under the frame's ``unlifted`` with this reason
+    skip_reason: Optional[str] = None

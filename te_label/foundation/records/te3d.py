@@ -65,7 +65,7 @@ class UnliftedTE:
     score: float
     box: Box2D
     num_lidar_points: int  # LiDAR points projecting inside the box (z > min depth)
-    reason: str  # no_lidar_support
+    reason: str  # no_lidar_support; or from the box source: box_zero_area, box_not_finite, box_outside_image
 
 
 @dataclass(frozen=True)

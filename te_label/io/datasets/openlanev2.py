@@ -2,8 +2,12 @@
 
 Layout: ``<dataroot>/<split>/<segment_id>/info/<timestamp>.json`` and the
 images at the info's ``sensor.<camera>.image_path``, relative to the dataroot (the folder that
-holds the split folders; a dataroot above it also works). ``<timestamp>-ls.json`` (map element
-bucket) files are ignored.
+holds the split folders; a dataroot above it also works). Which files are frames and what their
+annotation is lives in ``te_label.io.datasets.openlanev2_files``: a ``<timestamp>-ls.json`` (Map
+Element Bucket) is the same frame as its ``<timestamp>.json`` and is read only where that file is
+absent; an info file without ``annotation`` (the test split) gives ``openlanev2.annotation``
+None (the frame is ``no_annotation``). ``subset`` (``A`` / ``B``) keeps the segments of the
+official id ranges.
 
 Conventions converted here:
 
@@ -14,7 +18,9 @@ Conventions converted here:
 - pose: ``pose`` is ego -> world at the front camera's time (``world_SE3_ego``).
 - time: subset_B timestamps are microseconds (the CAM_FRONT timestamp); subset_A (Argoverse 2)
   timestamps are nanoseconds. A timestamp of 1e17 or more is read as nanoseconds and converted
-  (``FrameKey.timestamp_us``, ``CameraView.timestamp_us``).
+  (``FrameKey.timestamp_us``, ``CameraView.timestamp_us``). The info's ``timestamp`` is the front
+  camera's; another camera takes its own from its image name (``<timestamp>.jpg``), the frame's
+  when that is not a number. The pose is the info's one pose for every camera.
 - cameras: ``CAM_FRONT`` (the default) names the front camera of either subset (subset_B's
   CAM_FRONT, subset_A's ring_front_center), because OpenLane-V2 annotates TEs in the front camera
   only and the box source labels ``CAM_FRONT``; any camera key of the info's ``sensor`` also
@@ -29,8 +35,8 @@ passes; subset_A: the Argoverse 2 log id), the segment id when absent; ``log`` t
 Frames are ordered by segment, then time. ``scenes`` selects segment ids; ``version`` selects a
 split (``train``, ``val``, ``test``).
 
-``Frame.metadata``: ``openlanev2.info_path``, ``openlanev2.annotation`` (the raw annotation, for
-the ``topo`` stage), ``openlanev2.segment_id``, ``openlanev2.source``, ``openlanev2.camera``
+``Frame.metadata``: ``openlanev2.info_path``, ``openlanev2.annotation`` (the annotation in the
+``<timestamp>.json`` form, for the ``topo`` stage; None when not annotated), ``openlanev2.segment_id``, ``openlanev2.source``, ``openlanev2.camera``
 (the front camera's real name), ``openlanev2.distortion``.
 """
 
@@ -46,11 +52,20 @@ from te_label.foundation.errors import DatasetError, FrameError
 from te_label.foundation.geometry import SE3, GeometryError, PinholeCamera
 from te_label.foundation.records import CameraView, Frame, FrameKey
 from te_label.io.datasets.metadata import META_OLV2_ANNOTATION, META_OLV2_INFO_PATH
+from te_label.io.datasets.openlanev2_files import SUBSET_RANGES, annotation_of, info_files, subset_of
 from te_label.io.datasets.openlanev2_info import read_info
 
 FRONT_ALIAS = "CAM_FRONT"
 FRONT_CAMERAS = ("CAM_FRONT", "ring_front_center")  # subset_B, subset_A
 NS_THRESHOLD = 10**17
+
+
+def _image_timestamp_us(relpath: str, default_us: int) -> int:
+    """A camera's own time from its image name (subset_A: ``.../image/<camera>/<ns>.jpg``), else the frame's."""
+    try:
+        return timestamp_us(int(Path(relpath).stem))
+    except ValueError:
+        return default_us
 
 
 def timestamp_us(raw: int) -> int:
@@ -68,6 +83,7 @@ class OpenLaneV2Adapter:
         version: str | None = None,
         cameras: Sequence[str] = (FRONT_ALIAS,),
         scenes: Sequence[str] | None = None,
+        subset: str | None = None,
         **_: object,
     ) -> None:
         self.dataroot = Path(dataroot).expanduser().resolve()
@@ -76,26 +92,25 @@ class OpenLaneV2Adapter:
         self.cameras = tuple(cameras)
         if not self.cameras:
             raise DatasetError("at least one camera must be selected")
+        self.subset = None if subset is None else str(subset).upper().removeprefix("SUBSET_")
+        if self.subset is not None and self.subset not in SUBSET_RANGES:
+            raise DatasetError(f"OpenLane-V2 subset must be A or B, got {subset!r}")
         self._paths: dict[str, tuple[Path, Path]] = {}  # frame_token -> (info path, its dataroot)
         by_segment: dict[tuple[str, str], list[tuple[int, Path]]] = {}
-        for path in self.dataroot.rglob("info/*.json"):
-            if len(path.relative_to(self.dataroot).parts) < 4:
+        for f in info_files(self.dataroot):
+            if version and f.split != version:
                 continue
-            try:
-                ts = int(path.stem)
-            except ValueError:
+            if scenes and f.segment not in scenes:
                 continue
-            split, segment = path.parts[-4], path.parts[-3]
-            if version and split != version:
+            if self.subset and subset_of(f.segment) != self.subset:
                 continue
-            if scenes and segment not in scenes:
-                continue
-            by_segment.setdefault((split, segment), []).append((ts, path))
+            by_segment.setdefault((f.split, f.segment), []).append((f.timestamp, f.path))
         if not by_segment:
             what = f" in split {version!r}" if version else ""
             what += f" for segments {list(scenes)}" if scenes else ""
+            what += f" of subset_{self.subset}" if self.subset else ""
             raise DatasetError(
-                f"not an OpenLane-V2 dataroot: no <split>/<segment>/info/<timestamp>.json{what} under {self.dataroot}"
+                f"not an OpenLane-V2 dataroot: no <split>/<segment>/info/<timestamp>.json (or <timestamp>-ls.json){what} under {self.dataroot}"
             )
         if scenes:
             unknown = sorted(set(scenes) - {seg for _, seg in by_segment})
@@ -178,13 +193,17 @@ class OpenLaneV2Adapter:
                 distortion = cam["intrinsic"].get("distortion")
             views.append(
                 CameraView(
-                    camera=camera, image_path=image_path, image_relpath=relpath, timestamp_us=ts_us, world_SE3_ego=world_SE3_ego
+                    camera=camera,
+                    image_path=image_path,
+                    image_relpath=relpath,
+                    timestamp_us=ts_us if cam_key in FRONT_CAMERAS else _image_timestamp_us(relpath, ts_us),
+                    world_SE3_ego=world_SE3_ego,
                 )
             )
         meta = info.get("meta_data") or {}
         metadata = {
             META_OLV2_INFO_PATH: str(path),
-            META_OLV2_ANNOTATION: info.get("annotation") or {},
+            META_OLV2_ANNOTATION: annotation_of(info, path),  # None: not annotated (the test split)
             "openlanev2.segment_id": str(info.get("segment_id", key.scene)),
             "openlanev2.source": meta.get("source"),
             "openlanev2.camera": front_name,

@@ -22,6 +22,7 @@ from typing import Any, Mapping, Optional
 
 from te_label.foundation.errors import ConfigError, FrameError
 from te_label.foundation.records import STATUS_ERROR, Frame, FrameRecord, te_class
+from te_label.io.datasets.openlanev2_files import annotation_of
 from te_label.stages.topo.association import AssociationParams, TEPosition, agreement, associate
 from te_label.stages.topo.encoder import DEFAULT_ENCODER, DEFAULT_ENCODER_DIM, SentenceEncoder, is_default, is_none, open_encoder
 from te_label.stages.topo.graph import STRAIGHT_THRESHOLD_DEG, LaneGraph, LCTEEdge, TEInfo, extract
@@ -161,6 +162,8 @@ class TopologyComponent:
         meta = frame.metadata if frame is not None else {}
         if META_OLV2_ANNOTATION in meta:
             path = meta.get(META_OLV2_INFO_PATH)
+            if meta[META_OLV2_ANNOTATION] is None:  # an info file without annotation (the test split)
+                return None, False, "openlanev2", None if path is None else str(path)
             graph, annotated = graph_from_openlanev2(meta[META_OLV2_ANNOTATION], token, path)
             return graph, annotated, "openlanev2", None if path is None else str(path)
         if META_B2D_TES in meta or META_B2D_EGO_LANE in meta:
@@ -179,7 +182,10 @@ class TopologyComponent:
                 found = self._index.find(ts, record.scene_token, token)
                 if found is not None:
                     path, info = found
-                    graph, annotated = graph_from_openlanev2(info.get("annotation") or {}, token, path)
+                    annotation = annotation_of(info, path)
+                    if annotation is None:
+                        return None, False, "openlanev2", str(path)
+                    graph, annotated = graph_from_openlanev2(annotation, token, path)
                     return graph, annotated, "openlanev2", str(path)
         return None, False, "none", None
 
@@ -192,7 +198,7 @@ class TopologyComponent:
             return self._row(record, TOPO_ERROR, str(exc), "none", None)
         if graph is None:
             why = None
-            if self._index is None:  # not a missing file: nothing told the stage where topology lives
+            if self._index is None and source == "none":  # not a missing file: nothing told the stage where topology lives
                 why = (
                     f"frame {record.frame_token}: no topology source: dataset {record.dataset} frames carry none and the topo "
                     "stage has no OpenLane-V2 folder (run `te-label topo RUN --openlanev2 DIR`)"

@@ -12,7 +12,11 @@ geometric association then describes it). Ids may be ints or strings; they are k
 Joining a frame to its info file: the OpenLane-V2 adapter passes the annotation in
 ``Frame.metadata`` (``openlanev2.annotation``, ``openlanev2.info_path``); for nuScenes frames
 ``OpenLaneV2Index`` finds the file by the CAM_FRONT timestamp and checks ``meta_data.source_id``
-against the scene token (subset_B), like the OpenLane-V2 box source.
+against the scene token (subset_B), like the OpenLane-V2 box source. Which files are frames and
+what their annotation is (``<timestamp>-ls.json`` twins, Map-Element-Bucket-only roots, info
+files without ``annotation``, which give a ``no_annotation`` row) is decided in
+``te_label.io.datasets.openlanev2_files``. A centerline whose points share one (x, y) has no
+direction: the frame's row is an error naming it.
 
 Bench2Drive (``Frame.metadata`` set by its adapter): with the town's HD map
 (``bench2drive.map_graph``, built by ``te_label.io.datasets.bench2drive_map``) the frame's
@@ -82,9 +86,7 @@ def graph_from_openlanev2(annotation: Mapping[str, Any], frame_token: str, path:
     for i, lc in enumerate(raw_lanes):
         try:
             lane_id = str(lc["id"])
-            lanes.append(
-                Lane(lane_id, np.asarray(lc["points"], dtype=np.float64), bool(lc.get("is_intersection_or_connector", False)))
-            )
+            lane = Lane(lane_id, np.asarray(lc["points"], dtype=np.float64), bool(lc.get("is_intersection_or_connector", False)))
         except (KeyError, TypeError, ValueError) as exc:
             raise FrameError(
                 frame_token,
@@ -92,6 +94,16 @@ def graph_from_openlanev2(annotation: Mapping[str, Any], frame_token: str, path:
                 path,
                 "topo",
             ) from None
+        xy = lane.points_ego_m[:, :2]
+        if not np.any(np.linalg.norm(np.diff(xy, axis=0), axis=1) > 0):
+            # headings, the ego-lane test and the association all need a direction: the frame's row is an error naming the lane
+            raise FrameError(
+                frame_token,
+                f"lane_centerline {i} (id {lane_id!r}) has zero length: all its points share one (x, y)",
+                path,
+                "topo",
+            )
+        lanes.append(lane)
     tes = []
     for k, te in enumerate(raw_tes):
         try:
@@ -154,13 +166,11 @@ class OpenLaneV2Index:
         self.root = Path(root).expanduser().resolve()
         if not self.root.is_dir():
             raise DatasetError(f"OpenLane-V2 folder does not exist: {self.root}")
+        from te_label.io.datasets.openlanev2_files import info_files
+
         self._by_ts: dict[int, list[Path]] = {}
-        for p in self.root.rglob("info/*.json"):
-            try:
-                ts = int(p.stem)
-            except ValueError:  # e.g. <timestamp>-ls.json (map element bucket)
-                continue
-            self._by_ts.setdefault(ts, []).append(p)
+        for f in info_files(self.root):  # <timestamp>-ls.json only where its <timestamp>.json is absent
+            self._by_ts.setdefault(f.timestamp, []).append(f.path)
         if not self._by_ts:
             raise DatasetError(f"no OpenLane-V2 info files (<split>/<segment>/info/<timestamp>.json) under {self.root}")
 
