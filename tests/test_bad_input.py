@@ -199,7 +199,7 @@ def test_strict_fails_with_exit_code(sample6_copy, tmp_path):
         tmp_path / "o2",
         "--no-progress",
     )
-    assert proc.returncode == 0 and "errors (1)" in proc.stdout
+    assert proc.returncode == 0 and "errors: 1\n" in proc.stdout
 
 
 def test_dataroot_that_is_not_nuscenes(tmp_path, sample6):

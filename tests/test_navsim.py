@@ -3,6 +3,7 @@
 import json
 import os
 import pickle
+import re
 import shutil
 from pathlib import Path
 
@@ -214,7 +215,7 @@ def test_end_to_end_with_a_boxes_file(fixture, tmp_path):
         "--no-progress",
         check=True,
     )
-    assert "frames: 5" in proc.stdout
+    assert re.search(r"^frames +5 ", proc.stdout, re.M)
     rows = {r["frame_token"]: r for r in read_table(out).to_pylist()}
     assert list(rows) == [f.token for f in fixture.frames]
     for f in fixture.frames:
@@ -420,7 +421,7 @@ def test_end_to_end_with_a_detector_built_from_a_yaml(fixture, tmp_path):
         "--no-progress",
         check=True,
     )
-    assert "frames: 2" in proc.stdout
+    assert re.search(r"^frames +2 ", proc.stdout, re.M)
     rows = read_table(out).to_pylist()
     assert [r["status"] for r in rows] == ["ok", "ok"]
     for r in rows:

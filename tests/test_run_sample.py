@@ -1,6 +1,7 @@
 """End to end on the generated sample, through the CLI as a subprocess."""
 
 import json
+import re
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -64,7 +65,7 @@ def test_frames_statuses_and_partitioning(sample_run, sample20):
     run_json = json.loads((out / "run.json").read_text())
     assert run_json["totals"]["frames"] == 20 and run_json["config_hash"] == meta["config_hash"]
     assert set(run_json["timers"]) >= {"load", "boxes", "image", "lidar", "lift", "write"}
-    assert "frames: 20" in proc.stdout
+    assert re.search(r"^frames +20 ", proc.stdout, re.M)
 
 
 def test_every_element_reprojects_onto_its_box_center(sample_run, sample20):
@@ -108,7 +109,7 @@ def test_shards_read_with_pandas_polars_duckdb(sample_run):
 def test_inspect_and_eval_cli(sample_run, sample20, tmp_path):
     out, _ = sample_run
     proc = run_cli("inspect", out, check=True)
-    assert "frames: 20" in proc.stdout and "depth sources:" in proc.stdout
+    assert re.search(r"^frames +20 ", proc.stdout, re.M) and re.search(r"^depth source +TEs +share$", proc.stdout, re.M)
     js = json.loads(run_cli("inspect", out, "--json", check=True).stdout)
     assert js["frames"] == 20 and sum(js["tes_per_class"].values()) == js["tes"]
     proc = run_cli("eval-3d", out, "--truth", sample20 / "truth.parquet", "--json", tmp_path / "e.json", check=True)

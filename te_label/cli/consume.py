@@ -6,13 +6,12 @@ options and print.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import List, Optional
 
 import typer
 
-from te_label.cli import PANEL_INSPECT, PANEL_TOOLS, app, guard, write_json
+from te_label.cli import PANEL_INSPECT, PANEL_TOOLS, app, guard
 
 
 @app.command("stats", rich_help_panel=PANEL_INSPECT)
@@ -21,23 +20,10 @@ def stats_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of the table."),
     json_out: Optional[Path] = typer.Option(None, "--json-out", help="Also write the JSON here."),
 ) -> None:
-    """Frames and scenes, the share with >=1 TE, TEs per class, depth-source mix, errors."""
+    """The same as inspect: frames and scenes, the share with >=1 TE, TEs per class, depth sources, errors."""
+    from te_label.cli.tools import inspect_command
 
-    def go() -> int:
-        from te_label.consumers.stats import compute_stats, format_stats
-        from te_label.foundation.errors import OutputError
-
-        try:
-            s = compute_stats(run_dir)
-        except FileNotFoundError as exc:
-            raise OutputError(str(exc)) from None
-        d = s.as_dict()
-        typer.echo(json.dumps(d, indent=2) if as_json else format_stats(s))
-        if json_out:
-            write_json(json_out, d)
-        return 0
-
-    guard(go)
+    inspect_command(run_dir, as_json, json_out)
 
 
 @app.command("render", rich_help_panel=PANEL_INSPECT)

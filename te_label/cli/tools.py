@@ -37,28 +37,29 @@ def sample_cmd(
 
 @app.command("inspect", rich_help_panel=PANEL_INSPECT)
 def inspect_cmd(
-    run_dir: Path = typer.Argument(..., help="A run folder (or its shards/ folder, or shard files)."),
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    run_dir: Path = typer.Argument(..., help="A run folder (or its shards/ folder)."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of the table."),
+    json_out: Optional[Path] = typer.Option(None, "--json-out", help="Also write the JSON here."),
 ) -> None:
-    """Summarise written shards: frames, TEs per class, depth sources, errors."""
+    """Frames and scenes, the share with >=1 TE, TEs per class, depth-source mix, errors, topology."""
+    inspect_command(run_dir, as_json, json_out)
+
+
+def inspect_command(run_dir: Path, as_json: bool, json_out: Optional[Path]) -> None:
+    """``inspect`` and ``stats``: one summary (``te_label.consumers.stats``)."""
 
     def go() -> int:
+        from te_label.consumers.stats import format_inspect, inspect_json, inspect_run
         from te_label.foundation.errors import OutputError
-        from te_label.io.shards.reader import shard_files
-        from te_label.pipeline.summary import format_summary, summarize_shards
 
-        files = shard_files(run_dir)
-        if not files:
-            raise OutputError(f"no shards in {run_dir}")
-        s = summarize_shards(files)
-        from te_label.runs.topology_summary import format_topology, summarize_topology, topology_dir
-
-        topo = topology_dir(run_dir)
-        t = summarize_topology(sorted(topo.glob("*.parquet"))) if topo is not None else None
-        if as_json:
-            typer.echo(json.dumps({**s.as_dict(), **({"topology": t.as_dict()} if t is not None else {})}, indent=2))
-        else:
-            typer.echo(f"{len(files)} shard(s)\n" + format_summary(s) + ("\n" + format_topology(t) if t is not None else ""))
+        try:
+            s, t = inspect_run(run_dir)
+        except FileNotFoundError as exc:
+            raise OutputError(str(exc)) from None
+        d = inspect_json(s, t)
+        typer.echo(json.dumps(d, indent=2) if as_json else format_inspect(s, t))
+        if json_out:
+            write_json(json_out, d)
         return 0
 
     guard(go)
