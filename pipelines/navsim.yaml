@@ -5,9 +5,11 @@
 #   te-label run --pipeline pipelines/navsim.yaml --dataroot DATA/openscene --dataset-version trainval --out runs/navsim
 #       (with detect.model below set to your weights)
 #   te-label run --pipeline pipelines/navsim.yaml --dataroot DATA/openscene --boxes my_boxes.jsonl \
-#       --stages lift,navsim-meta --out runs/mine              # lift your own boxes (camera: CAM_F0 in each row)
+#       --out runs/mine              # lift your own boxes (camera: CAM_F0 in each row); the detect stage is dropped
 #
-# The dataroot holds navsim_logs/<split>/*.pkl and sensor_blobs/<split>/. Pickles are loaded only
+# The dataroot holds navsim_logs/<split>/*.pkl and sensor_blobs/<split>/. Cameras are placed with
+# cams[C].sensor2lidar_* (camera -> ego, as NAVSIM does; lidar2ego is only checked) and their lens
+# distortion is applied. Pickles are loaded only
 # from there (they execute code when loaded). Select logs with --log NAME (repeatable; key `logs`)
 # and frames with --tokens FILE (one token per line; key `tokens`: a list or the file's path); the
 # selections AND. `scenes` entries match log names, scene names/tokens and frame tokens.

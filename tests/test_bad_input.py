@@ -80,9 +80,17 @@ def test_unreadable_image(sample6_copy, tmp_path, how):
 
 
 def test_missing_lidar(sample6_copy, tmp_path):
+    """A frame with its image and no LiDAR file is lifted from the image alone, flagged; --require-lidar: an error."""
     f = _victim(sample6_copy)
+    _, before = _run(sample6_copy, tmp_path / "full")
     f.lidar.path.unlink()
     summary, rows = _run(sample6_copy, tmp_path / "o")
+    r = rows[f.key.frame_token]
+    assert r["status"] == "ok" and r["lidar_missing"] is True and r["num_tes"] == before[f.key.frame_token]["num_tes"] > 0
+    assert all(te["depth_source"] == "mono" and te["num_lidar_points"] == 0 for te in r["tes"])
+    assert any(te["depth_source"] == "lidar" for te in before[f.key.frame_token]["tes"])  # it had LiDAR support
+    assert not any(row["lidar_missing"] for t, row in rows.items() if t != f.key.frame_token) and summary.num_errors == 0
+    summary, rows = _run(sample6_copy, tmp_path / "o2", require_lidar=True)
     _check_one_error(rows, summary, f.key.frame_token, "LiDAR file is missing", str(f.lidar.path))
 
 
@@ -185,6 +193,7 @@ def test_strict_fails_with_exit_code(sample6_copy, tmp_path):
         "--out",
         tmp_path / "o",
         "--strict",
+        "--require-lidar",
         "--no-progress",
     )
     assert proc.returncode == 5, proc.stderr
@@ -197,6 +206,7 @@ def test_strict_fails_with_exit_code(sample6_copy, tmp_path):
         sample6_copy / "openlanev2",
         "--out",
         tmp_path / "o2",
+        "--require-lidar",
         "--no-progress",
     )
     assert proc.returncode == 0 and "errors: 1\n" in proc.stdout

@@ -22,8 +22,17 @@ REPO = Path(__file__).resolve().parents[1]
 LOG_A, LOG_B = list(nf.LOGS)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def index_cache(tmp_path_factory):
+    """The NAVSIM index cache of these tests (and of the CLI runs they start) in a folder of their own."""
+    folder = tmp_path_factory.mktemp("te-label-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("TE_LABEL_CACHE_DIR", str(folder))
+        yield folder / "navsim-index"
+
+
 @pytest.fixture(scope="module")
-def fixture(tmp_path_factory):
+def fixture(tmp_path_factory, index_cache):
     return nf.write_navsim_fixture(tmp_path_factory.mktemp("navsim") / "openscene")
 
 
@@ -57,9 +66,25 @@ def test_frame_keys_order_and_metadata(fixture):
     assert frame.metadata["traffic_lights"] == raw["traffic_lights"] == fixture.traffic_lights[k.frame_token]
     assert frame.metadata["log_name"] == LOG_A and frame.metadata["map_location"] == "us-nv-las-vegas-strip"
     view = frame.camera("CAM_F0")
-    assert view.image_relpath == f"sensor_blobs/mini/{LOG_A}/CAM_F0/{k.frame_token}.jpg"
+    # data_path / lidar_path are relative to sensor_blobs/<split>/; their file names are not frame tokens
+    assert (
+        view.image_relpath == f"sensor_blobs/mini/{raw['cams']['CAM_F0']['data_path']}"
+        and k.frame_token not in view.image_relpath
+    )
     assert view.image_path == fixture.root / view.image_relpath and view.timestamp_us == k.timestamp_us
-    assert frame.lidar.relpath == f"sensor_blobs/mini/{LOG_A}/MergedPointCloud/{k.frame_token}.pcd"
+    assert frame.lidar.relpath == f"sensor_blobs/mini/{raw['lidar_path']}" and raw["lidar_path"].startswith(
+        f"{LOG_A}/MergedPointCloud/"
+    )
+
+
+def _navsim_formula_px(cam_dict, points_ego):
+    """NAVSIM's projection of the ego-frame merged cloud (navsim/visualization/camera.py:288-299), written
+    from its definition: p_cam = R^-1 (p - t) with R, t = sensor2lidar_*, then K; pinhole."""
+    r = np.asarray(cam_dict["sensor2lidar_rotation"], dtype=np.float64)
+    t = np.asarray(cam_dict["sensor2lidar_translation"], dtype=np.float64)
+    p_cam = (np.linalg.inv(r) @ (np.asarray(points_ego, dtype=np.float64) - t).T).T
+    p_img = (np.asarray(cam_dict["cam_intrinsic"], dtype=np.float64) @ p_cam.T).T
+    return p_img[:, :2] / p_img[:, 2:3], p_cam
 
 
 def test_golden_projection_and_frames(fixture):
@@ -67,17 +92,27 @@ def test_golden_projection_and_frames(fixture):
     frame = a.load_frame(a.frame_keys()[0])
     cam = frame.camera("CAM_F0").camera
     assert (cam.width_px, cam.height_px, cam.fx_px, cam.cx_px, cam.cy_px) == (1920, 1080, 1500.0, 960.0, 540.0)
-    # sensor2lidar composed with the (non-identity) lidar2ego: the camera sits at ego (1.5, 0, 1.5)
+    # sensor2lidar is camera -> ego, used unchanged: the camera sits at ego (1.5, 0, 1.5) whatever lidar2ego says
     np.testing.assert_allclose(cam.ego_SE3_cam.translation, [1.5, 0.0, 1.5], atol=1e-12)
     np.testing.assert_allclose(cam.ego_SE3_cam.rotation, nf.R_EGO_CAM_FORWARD, atol=1e-12)
+    np.testing.assert_allclose(cam.distortion, nf.DISTORTION, atol=0)
     assert frame.lidar.ego_SE3_lidar.allclose(frame.lidar.ego_SE3_lidar.identity())  # merged cloud: ego frame
     assert frame.lidar.world_SE3_ego.allclose(frame.camera("CAM_F0").world_SE3_ego)  # one pose per frame
     raw = _pickle_frames(fixture.root, LOG_A)[0]
     np.testing.assert_allclose(frame.lidar.world_SE3_ego.matrix, raw["ego2global"], atol=1e-9)
-    # golden: the ego point (21.5, 2.0, 3.5) lands on pixel (810, 390) at z-depth 20 m
-    uv, z = cam.project_cam(frame.cam_SE3_lidar("CAM_F0").transform_points(np.array([[21.5, 2.0, 3.5], [31.5, -3.0, 2.5]])))
-    np.testing.assert_allclose(uv, [[810.0, 390.0], [1110.0, 490.0]], atol=1e-9)
+    # golden: NAVSIM's own formula on the pickle's values puts the ego point (21.5, 2, 3.5) at the pinhole pixel
+    # (810, 390), z 20 m; te-label's camera gives that pixel distorted by the pickle's coefficients (OpenCV's model)
+    pts_ego = np.array([[21.5, 2.0, 3.5], [31.5, -3.0, 2.5]])
+    navsim_px, navsim_cam = _navsim_formula_px(raw["cams"]["CAM_F0"], pts_ego)
+    np.testing.assert_allclose(navsim_px, [nf.LIGHT_PINHOLE_PX, nf.SIGN_PINHOLE_PX], atol=1e-9)
+    uv, z = cam.project_cam(frame.cam_SE3_lidar("CAM_F0").transform_points(pts_ego))
     np.testing.assert_allclose(z, [20.0, 30.0], atol=1e-12)
+    np.testing.assert_allclose(uv, nf.distorted_px(navsim_cam, raw["cams"]["CAM_F0"]["distortion"]), atol=1e-9)
+    np.testing.assert_allclose(uv, [nf.LIGHT_PX, nf.SIGN_PX], atol=1e-9)
+    assert np.linalg.norm(uv[0] - navsim_px[0]) > 1.0  # the distortion moves it
+    # a box center lifted at its known depth returns the point (< 1 cm: to the micrometre)
+    p_ego = cam.ego_SE3_cam.transform_points(cam.backproject(uv, z))
+    np.testing.assert_allclose(p_ego, pts_ego, atol=1e-6)
     points = frame.lidar.load()
     assert points.shape[1] == 6 and points.dtype == np.float64
     uv, z = cam.project_cam(frame.cam_SE3_lidar("CAM_F0").transform_points(points[:, :3]))
@@ -85,6 +120,56 @@ def test_golden_projection_and_frames(fixture):
     in_box = (uv[:, 0] >= x0) & (uv[:, 0] <= x1) & (uv[:, 1] >= y0) & (uv[:, 1] <= y1) & (z > 1)
     face = in_box & (np.abs(z - 20.0) < 1e-5)  # the housing's face; the rest is the wall behind it
     assert face.sum() >= 30 and np.all(z[in_box & ~face] > 60)
+
+
+def test_golden_projection_without_distortion(tmp_path):
+    fx = nf.write_navsim_fixture(tmp_path / "pinhole", distortion=None)
+    a = NavsimAdapter(fx.root, logs=[LOG_B])
+    frame = a.load_frame(a.frame_keys()[0])
+    cam = frame.camera("CAM_F0").camera
+    assert cam.distortion is None  # zero coefficients: the pinhole
+    raw = _pickle_frames(fx.root, LOG_B)[0]
+    pts_ego = np.array([[21.5, 2.0, 3.5], [31.5, -3.0, 2.5], [60.0, -20.0, 0.0]])
+    navsim_px, _ = _navsim_formula_px(raw["cams"]["CAM_F0"], pts_ego)
+    uv, _ = cam.project_cam(frame.cam_SE3_lidar("CAM_F0").transform_points(pts_ego))
+    np.testing.assert_allclose(uv, navsim_px, atol=1e-9)
+
+
+def test_non_identity_lidar2ego_is_ignored_and_reported(fixture, tmp_path, capfd):
+    raw = _pickle_frames(fixture.root, LOG_A)[0]
+    assert np.abs(np.asarray(raw["lidar2ego_translation"])).max() > 1.0  # a roof LiDAR, as nuPlan's lidar table has it
+    a = NavsimAdapter(fixture.root)
+    assert len(a.lidar2ego_notes) == 2  # once per log, not per frame
+    note = a.lidar2ego_notes[0]
+    assert LOG_A in note and "[1.52, 0.0, 1.91]" in note and "ignored" in note
+    flat = nf.write_navsim_fixture(tmp_path / "flat", identity_lidar2ego=True)
+    b = NavsimAdapter(flat.root)
+    assert b.lidar2ego_notes == []
+    # the cameras (and so every label) are the same with and without the LiDAR offset
+    fa, fb = a.load_frame(a.frame_keys()[0]), b.load_frame(b.frame_keys()[0])
+    assert fa.camera("CAM_F0").camera.ego_SE3_cam.allclose(fb.camera("CAM_F0").camera.ego_SE3_cam)
+    assert fa.cam_SE3_lidar("CAM_F0").allclose(fb.cam_SE3_lidar("CAM_F0"))
+    # the warning reaches the user once per log (the run's parent process opens the adapter)
+    out = tmp_path / "run"
+    boxes = fixture.write_boxes(tmp_path / "boxes.jsonl")
+    proc = run_cli(
+        "run",
+        "--pipeline",
+        REPO / "pipelines" / "navsim.yaml",
+        "--dataroot",
+        fixture.root,
+        "--boxes",
+        boxes,
+        "--stages",
+        "lift",
+        "--out",
+        out,
+        "--no-progress",
+        "--no-aggregate",
+        check=True,
+    )
+    warned = [line for line in proc.stderr.splitlines() if "lidar2ego is not the identity" in line]
+    assert len(warned) == 2 and any(LOG_A in w for w in warned) and any(LOG_B in w for w in warned)
 
 
 def test_all_eight_cameras_are_selectable(fixture):
@@ -224,21 +309,23 @@ def test_end_to_end_with_a_boxes_file(fixture, tmp_path):
             assert r["status"] == "no_annotation" and r["num_tes"] == 0
             continue
         assert r["status"] == "ok" and r["error"] is None
-        assert r["cameras"][0]["image_path"] == f"sensor_blobs/mini/{f.log}/CAM_F0/{f.token}.jpg"
+        assert r["cameras"][0]["image_path"].startswith(f"sensor_blobs/mini/{f.log}/CAM_F0/")
         tes = {te["te_id"].split("-")[-1]: te for te in r["tes"]}
         assert set(tes) == ({"light"} if f.has_light else set()) | ({"sign"} if f.has_sign else set())
         if f.has_light:  # LiDAR on the housing's face at z = 20 m
             te = tes["light"]
             assert te["depth_source"] == "lidar" and te["class_name"] == "red" and te["camera"] == "CAM_F0"
             assert te["depth_m"] == pytest.approx(20.0, abs=1e-6) and te["num_support_points"] >= 30
-            np.testing.assert_allclose(te["center_ego_m"], nf.LIGHT_EGO, atol=1e-6)
-            np.testing.assert_allclose(te["center_cam_m"], [-2.0, -2.0, 20.0], atol=1e-6)
+            # the box is the bounding box of the distorted outline: its center is ~0.5 px off the projected center
+            np.testing.assert_allclose(te["center_ego_m"], nf.LIGHT_EGO, atol=2e-3)
+            np.testing.assert_allclose(te["center_cam_m"], [-2.0, -2.0, 20.0], atol=2e-3)
         if f.has_sign:  # no LiDAR: the size prior, 1500 * 0.75 / 37.5 = 30 m
             te = tes["sign"]
             assert te["depth_source"] == "mono" and te["class_name"] == "turn_left" and te["num_support_points"] == 0
             assert te["lidar_depth_m"] is None or te["lidar_depth_m"] > 60  # at most the wall far behind
-            assert te["depth_m"] == pytest.approx(30.0, abs=1e-9)
-            np.testing.assert_allclose(te["center_ego_m"], nf.SIGN_EGO, atol=1e-9)
+            # the face rectangle solved from the distorted box (the box's pixel length would give 30.07 m)
+            assert te["depth_m"] == pytest.approx(30.0, abs=0.01)
+            np.testing.assert_allclose(te["center_ego_m"], nf.SIGN_EGO, atol=0.01)
     # the traffic_lights field, as the pickle has it
     meta = {r["frame_token"]: r for r in read_table(sorted((out / "navsim").glob("*.parquet"))).to_pylist()}
     assert list(meta) == list(rows)
@@ -428,3 +515,79 @@ def test_end_to_end_with_a_detector_built_from_a_yaml(fixture, tmp_path):
         assert r["num_tes"] <= 5 and all(te["camera"] == "CAM_F0" and te["te_id"].startswith("CAM_F0:") for te in r["tes"])
     assert len(pq.read_table(sorted((out / "navsim").glob("*.parquet"))[0])) == 2
     assert json.loads((out / "run.json").read_text())["totals"]["frames"] == 2
+
+
+def test_missing_pcd_is_lifted_mono_only_and_flagged(fixture, fixture_copy, tmp_path):
+    a = NavsimAdapter(fixture_copy)
+    keys = a.frame_keys()
+    victim = keys[0]
+    a.load_frame(victim).lidar.path.unlink()
+    boxes = fixture.write_boxes(tmp_path / "boxes.jsonl")
+    out = tmp_path / "run"
+    run_cli(
+        "run",
+        "--pipeline",
+        REPO / "pipelines" / "navsim.yaml",
+        "--dataroot",
+        fixture_copy,
+        "--boxes",
+        boxes,
+        "--out",
+        out,
+        "--no-progress",
+        "--no-aggregate",
+        check=True,
+    )
+    rows = {r["frame_token"]: r for r in read_table(out).to_pylist()}
+    r = rows[victim.frame_token]
+    assert r["status"] == "ok" and r["lidar_missing"] is True and r["num_tes"] == 2
+    assert {te["depth_source"] for te in r["tes"]} == {"mono"}  # the light had LiDAR on its face; now the size prior
+    assert not any(x["lidar_missing"] for t, x in rows.items() if t != victim.frame_token)
+    strict = tmp_path / "strict"
+    run_cli(
+        "run",
+        "--pipeline",
+        REPO / "pipelines" / "navsim.yaml",
+        "--dataroot",
+        fixture_copy,
+        "--boxes",
+        boxes,
+        "--out",
+        strict,
+        "--no-progress",
+        "--no-aggregate",
+        "--require-lidar",
+        check=True,
+    )
+    r = {x["frame_token"]: x for x in read_table(strict).to_pylist()}[victim.frame_token]
+    assert r["status"] == "error" and "LiDAR file is missing" in r["error"] and victim.frame_token in r["error"]
+
+
+def test_index_is_read_once_and_tokens_read_only_their_pickles(fixture_copy, index_cache):
+    root = fixture_copy
+    cold = NavsimAdapter(root)
+    assert cold.index_pickles_read == 2 and len(list(index_cache.glob("*.json"))) >= 2
+    warm = NavsimAdapter(root)  # the next run, or a spawned worker: the JSON index, no pickle
+    assert warm.index_pickles_read == 0 and warm.frame_keys() == cold.frame_keys()
+    assert warm.lidar2ego_notes == cold.lidar2ego_notes and len(warm.lidar2ego_notes) == 2  # the check survives the cache
+    assert NavsimAdapter(root, index_cache=False).index_pickles_read == 2
+    # --tokens of one log: labelling reads only that log's pickle, once, however many of its frames
+    keys = cold.frame_keys()
+    b_tokens = [k.frame_token for k in keys if k.log == LOG_B]
+    sel = NavsimAdapter(root, tokens=b_tokens)
+    assert sel.index_pickles_read == 0 and [k.frame_token for k in sel.frame_keys()] == b_tokens
+    assert len(sel.lidar2ego_notes) == 1 and LOG_B in sel.lidar2ego_notes[0]  # only the logs selected
+    frames = [sel.load_frame(k) for k in sel.frame_keys()]
+    assert sel._frames.reads == 1 and all(f.camera("CAM_F0").image_path.is_file() for f in frames)
+    # a pickle rewritten after the index was built: re-indexed on the next start; a stale index is a frame error
+    pkl = root / "navsim_logs" / nf.SPLIT / f"{LOG_B}.pkl"
+    dicts = _pickle_frames(root, LOG_B)[::-1]
+    stale = NavsimAdapter(root, logs=[LOG_B])
+    with pkl.open("wb") as fh:
+        pickle.dump(dicts, fh)
+    os.utime(pkl, ns=(1, 1))
+    with pytest.raises(FrameError, match="the pickle changed since it was indexed"):
+        stale.load_frame(stale.frame_keys()[0])
+    fresh = NavsimAdapter(root, logs=[LOG_B])
+    assert fresh.index_pickles_read == 1 and fresh.frame_keys() == stale.frame_keys()  # keys sorted by time
+    assert fresh.load_frame(fresh.frame_keys()[0]).key == fresh.frame_keys()[0]

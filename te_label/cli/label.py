@@ -83,6 +83,11 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
         aggregate: bool = typer.Option(
             True, "--aggregate/--no-aggregate", help="After labelling, place each static element once per scene (multi-frame)."
         ),
+        require_lidar: bool = typer.Option(
+            False,
+            "--require-lidar",
+            help="A frame whose LiDAR file is missing is an error (default: lift it from the image alone, flagged lidar_missing).",
+        ),
         strict: bool = typer.Option(False, "--strict", help="Fail (exit 5) at the first frame error."),
         force: bool = typer.Option(False, "--force", help="Redo everything: remove this folder's shards first."),
         progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
@@ -126,6 +131,7 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "shard": shard,
                 "retries": retries,
                 "aggregate": None if aggregate else False,
+                "require_lidar": require_lidar or None,
                 "strict": strict or None,
                 "force": force or None,
                 "progress": None if progress else False,

@@ -11,9 +11,10 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any, Callable, Mapping, Optional
 
 import yaml
 
@@ -27,7 +28,7 @@ from te_label.stages.lift.fuse import FUSION_METHODS, NEEDS_REFERENCE
 # Whether a field enters the config hash is declared on the field: ``unhashed(...)`` for what does
 # not change what is written (where files live, how fast or where a model runs, how the run is
 # shown); ``hashed_as_set(...)`` for an option whose presence, not its value, matters.
-_HASH = "te_label.hash"  # field metadata: "no" (left out), "set" (hashed as bool(value)), "if_set" (left out when None)
+_HASH = "te_label.hash"  # field metadata: "no" (left out), "set" (hashed as bool(value)), "non_default" (left out at its default)
 
 
 def unhashed(default: Any = dataclasses.MISSING, **kwargs: Any) -> Any:
@@ -40,9 +41,10 @@ def hashed_as_set(default: Any = None) -> Any:
     return field(default=default, metadata={_HASH: "set"})
 
 
-def hashed_if_set(default: Any = None) -> Any:
-    """A config field hashed only when set (added after runs existed: runs without it keep their hash)."""
-    return field(default=default, metadata={_HASH: "if_set"})
+def hashed_unless_default(default: Any = None) -> Any:
+    """A config field hashed only when it differs from its default (an option added after runs existed:
+    runs that do not use it keep their hash)."""
+    return field(default=default, metadata={_HASH: "non_default"})
 
 
 def _hashed(obj: Any) -> dict[str, Any]:
@@ -50,7 +52,7 @@ def _hashed(obj: Any) -> dict[str, Any]:
     for f in dataclasses.fields(obj):
         rule = f.metadata.get(_HASH)
         value = getattr(obj, f.name)
-        if rule == "no" or (rule == "if_set" and value is None):
+        if rule == "no" or (rule == "non_default" and value == f.default):
             continue
         if rule == "set":
             out[f.name] = bool(value)
@@ -145,7 +147,7 @@ class RunConfig:
     # a list, or for tokens the path of a token-list file: one token per line)
     logs: Optional[tuple[str, ...]] = None
     tokens: Optional[tuple[str, ...]] = None
-    subset: Optional[str] = hashed_if_set(None)  # OpenLane-V2 only: A or B (the official segment-id ranges)
+    subset: Optional[str] = hashed_unless_default(None)  # OpenLane-V2 only: A or B (the official segment-id ranges)
     limit: Optional[int] = unhashed(None)  # only the first N frames (trials; the shards carry their frames)
     box_source: str = "openlanev2"  # openlanev2 | boxes | detector (the detect stage)
     openlanev2: Optional[str] = unhashed(None)
@@ -157,6 +159,9 @@ class RunConfig:
     topo: TopoConfig = field(default_factory=TopoConfig)
     bev: BevConfig = unhashed(default_factory=BevConfig)  # read by the planner API, not written into shards
     frames_per_shard: int = 500
+    # a frame whose LiDAR file is missing: lifted from the image alone and flagged (lidar_missing), or
+    # with require_lidar an error row as before
+    require_lidar: bool = hashed_unless_default(False)
     # execution (none of it changes what is written)
     workers: int = unhashed(1)  # processes for the CPU stages (local) or actors (ray)
     device: Optional[str] = unhashed(None)  # model stages: cpu, cuda:0, or cuda:0,cuda:1 (one worker per GPU)
@@ -306,12 +311,33 @@ def read_pipeline_yaml(path: str | Path) -> dict[str, Any]:
     return data
 
 
-def load_config(pipeline: str | Path | None = None, overrides: Mapping[str, Any] | None = None) -> RunConfig:
-    """Options from the pipeline YAML (if any), then the non-None overrides on top."""
+def load_config(
+    pipeline: str | Path | None = None, overrides: Mapping[str, Any] | None = None, log: Optional[Callable[[str], None]] = None
+) -> RunConfig:
+    """Options from the pipeline YAML (if any), then the non-None overrides on top.
+
+    Boxes named on the command line (``--boxes FILE``, ``--openlanev2 DIR``) are the box source even
+    when the pipeline file runs the detector: its ``detect`` stage is then dropped, and ``log`` (stderr by
+    default) says so in one line. Stages named on the command line are kept as given.
+    """
     values: dict[str, Any] = read_pipeline_yaml(pipeline) if pipeline else {}
-    values = _merge(values, overrides or {})
+    overrides = overrides or {}
+    values = _merge(values, overrides)
     if "box_source" not in values and values.get("boxes"):
         values["box_source"] = "boxes"
+    stages = values.get("stages")
+    named = overrides.get("box_source")
+    if (
+        named in ("boxes", "openlanev2")
+        and overrides.get("stages") is None
+        and isinstance(stages, (list, tuple))
+        and "detect" in stages
+    ):
+        values["stages"] = [st for st in stages if st != "detect"]
+        what = f"--boxes {overrides.get('boxes')}" if named == "boxes" else f"--openlanev2 {overrides.get('openlanev2')}"
+        (log or (lambda m: print(m, file=sys.stderr)))(
+            f"note: {what} gives the boxes, so the pipeline's detect stage is dropped (stages: {', '.join(values['stages'])})"
+        )
     where = str(pipeline) if pipeline else "config"
     if isinstance(values.get("tokens"), (str, Path)):  # a token-list file
         values["tokens"] = read_token_file(values["tokens"])

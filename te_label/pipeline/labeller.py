@@ -6,6 +6,7 @@ create one per process and feed it frame keys.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -54,9 +55,16 @@ class FrameLabeller:
     """Labels one frame at a time: load, boxes, image check, LiDAR, depth and lift."""
 
     def __init__(
-        self, adapter: DatasetAdapter, boxes: BoxSource, depth: DepthBackend, fusion: FusionParams, timers: StageTimers
+        self,
+        adapter: DatasetAdapter,
+        boxes: BoxSource,
+        depth: DepthBackend,
+        fusion: FusionParams,
+        timers: StageTimers,
+        require_lidar: bool = False,
     ) -> None:
         self.adapter, self.boxes, self.depth, self.fusion, self.timers = adapter, boxes, depth, fusion, timers
+        self.require_lidar = require_lidar  # True: a frame whose LiDAR file is missing is an error (else mono-only)
 
     def __call__(self, key: FrameKey) -> FrameRecord:
         return self.label(key)[0]
@@ -75,21 +83,36 @@ class FrameLabeller:
                 for view in frame.cameras:
                     check_image(view, key.frame_token)
             points = None
+            lidar_missing = False
             if frame.lidar is not None:
                 with self.timers("lidar"):
-                    points = frame.lidar.load()
+                    try:
+                        points = frame.lidar.load()
+                    except FrameError as exc:
+                        # a sweep the dataset names but whose file is absent: lift from the image alone, flagged
+                        # (any adapter: its loader raised for the LiDAR and the file is not there); an unreadable
+                        # file stays an error
+                        if self.require_lidar or exc.stage != "lidar" or os.path.lexists(frame.lidar.path):
+                            raise
+                        lidar_missing = True
             skipped = tuple(_skipped(d) for d in detections if d.skip_reason)
             with self.timers("lift"):
                 tes = lift_frame(frame, [d for d in detections if not d.skip_reason], self.depth, self.fusion, points)
             lifted = tuple(t for t in tes if not isinstance(t, UnliftedTE))
             unlifted = tuple(t for t in tes if isinstance(t, UnliftedTE)) + skipped
-            return make_record(key, frame, STATUS_OK, None, lifted, unlifted), frame
+            return make_record(key, frame, STATUS_OK, None, lifted, unlifted, lidar_missing), frame
         except FrameError as exc:
             return make_record(key, frame, STATUS_ERROR, str(exc), ()), frame
 
 
 def make_record(
-    key: FrameKey, frame: Optional[Frame], status: str, error: Optional[str], tes: tuple, unlifted: tuple = ()
+    key: FrameKey,
+    frame: Optional[Frame],
+    status: str,
+    error: Optional[str],
+    tes: tuple,
+    unlifted: tuple = (),
+    lidar_missing: bool = False,
 ) -> FrameRecord:
     cameras: tuple[CameraRef, ...] = ()
     lidar_path = lidar_ts = pose = None
@@ -115,6 +138,7 @@ def make_record(
         num_tes=len(tes),
         tes=tes,
         unlifted=unlifted,
+        lidar_missing=lidar_missing,
     )
 
 
@@ -148,7 +172,7 @@ class Worker:
         cfg = with_device(cfg, device)
         adapter, boxes, depth = open_sources(cfg)
         self.components = open_components(cfg)
-        self.labeller = FrameLabeller(adapter, boxes, depth, FusionParams(**vars(cfg.fusion)), StageTimers())
+        self.labeller = FrameLabeller(adapter, boxes, depth, FusionParams(**vars(cfg.fusion)), StageTimers(), cfg.require_lidar)
 
     def label(self, key: FrameKey) -> FrameResult:
         timers = StageTimers()

@@ -94,3 +94,6 @@ class FrameRecord:
     num_tes: int
     tes: tuple[TrafficElement3D, ...]
     unlifted: tuple[UnliftedTE, ...] = ()  # boxes reported but not lifted (depth backend none, no LiDAR support)
+    # the frame names a LiDAR sweep whose file is missing: its elements were lifted from the image alone
+    # (mono-only; with --require-lidar such a frame is an error instead)
+    lidar_missing: bool = False

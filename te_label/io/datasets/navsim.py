@@ -9,23 +9,35 @@ Layout under the dataroot (the folder holding ``navsim_logs/`` and ``sensor_blob
 ``<split>`` is the adapter's ``version`` (``--dataset-version``: ``mini``, ``trainval``, ``test``,
 ...); by default the only split present under ``navsim_logs/``.
 
-Conventions converted here (the maintainers state the rear-axle origin of the merged cloud in navsim
-issue #71; the camera extrinsics are nuPlan's, copied unchanged by OpenScene's
-``DriveEngine/process_data/helpers/nuplan_cameras_utils.py``):
+Conventions converted here:
 
 - Ego frame: NAVSIM's, with its origin at the **centre of the rear axle**; x forward, y left,
   z up (the same axes as te-label's ego frame).
-- LiDAR: ``MergedPointCloud`` is the merged cloud of the five LiDARs, already in the ego frame,
-  so the sweep's ``ego_SE3_lidar`` is the identity. Fields x, y, z, intensity, ring, lidar_id
-  (read with pypcd4); ``load()`` returns x, y, z first, then the other fields present.
-- Cameras: ``sensor2lidar_rotation`` (3x3) / ``sensor2lidar_translation`` map camera (OpenCV:
-  x right, y down, z forward) to the frame's "lidar" frame, and ``lidar2ego_rotation`` (w, x, y,
-  z) / ``lidar2ego_translation`` map that to the ego frame: ``ego_SE3_cam = ego_SE3_lidar ∘
-  lidar_SE3_cam``. NAVSIM's own visualisation projects the merged cloud with ``sensor2lidar``
-  alone, which agrees with this when ``lidar2ego`` is the identity (check it on your data).
-  ``cam_intrinsic`` is the 3x3 K; ``distortion`` is not applied (the pinhole model, as NAVSIM's
-  own projection does). Images are taken to be 1920x1080 (``image_size_px``); an image of
-  another size is a frame error.
+- LiDAR: ``MergedPointCloud`` is the merged cloud of the five LiDARs, already in the ego frame
+  (the NAVSIM maintainers, navsim issue #71), so the sweep's ``ego_SE3_lidar`` is the identity.
+  Fields x, y, z, intensity, ring, lidar_info (NAVSIM's dataclass comment calls the sixth
+  ``lidar_id``; read with pypcd4); ``load()`` returns x, y, z first, then the other fields present.
+  Image and .pcd file names are nuPlan's sensor tokens, not frame tokens.
+- Cameras: ``sensor2lidar_rotation`` (3x3) / ``sensor2lidar_translation`` are, despite the name,
+  nuPlan's camera -> **ego** extrinsic copied unchanged: OpenScene's writer fills them from nuPlan's
+  camera table (OpenDriveLab/OpenScene DriveEngine/process_data/helpers/nuplan_cameras_utils.py:33-35
+  and 90-91), whose translation/rotation are "relative to the ego vehicle coordinate frame"
+  (motional/nuplan-devkit docs/nuplan_schema.md, table ``camera``). NAVSIM loads them as they are
+  (autonomousvision/navsim navsim/common/dataclasses.py:82-85) and projects the ego-frame merged
+  cloud with them alone, ``p_cam = R^-1 (p - t)`` (navsim/visualization/camera.py:288-299). So
+  ``ego_SE3_cam = sensor2lidar`` here too. Camera frame: OpenCV (x right, y down, z forward).
+- ``lidar2ego_*`` (nuPlan's lidar table, create_openscene_metadata.py:142-148) is *not* applied:
+  no official consumer reads it with the merged cloud. It is only checked: a log whose
+  ``lidar2ego`` is not the identity gets one warning (naming the log and the values), and the
+  adapter lists it in ``lidar2ego_notes``.
+- Intrinsics and lens distortion: ``cam_intrinsic`` is the 3x3 K; ``distortion`` is nuPlan's
+  (k1, k2, p1, p2, k3), radial-tangential as OpenCV's (nuplan_cameras_utils.py:36, 92-93;
+  nuplan_schema.md: "Caltech model (k1, k2, p1, p2, k3)"). nuPlan images are stored raw,
+  distorted, so the camera model applies it (``PinholeCamera.distortion``): LiDAR points are
+  projected through it and box centers are undistorted before they are lifted. (NAVSIM's own
+  visualisation ignores it; near the image corners that is ~300 px.) A frame without
+  ``distortion`` (or with all zeros) is a pinhole camera. Images are taken to be 1920x1080
+  (``image_size_px``); an image of another size is a frame error.
 - Poses: NAVSIM has **one** pose per frame (``ego2global_rotation`` w, x, y, z and
   ``ego2global_translation``, ego -> global); all cameras and the LiDAR share it, and their
   timestamps are the frame's ``timestamp`` (microseconds).
@@ -46,6 +58,10 @@ Selection: ``logs`` (log names, i.e. pickle stems; only those pickles are read),
 ``scenes`` (entries matched against log names, scene names, scene tokens and frame tokens;
 entries are OR-ed; ``te-label run --log/--tokens`` arrive here). The three selections AND.
 Frames are ordered by log, then time.
+
+Large splits: the adapter keeps an index of keys only, cached as JSON per pickle, and reads a
+frame's dict when it is labelled (``te_label.io.datasets.navsim_index``); a warm index lets
+``tokens`` read only the pickles that hold them.
 """
 
 from __future__ import annotations
@@ -66,6 +82,7 @@ from te_label.foundation.errors import ConfigError, DatasetError, FrameError
 from te_label.foundation.geometry import SE3, GeometryError, PinholeCamera, quat_wxyz_to_rotation
 from te_label.foundation.records import CameraView, Frame, FrameKey, LidarSweep
 from te_label.io.datasets.lidar_io import check_points
+from te_label.io.datasets.navsim_index import LogFrames, default_cache_dir, index_log
 
 NAVSIM_CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 DEFAULT_CAMERAS = ("CAM_F0",)
@@ -192,17 +209,15 @@ def load_merged_pcd(path: Path, frame_token: str) -> np.ndarray:
 
 @dataclass(frozen=True)
 class _FrameInfo:
-    """What the adapter keeps of a frame dict (the rest, e.g. ``anns``, is dropped at once)."""
+    """A frame of the index: its key and where its dict is (the dict itself is read when it is labelled)."""
 
     key: FrameKey
     pickle_path: Path
-    raw: Mapping[str, Any]  # token, lidar_path, lidar2ego_*, ego2global_*, cams (selected), traffic_lights, ...
+    position: int  # in the pickle's list
 
 
 _KEPT_FIELDS = (
     "lidar_path",
-    "lidar2ego_translation",
-    "lidar2ego_rotation",
     "ego2global_translation",
     "ego2global_rotation",
     "traffic_lights",
@@ -237,6 +252,34 @@ def _int_like(value: Any) -> bool:
     return isinstance(value, str) and value.strip().lstrip("-").isdigit()
 
 
+def _is_identity(t: Any, q: Any) -> bool:
+    try:
+        tt = np.asarray(t, dtype=np.float64).reshape(-1)
+        r = _as_rotation(q, "lidar2ego")
+    except (GeometryError, TypeError, ValueError):
+        return False
+    return tt.shape == (3,) and bool(np.abs(tt).max() < 1e-6) and bool(np.abs(r - np.eye(3)).max() < 1e-6)
+
+
+def _fmt(value: Any) -> str:
+    try:
+        return str(np.round(np.asarray(value, dtype=np.float64).reshape(-1), 4).tolist())
+    except (TypeError, ValueError):
+        return repr(value)[:80]
+
+
+_WARNED_LIDAR2EGO: set[tuple[str, str]] = set()
+
+
+def _warn(message: str) -> None:
+    # a spawned worker builds its own adapter: the parent process has warned already
+    import multiprocessing
+    import sys
+
+    if multiprocessing.parent_process() is None:
+        print(f"warning: {message}", file=sys.stderr)
+
+
 class NavsimAdapter:
     name = "navsim"
 
@@ -249,6 +292,7 @@ class NavsimAdapter:
         tokens: str | Path | Sequence[str] | None = None,
         scenes: Sequence[str] | None = None,
         image_size_px: tuple[int, int] = IMAGE_SIZE_PX,
+        index_cache: str | Path | bool | None = None,
         **_: object,
     ) -> None:
         self.dataroot = Path(dataroot).expanduser().resolve()
@@ -280,14 +324,38 @@ class NavsimAdapter:
                 "the NAVSIM adapter reads MergedPointCloud .pcd files with pypcd4, which is not installed "
                 "(pip install 'te-label[pointcloud]')"
             )
+        if importlib.util.find_spec("cv2") is None:
+            raise ConfigError(
+                "the NAVSIM adapter undistorts nuPlan's camera images with OpenCV, which is not installed "
+                "(pip install 'te-label[pointcloud]')"
+            )
 
+        self.lidar2ego_notes: list[str] = []
         token_set = set(read_token_file(tokens) if isinstance(tokens, (str, Path)) else tokens) if tokens else None
         entries = tuple(scenes) if scenes else ()
         paths = self._log_paths(logs, entries)
 
-        infos: list[_FrameInfo] = []
+        # the index: only keys, read from the index cache where it is current (navsim_index)
+        cache_dir = None if index_cache is False else (default_cache_dir() if index_cache in (None, True) else Path(index_cache))
+        self.index_pickles_read = 0  # pickles unpickled to build the index (0 on a warm cache)
+        indexes = []
         for path in paths:
-            infos.extend(self._read_log(path))
+            ix = index_log(path, self.dataroot, load_frame_pickle, _is_identity, cache_dir)
+            self.index_pickles_read += not ix.from_cache
+            indexes.append(ix)
+        infos: list[_FrameInfo] = []
+        for path, ix in zip(paths, indexes):
+            for position, (token, timestamp_us, log_name, scene, scene_token) in enumerate(ix.frames):
+                key = FrameKey(
+                    dataset=self.name,
+                    log=log_name,
+                    scene=scene,
+                    scene_token=scene_token,
+                    frame_token=token,
+                    timestamp_us=timestamp_us,
+                )
+                infos.append(_FrameInfo(key, path, position))
+        self._frames = LogFrames(self.dataroot, load_frame_pickle, self._keep)
         seen: dict[str, Path] = {}
         for info in infos:
             other = seen.get(info.key.frame_token)
@@ -323,6 +391,10 @@ class NavsimAdapter:
         infos.sort(key=lambda i: (i.key.log, i.key.timestamp_us, i.key.frame_token))
         self._infos = {i.key.frame_token: i for i in infos}
         self._keys = [i.key for i in infos]
+        selected_pickles = {i.pickle_path for i in infos}
+        for path, ix in zip(paths, indexes):
+            if ix.lidar2ego is not None and path in selected_pickles:
+                self._note_lidar2ego(ix.frames[0][2] if ix.frames else path.stem, ix.lidar2ego, path)
 
     # -- index ---------------------------------------------------------------------------
 
@@ -360,34 +432,27 @@ class NavsimAdapter:
         names = sorted(available) if wanted is None else sorted(wanted)
         return [available[n] for n in names]
 
-    def _read_log(self, path: Path) -> list[_FrameInfo]:
-        frames = load_frame_pickle(path, self.dataroot)
-        out = []
-        for i, f in enumerate(frames):
-            where = f"NAVSIM pickle {path} frame {i}"
-            try:
-                token = str(f["token"])
-                timestamp_us = int(f["timestamp"])
-            except (KeyError, TypeError, ValueError) as exc:
-                raise DatasetError(f"{where}: needs a token and an integer timestamp (microseconds): {exc!r}") from None
-            log_name = str(f.get("log_name") or path.stem)
-            scene_token = str(f.get("scene_token") or log_name)
-            scene = str(f.get("scene_name") or scene_token)
-            cams = f.get("cams") or {}
-            if not isinstance(cams, Mapping):
-                raise DatasetError(f"{where} ({token}): cams is not a mapping")
-            raw = {k: f.get(k) for k in _KEPT_FIELDS}
-            raw["cams"] = {c: cams.get(c) for c in self.cameras}
-            key = FrameKey(
-                dataset=self.name,
-                log=log_name,
-                scene=scene,
-                scene_token=scene_token,
-                frame_token=token,
-                timestamp_us=timestamp_us,
-            )
-            out.append(_FrameInfo(key, path, raw))
-        return out
+    def _note_lidar2ego(self, log_name: str, lidar2ego: tuple[Any, Any], path: Path) -> None:
+        """One note (and one warning per process) per log whose lidar2ego is not the identity."""
+        t, q = lidar2ego
+        values = f"translation {_fmt(t)}, rotation (w, x, y, z) {_fmt(q)}"
+        note = (
+            f"NAVSIM log {log_name} ({path.name}): lidar2ego is not the identity ({values}); it is ignored, as "
+            "NAVSIM and OpenScene ignore it: MergedPointCloud is in the ego frame and cams[*].sensor2lidar_* "
+            "is the camera -> ego extrinsic"
+        )
+        self.lidar2ego_notes.append(note)
+        if (str(self.dataroot), log_name) not in _WARNED_LIDAR2EGO:
+            _WARNED_LIDAR2EGO.add((str(self.dataroot), log_name))
+            _warn(note)
+
+    def _keep(self, f: Mapping[str, Any]) -> dict:
+        """The fields of a frame dict the adapter uses (the rest, e.g. ``anns``, is dropped at once)."""
+        raw = {k: f.get(k) for k in _KEPT_FIELDS}
+        raw["token"] = f.get("token")
+        cams = f.get("cams") or {}
+        raw["cams"] = {c: cams.get(c) for c in self.cameras} if isinstance(cams, Mapping) else cams
+        return raw
 
     def frame_keys(self) -> list[FrameKey]:
         return list(self._keys)
@@ -407,10 +472,19 @@ class NavsimAdapter:
         info = self._infos.get(key.frame_token)
         if info is None:
             raise FrameError(key.frame_token, "not a frame of this NAVSIM selection", self.logs_dir, "load")
-        raw, token, src = info.raw, key.frame_token, info.pickle_path
+        token, src = key.frame_token, info.pickle_path
+        try:
+            raw = self._frames.frames_of(src)[info.position]
+        except DatasetError as exc:  # the pickle cannot be read any more
+            raise FrameError(token, str(exc), src, "load") from None
+        except IndexError:
+            raw = {}
+        if str(raw.get("token")) != token:
+            raise FrameError(token, "the pickle changed since it was indexed (rerun to re-index)", src, "load")
+        if not isinstance(raw.get("cams"), Mapping):
+            raise FrameError(token, "cams is not a mapping", src, "load")
         try:
             world_SE3_ego = _se3(raw["ego2global_rotation"], raw["ego2global_translation"], "ego2global")
-            ego_SE3_lidar_top = _se3(raw["lidar2ego_rotation"], raw["lidar2ego_translation"], "lidar2ego")
         except GeometryError as exc:
             raise FrameError(token, str(exc), src, "load") from None
         views = []
@@ -420,19 +494,24 @@ class NavsimAdapter:
             if not isinstance(cam, Mapping):
                 raise FrameError(token, f"no {name} in the frame's cams", src, "load")
             try:
-                lidar_SE3_cam = SE3(
+                # sensor2lidar_* is camera -> ego (see the module docstring): used as it is, as NAVSIM does
+                ego_SE3_cam = SE3(
                     np.asarray(cam.get("sensor2lidar_rotation"), dtype=np.float64),
                     np.asarray(cam.get("sensor2lidar_translation"), dtype=np.float64),
                 )
+                distortion = cam.get("distortion")
                 camera = PinholeCamera.from_K(
                     name,
                     np.asarray(cam.get("cam_intrinsic"), dtype=np.float64),
                     width_px,
                     height_px,
-                    ego_SE3_lidar_top.compose(lidar_SE3_cam),
+                    ego_SE3_cam,
+                    None if distortion is None else np.asarray(distortion, dtype=np.float64),
                 )
             except (GeometryError, TypeError, ValueError) as exc:
-                raise FrameError(token, f"{name} calibration (sensor2lidar_*, cam_intrinsic): {exc}", src, "load") from None
+                raise FrameError(
+                    token, f"{name} calibration (sensor2lidar_*, cam_intrinsic, distortion): {exc}", src, "load"
+                ) from None
             path, relpath = self._blob(cam.get("data_path"), token, f"{name} image", src)
             views.append(
                 CameraView(

@@ -9,6 +9,10 @@ plane, 2 px on the sides, far above float32 rounding), so it only ever keeps too
 the survivors then go through exactly the same double-precision transform, near test,
 projection and image test as without the cull. The selected points are therefore the same, and their pixels and depths equal
 to the last bit but for BLAS rounding differences of order 1e-15.
+
+A camera with lens distortion is culled by the same planes around the window of the ideal pinhole
+image that holds the (region of the) stored image undistorted (``PinholeCamera.undistorted_region_px``,
+a superset by construction); where that window cannot be found reliably the cull is skipped.
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ def frustum_planes_lidar(
 
     Planes, in the camera frame (q = R p + t), with the margins: near ``q_z - (min_depth_m - m)``,
     left ``fx q_x + (cx - u0 + s) q_z``, right ``(u1 - cx + s) q_z - fx q_x``, likewise top and bottom.
+    ``region_px`` is a window of the ideal pinhole image (for a distorted camera, see ``frustum_cull``).
     """
     u0, v0, u1, v1 = region_px if region_px is not None else (0.0, 0.0, float(camera.width_px), float(camera.height_px))
     fx, fy, cx, cy, s = camera.fx_px, camera.fy_px, camera.cx_px, camera.cy_px, SIDE_MARGIN_PX
@@ -75,6 +80,10 @@ def frustum_cull(
     region_px: Optional[tuple[float, float, float, float]] = None,
 ) -> np.ndarray:
     """Rows of the sweep that may project into the image (or region) in front of the camera (a superset)."""
+    if camera.distortion is not None:
+        region_px = camera.undistorted_region_px(region_px)
+        if region_px is None:  # no reliable window: keep every point (the plain path decides)
+            return np.arange(len(points_lidar))
     G, g = frustum_planes_lidar(cam_SE3_lidar, camera, min_depth_m, region_px)
     dtype = np.float32 if points_lidar.dtype == np.float32 else np.float64
     G, g = G.astype(dtype), g.astype(dtype)
