@@ -1,6 +1,7 @@
 """The real nuScenes keyframe in ../shared/data: calibration chain, projection, and a full run."""
 
 import json
+import re
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -71,7 +72,7 @@ def test_run_on_real_keyframe(nuscenes_mini, nuscenes_mini_olv2, tmp_path):
         "--no-progress",
         check=True,
     )
-    assert "TEs: 5" in proc.stdout
+    assert re.search(r"^TEs +5\b", proc.stdout, re.M)
     rows = pq.read_table(shard_files(out)[0]).to_pylist()
     assert len(rows) == 1 and rows[0]["status"] == "ok"
     tes = rows[0]["tes"]
