@@ -18,7 +18,9 @@ fusion rule:
 
 Results are checked equal (same depth source and support, depths and centers within 1e-9 m),
 then timed (one BLAS thread unless the environment says otherwise); frames/s and the ratio to
-``plain`` are printed and saved as JSON. Exit 1 when the NAVSIM-size ratio is below
+``plain`` are printed and saved as JSON. The lift with the ``robust`` fusion rule is timed on the
+same frames (``robust f/s``; ``robust cost``: its CPU time per frame over the reference rule's,
+the best of ``--repeat`` x 3 alternating runs of the two, so that a busy machine skews both alike). Exit 1 when the NAVSIM-size ratio is below
 ``--min-ratio`` (5).
 
     .venv/bin/python benchmarks/bench_lift.py [--frames 4] [--repeat 5] [--json bench_out/bench_lift.json]
@@ -27,6 +29,7 @@ then timed (one BLAS thread unless the environment says otherwise); frames/s and
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -197,6 +200,18 @@ def time_frames(fn, frames, params, prior, repeat: int) -> float:
     return best
 
 
+def cpu_cost_ratio(frames, params_a, params_b, prior, repeat: int) -> float:
+    """Best CPU seconds per frame of ``params_b`` over ``params_a``, the two run alternately."""
+    best = [float("inf"), float("inf")]
+    for _ in range(repeat):
+        for k, params in enumerate((params_a, params_b)):
+            t0 = time.process_time()
+            for frame, dets, points in frames:
+                project_lift(frame, dets, points, params, prior)
+            best[k] = min(best[k], (time.process_time() - t0) / len(frames))
+    return best[1] / best[0]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=4, help="generated frames per size")
@@ -204,7 +219,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=REPO / "bench_out" / "bench_lift.json")
     ap.add_argument("--min-ratio", type=float, default=5.0, help="fail (exit 1) when the NAVSIM-size ratio is below this")
     args = ap.parse_args(argv)
-    params, prior = FusionParams(), SizePriorDepth()
+    params, prior = FusionParams(method="reference"), SizePriorDepth()
     results = {
         "python": platform.python_version(),
         "numpy": np.__version__,
@@ -217,7 +232,9 @@ def main(argv=None) -> int:
     }
     print(
         f"{'size':<10}{'points':>8}{'boxes':>7}{'plain f/s':>11}{'nocull f/s':>12}{'project f/s':>13}{'ratio':>8}{'cull gain':>11}"
+        f"{'robust f/s':>12}{'robust cost':>13}"
     )
+    robust_params = dataclasses.replace(params, method="robust")
     for kind in SIZES:
         frames = [make_frame(kind, s) for s in range(args.frames)]
         for frame, dets, points in frames:
@@ -227,6 +244,8 @@ def main(argv=None) -> int:
         t_plain = time_frames(plain_lift, frames, params, prior, 1)  # seconds per frame: one pass is stable enough
         t_nocull = time_frames(project_lift_nocull, frames, params, prior, args.repeat)
         t_proj = time_frames(project_lift, frames, params, prior, args.repeat)
+        t_robust = time_frames(project_lift, frames, robust_params, prior, args.repeat)
+        robust_cost = cpu_cost_ratio(frames, params, robust_params, prior, 3 * args.repeat)
         n_points = int(np.mean([len(p) for _, _, p in frames]))
         n_boxes = float(np.mean([len(d) for _, d, _ in frames]))
         row = {
@@ -240,11 +259,15 @@ def main(argv=None) -> int:
             "plain_ms": 1e3 * t_plain,
             "project_ms": 1e3 * t_proj,
             "project_nocull_ms": 1e3 * t_nocull,
+            "robust_ms": 1e3 * t_robust,
+            "robust_frames_per_s": 1 / t_robust,
+            "robust_cost_vs_reference": robust_cost,
         }
         results["sizes"][kind] = row
         print(
             f"{kind:<10}{n_points:>8}{n_boxes:>7.1f}{row['plain_frames_per_s']:>11.1f}{row['project_nocull_frames_per_s']:>12.1f}"
             f"{row['project_frames_per_s']:>13.1f}{row['ratio_vs_plain']:>7.1f}x{row['cull_gain']:>10.2f}x"
+            f"{row['robust_frames_per_s']:>12.1f}{row['robust_cost_vs_reference']:>12.2f}x"
         )
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=2) + "\n")

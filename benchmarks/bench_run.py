@@ -237,8 +237,10 @@ def main() -> None:
                 "100",
                 "--workers",
                 str(workers),
+                "--fusion",
+                "reference",
             ]
-        )
+        )  # the plain loop applies the reference rule
         report[f"te_label_workers{workers}"] = {
             "seconds": round(wall, 3),
             "frames_per_s": round(a.frames / wall, 2),

@@ -19,7 +19,7 @@ depth:
   light_long_side_m: 0.90
   sign_long_side_m: 0.75
 fusion:
-  method: reference
+  method: robust
   tolerance_rel: 0.2
   tolerance_abs_m: 1.0
   band_m: 0.5

@@ -24,5 +24,5 @@ detect:
 depth:
   backend: size-prior
 fusion:
-  method: reference
+  method: robust
 frames_per_shard: 500

@@ -25,7 +25,7 @@ detect:
 depth:
   backend: size-prior    # or depth-anything / unidepth with --depth-model
 fusion:
-  method: reference
+  method: robust
   tolerance_rel: 0.2
   tolerance_abs_m: 1.0
   band_m: 0.5

@@ -11,7 +11,7 @@ depth:
   light_long_side_m: 0.90
   sign_long_side_m: 0.75
 fusion:
-  method: reference      # LiDAR depth closest to the monocular reference, else the reference
+  method: robust         # surfaces scored by reference, size, place, count (reference: the method's 20% rule)
   tolerance_rel: 0.2     # accept LiDAR within max(tolerance_abs_m, tolerance_rel * reference)
   tolerance_abs_m: 1.0
   band_m: 0.5            # median of the points within band_m of the closest one

@@ -18,5 +18,5 @@ depth:
   light_long_side_m: 0.90
   sign_long_side_m: 0.75
 fusion:
-  method: reference      # with no LiDAR this is the reference depth
+  method: robust         # with no LiDAR this is the reference depth (with its 90% bound)
 frames_per_shard: 500

@@ -25,3 +25,13 @@ echo
 echo "The same as one job: te-label run with the detect stage (pipelines/detect.yaml, built-in model):"
 "$TL" run --pipeline pipelines/detect.yaml --dataroot "$OUT/sample/nuscenes" --out "$OUT/run-detect-stage" --no-progress
 "$TL" eval-3d "$OUT/run-detect-stage" --truth "$OUT/sample/truth.parquet" --json "$OUT/eval3d-detected.json"
+
+echo
+echo "The realistic sample (te-label sample --realism realistic: real head and sign sizes, poles, walls close"
+echo "behind, occluders, box jitter), labelled with each fusion rule (tails: share over 0.5 m and 2 m):"
+"$TL" sample "$OUT/sample-realistic" --frames "$FRAMES" --seed 0 --realism realistic
+"$TL" run --pipeline pipelines/nuscenes.yaml \
+  --dataroot "$OUT/sample-realistic/nuscenes" --openlanev2 "$OUT/sample-realistic/openlanev2" --out "$OUT/run-realistic" --no-progress
+"$TL" eval-3d "$OUT/run-realistic" --truth "$OUT/sample-realistic/truth.parquet" --fusion robust,reference,lidar-median \
+  --json "$OUT/eval3d-realistic.json"
+"$TL" eval-3d "$OUT/run-realistic" --truth "$OUT/sample-realistic/truth.parquet"

@@ -89,3 +89,13 @@ def shard_tables(out: Path) -> dict:
     from te_label.io.shards.reader import shard_files
 
     return {f.name: pq.read_table(f) for f in shard_files(out)}
+
+
+@pytest.fixture(scope="session")
+def sample_realistic(tmp_path_factory) -> Path:
+    """The realistic sample (``--realism realistic``), 20 frames, seed 0 (read-only)."""
+    from te_label.sample import generate_sample
+
+    out = tmp_path_factory.mktemp("sample_realistic")
+    generate_sample(out, frames=20, seed=0, realism="realistic")
+    return out

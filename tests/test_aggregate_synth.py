@@ -13,6 +13,7 @@ from te_label.consumers.evaluation.aggregate import evaluate_aggregate
 from te_label.foundation.errors import OutputError
 from te_label.io.shards.reader import read_shard_metadata
 from te_label.runs.aggregate import AGGREGATE_SCHEMA, aggregate_run
+from te_label.runs.aggregate.records import AGGREGATE_SCHEMA_VERSION
 
 
 def _quiet(_msg):
@@ -148,7 +149,7 @@ def test_output_files_mirror_the_frames_shards(synth):
         )
         meta, src = read_shard_metadata(out), read_shard_metadata(shard)
         assert meta["config_hash"] == src["config_hash"] and meta["shard_id"] == src["shard_id"]
-        assert meta["schema_version"] == "1" and meta["aggregate_hash"] == summary["aggregate_hash"]
+        assert meta["schema_version"] == AGGREGATE_SCHEMA_VERSION and meta["aggregate_hash"] == summary["aggregate_hash"]
         assert json.loads(meta["aggregate"])["gate_chi2"] > 0
     assert json.loads((log.run_dir / "aggregate.json").read_text())["tracks"] == summary["tracks"]
     # the main scene straddles the three files and keeps its track ids across them

@@ -48,7 +48,7 @@ def test_shipped_pipeline_loads():
 
 def test_all_none_section_from_the_command_line_keeps_defaults():
     cfg = load_config(None, {"out": "/x", "dataroot": "/d", "openlanev2": "/o", "depth": {"backend": None}, "fusion": {}})
-    assert cfg.depth.backend == "size-prior" and cfg.fusion.method == "reference"
+    assert cfg.depth.backend == "size-prior" and cfg.fusion.method == "robust"
 
 
 def test_hash_ignores_how_a_model_runs_but_not_what_it_is():

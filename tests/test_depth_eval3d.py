@@ -10,7 +10,7 @@ from te_label.consumers.evaluation.lift3d import RANGE_BINS_M, range_bin_name
 from te_label.pipeline import load_config
 from te_label.runs.job import run_job
 
-METHODS = ("reference", "lidar-cluster", "lidar-median", "mono")
+METHODS = ("robust", "reference", "lidar-cluster", "lidar-median", "mono")
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +69,10 @@ def test_eval3d_reports_each_fusion_method(size_prior_run, sample6, tmp_path):
     )
     # LiDAR picks the element's depth far better than the size prior alone
     assert runs["reference"]["report"]["overall"]["median_error_m"] < 0.5 * runs["mono"]["report"]["overall"]["median_error_m"]
-    assert (size_prior_run / "fusion" / "mono" / "shards").is_dir() and not (size_prior_run / "fusion" / "reference").exists()
+    # the default rule (the run's own) states a 90% bound for every element; the others none
+    assert runs["robust"]["report"]["overall"]["with_bound"] == runs["robust"]["report"]["matched"]
+    assert "within_bound_90" not in runs["reference"]["report"]["overall"]
+    assert (size_prior_run / "fusion" / "mono" / "shards").is_dir() and not (size_prior_run / "fusion" / "robust").exists()
     png = plot.read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     # a second comparison reuses the re-lifted runs (resumable), and several run folders compare directly
@@ -84,7 +87,7 @@ def test_eval3d_reports_each_fusion_method(size_prior_run, sample6, tmp_path):
         check=True,
     )
     two = json.loads((tmp_path / "two.json").read_text())
-    assert list(two["runs"]) == ["reference", "lidar-cluster"] and "lidar-cluster" in again.stdout
+    assert list(two["runs"]) == ["robust", "lidar-cluster"] and "lidar-cluster" in again.stdout
     assert two["runs"]["lidar-cluster"]["report"] == runs["lidar-cluster"]["report"]
 
 

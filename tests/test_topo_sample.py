@@ -13,6 +13,7 @@ import pytest
 from conftest import REPO, run_cli
 
 from te_label.foundation.records.arrow import schema_of
+from te_label.io.shards.schema import SCHEMA_VERSION
 from te_label.runs.schemas import component_schema_json
 from te_label.stages.topo.records import topology_record_type
 
@@ -297,7 +298,7 @@ def test_checked_in_topology_schema_matches_the_records():
 def test_schema_command_writes_every_table(tmp_path):
     proc = run_cli("schema", tmp_path, check=True)
     names = sorted(p.name for p in tmp_path.iterdir())
-    assert "frames.v1.json" in names and "topology.v1.json" in names and "topology.v1.json" in proc.stdout
+    assert f"frames.v{SCHEMA_VERSION}.json" in names and "topology.v1.json" in names and "topology.v1.json" in proc.stdout
     assert json.loads((tmp_path / "topology.v1.json").read_text()) == json.loads(
         (REPO / "schemas" / "topology.v1.json").read_text()
     )

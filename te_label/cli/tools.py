@@ -19,6 +19,12 @@ def sample_cmd(
     seed: int = typer.Option(0, "--seed", help="Random seed (the sample is deterministic for a seed)."),
     frames_per_scene: int = typer.Option(10, "--frames-per-scene", help="Keyframes per scene."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a sample already in OUT_DIR."),
+    realism: str = typer.Option(
+        "easy",
+        "--realism",
+        help="easy (every element at the size prior's size) or realistic "
+        "(real head/sign sizes, backplates, poles, walls close behind, occluders, box jitter).",
+    ),
 ) -> None:
     """Generate the built-in sample: a nuScenes-layout dataset with OpenLane-V2 boxes and exact truth."""
 
@@ -28,7 +34,9 @@ def sample_cmd(
 
         if frames < 1 or frames_per_scene < 1:
             raise ConfigError("--frames and --frames-per-scene must be >= 1")
-        s = generate_sample(out_dir, frames=frames, seed=seed, frames_per_scene=frames_per_scene, overwrite=overwrite)
+        s = generate_sample(
+            out_dir, frames=frames, seed=seed, frames_per_scene=frames_per_scene, overwrite=overwrite, realism=realism
+        )
         typer.echo(f"wrote {s.frames} frame(s) in {s.scenes} scene(s), {s.tes} TE(s) to {out_dir}")
         return 0
 

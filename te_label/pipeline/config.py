@@ -100,7 +100,7 @@ class DetectConfig:
 
 @dataclass(frozen=True)
 class FusionConfig:
-    method: str = "reference"
+    method: str = "robust"
     tolerance_rel: float = 0.2
     tolerance_abs_m: float = 1.0
     band_m: float = 0.5

@@ -13,6 +13,15 @@ LiDAR support: ``num_lidar_hits`` counts the sweep's returns on the TE's housing
 the box (through lidar -> ego(t_lidar) -> world -> ego(t_cam) -> camera, keeping points more
 than 1 m in front of the camera) with a camera depth beyond the TE's by more than
 ``BACKGROUND_MARGIN_M``.
+
+What makes the case hard (both settings; see ``te_label.sample.realism`` for the realistic one):
+``size_ratio_to_prior`` (the long side of the visible face over the size-prior default of its kind),
+``occluded_fraction`` (of a 9 x 9 grid on the visible face, the share whose camera ray meets another
+group first), ``num_points_in_box`` / ``num_other_points_in_box`` (returns projecting into the box;
+those not on the element's own face), ``num_foreground_points`` / ``num_background_points``
+(returns of other surfaces more than ``BACKGROUND_MARGIN_M`` in front of / behind the element).
+The realistic setting also jitters the box edges (``realism.box_offsets_px``) instead of the
+easy 0-1.5 px margin.
 """
 
 from __future__ import annotations
@@ -46,6 +55,14 @@ class TETruth:
     center_lidar_m: Vec3  # LiDAR frame at the LiDAR timestamp
     num_lidar_hits: int
     has_background_points: bool
+    element_type: str = ""
+    mount: str = ""
+    size_ratio_to_prior: float = 1.0
+    occluded_fraction: float = 0.0
+    num_points_in_box: int = 0
+    num_other_points_in_box: int = 0
+    num_foreground_points: int = 0
+    num_background_points: int = 0
 
     @property
     def depth_m(self) -> float:
@@ -69,13 +86,22 @@ def annotate_frame(
     ego_SE3_lidar: SE3,
     sweep: SimulatedSweep,
     rng: np.random.Generator,
+    realism: str = "easy",
 ) -> list[TETruth]:
     """The annotated TEs of one frame, in the scene's TE order."""
+    from te_label.foundation.records.classes import LIGHT
+    from te_label.sample.realism import REALISM_REALISTIC, box_offsets_px
+    from te_label.stages.depth.size_prior import DEFAULT_LIGHT_LONG_SIDE_M, DEFAULT_SIGN_LONG_SIDE_M
+
     world_SE3_cam = world_SE3_ego_cam.compose(camera.ego_SE3_cam)
     cam_SE3_world = world_SE3_cam.inverse()
     ego_cam_SE3_world = world_SE3_ego_cam.inverse()
     lidar_SE3_world = world_SE3_ego_lidar.compose(ego_SE3_lidar).inverse()
     margins = rng.uniform(0.0, MAX_MARGIN_PX, size=len(scene.tes))
+    if realism == REALISM_REALISTIC:
+        offsets = box_offsets_px(rng, len(scene.tes))
+    else:
+        offsets = np.repeat(margins[:, None], 4, axis=1)
     cam_pos = world_SE3_cam.translation
 
     candidates = []
@@ -86,12 +112,12 @@ def annotate_frame(
         if te.normal_world @ (cam_pos - te.face_center_world_m) <= 0:
             continue
         uv, _ = camera.project_cam(outline)
-        lo, hi = uv.min(axis=0) - margins[k], uv.max(axis=0) + margins[k]
+        lo, hi = uv.min(axis=0) - offsets[k, :2], uv.max(axis=0) + offsets[k, 2:]
         box = tuple(int(v) for v in np.floor(np.concatenate([lo, hi]) + 0.5))
         x0, y0, x1, y1 = box
         if x0 < 0 or y0 < 0 or x1 > camera.width_px - 1 or y1 > camera.height_px - 1:
             continue
-        if y1 - y0 < MIN_BOX_HEIGHT_PX:
+        if y1 - y0 < MIN_BOX_HEIGHT_PX or x1 - x0 < 2:
             continue
         candidates.append((k, box))
     if not candidates:
@@ -120,7 +146,10 @@ def annotate_frame(
         c_cam = cam_SE3_world.transform_points(c_world)
         x0, y0, x1, y1 = box
         inside = (uv_pts[:, 0] >= x0) & (uv_pts[:, 0] <= x1) & (uv_pts[:, 1] >= y0) & (uv_pts[:, 1] <= y1)
-        background = inside & (z_pts > c_cam[2] + BACKGROUND_MARGIN_M) & (pid_pts != te.prim_id)
+        other = inside & (pid_pts != te.prim_id)
+        background = other & (z_pts > c_cam[2] + BACKGROUND_MARGIN_M)
+        foreground = other & (z_pts < c_cam[2] - BACKGROUND_MARGIN_M)
+        prior = DEFAULT_LIGHT_LONG_SIDE_M if te.kind == LIGHT else DEFAULT_SIGN_LONG_SIDE_M
         out.append(
             TETruth(
                 te_index=k,
@@ -133,6 +162,30 @@ def annotate_frame(
                 center_lidar_m=_vec(lidar_SE3_world.transform_points(c_world)),
                 num_lidar_hits=int(np.count_nonzero(sweep.prim_ids == te.prim_id)),
                 has_background_points=bool(background.any()),
+                element_type=te.element_type or ("housing" if te.kind == LIGHT else "sign"),
+                mount=te.mount,
+                size_ratio_to_prior=float(te.outline_long_side_m / prior),
+                occluded_fraction=_occluded_fraction(caster, te, cam_pos),
+                num_points_in_box=int(inside.sum()),
+                num_other_points_in_box=int(other.sum()),
+                num_foreground_points=int(foreground.sum()),
+                num_background_points=int(background.sum()),
             )
         )
     return out
+
+
+def _occluded_fraction(caster: RayCaster, te, cam_pos: np.ndarray, n: int = 9) -> float:
+    """Share of an n x n grid over the visible face whose ray from the camera meets another group first."""
+    a = (np.arange(n) + 0.5) / n - 0.5
+    uu, vv = np.meshgrid(a, a)
+    uu, vv = uu.ravel(), vv.ravel()
+    if te.kind != "traffic_light":
+        keep = uu**2 + vv**2 <= 0.25
+        uu, vv = uu[keep], vv[keep]
+    w, h = te.width_m + 2 * te.outline_pad_m, te.height_m + 2 * te.outline_pad_m
+    pts = te.face_center_world_m + uu[:, None] * w * te.right_world + vv[:, None] * h * te.up_world
+    vec = pts - cam_pos
+    dist = np.linalg.norm(vec, axis=1)
+    _, hit = caster.cast(cam_pos, vec / dist[:, None], dist - 0.05, exclude_group=np.full(len(pts), te.group), with_ground=True)
+    return float(np.mean(hit != NO_HIT))

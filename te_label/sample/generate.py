@@ -36,6 +36,7 @@ from te_label.sample.annotate import TETruth, annotate_frame
 from te_label.sample.lanes import build_lanes, find_intersection, frame_annotation
 from te_label.sample.lidar import simulate_sweep
 from te_label.sample.raycast import RayCaster
+from te_label.sample.realism import REALISM_EASY, REALISMS
 from te_label.sample.render import JPEG_QUALITY, render_frame
 from te_label.sample.sensors import (
     CAM_FRONT_K,
@@ -141,7 +142,13 @@ def _scene_te_classes(n_scenes: int, rng: np.random.Generator) -> list[list[int]
 
 
 def generate_sample(
-    out_dir: Path, frames: int = 20, seed: int = 0, frames_per_scene: int = 10, *, overwrite: bool = False
+    out_dir: Path,
+    frames: int = 20,
+    seed: int = 0,
+    frames_per_scene: int = 10,
+    *,
+    overwrite: bool = False,
+    realism: str = REALISM_EASY,
 ) -> SampleSummary:
     """Generate the synthetic sample under ``out_dir`` (see the module docstring).
 
@@ -150,8 +157,13 @@ def generate_sample(
     about 10 % of the frames (at least one, never a scene's first) get no OpenLane-V2 file.
     Raises ``SampleExistsError`` (a FileExistsError) when ``out_dir`` already holds sample outputs
     and ``overwrite`` is False (with ``overwrite`` only those outputs are removed first), and
-    ``SampleOptionError`` (a ValueError) for invalid arguments.
+    ``SampleOptionError`` (a ValueError) for invalid arguments. ``realism``: ``easy`` (every element
+    at the size prior's size, boxes 0-1.5 px loose) or ``realistic`` (``te_label.sample.realism``:
+    real head and sign sizes, backplates, poles through boxes, walls close behind, partial
+    occluders, box jitter, stopped and fast ego).
     """
+    if realism not in REALISMS:
+        raise SampleOptionError(f"realism must be one of {list(REALISMS)}, got {realism!r}")
     if isinstance(frames, bool) or int(frames) != frames or frames < 1:
         raise SampleOptionError(f"frames must be a positive integer, got {frames!r}")
     if isinstance(frames_per_scene, bool) or int(frames_per_scene) != frames_per_scene or frames_per_scene < 1:
@@ -186,7 +198,7 @@ def generate_sample(
         t_cam = [t - int(rng_s.integers(20_000, 45_001)) for t in t_lidar]
         wanted = carry + classes_per_scene[s]
         scene, unplaced = build_scene(
-            s, rng_s, start_us, t_cam, wanted, empty_frame is not None and empty_frame[0] == s, element_base
+            s, rng_s, start_us, t_cam, wanted, empty_frame is not None and empty_frame[0] == s, element_base, realism=realism
         )
         # lanes and topology: their own stream, laid around the finished layout (which they never change)
         rng_lanes = _rng(seed, _RNG_LANES, s)
@@ -227,7 +239,7 @@ def generate_sample(
         )
         for i in range(n_frames):
             frames_out.append(
-                _make_frame(seed, scene, caster, camera, s, i, sample_tokens[i], t_lidar[i], t_cam[i], logfile, nus_root)
+                _make_frame(seed, scene, caster, camera, s, i, sample_tokens[i], t_lidar[i], t_cam[i], logfile, nus_root, realism)
             )
 
     first = np.cumsum([0] + sizes[:-1])
@@ -280,6 +292,7 @@ def _make_frame(
     t_cam_us: int,
     logfile: str,
     nus_root: Path,
+    realism: str = REALISM_EASY,
 ) -> FrameOut:
     world_SE3_ego_lidar = scene.world_SE3_ego(t_lidar_us)
     world_SE3_ego_cam = scene.world_SE3_ego(t_cam_us)
@@ -297,7 +310,15 @@ def _make_frame(
     (nus_root / lidar_filename).write_bytes(sweep.to_bytes())
 
     truths: list[TETruth] = annotate_frame(
-        scene, caster, camera, world_SE3_ego_cam, world_SE3_ego_lidar, EGO_SE3_LIDAR_TOP, sweep, _rng(seed, _RNG_BOXES, s, i)
+        scene,
+        caster,
+        camera,
+        world_SE3_ego_cam,
+        world_SE3_ego_lidar,
+        EGO_SE3_LIDAR_TOP,
+        sweep,
+        _rng(seed, _RNG_BOXES, s, i),
+        realism=realism,
     )
     return FrameOut(
         scene_index=s,

@@ -41,6 +41,7 @@ HOUSING_RGB = np.array([24.0, 24.0, 26.0])
 LAMP_ON_RGB = ((255, 40, 28), (255, 196, 0), (30, 240, 120))  # red, yellow, green
 LAMP_OFF_RGB = (52, 53, 50)
 LIT_LAMP = {1: 0, 2: 2, 3: 1}  # class id -> lit lamp index (0 top/red, 1 middle/yellow, 2 bottom/green)
+LIT_COLOR_INDEX = {1: 0, 2: 2, 3: 1}  # class id -> index into LAMP_ON_RGB
 _SUN_ROAD = np.array([0.35, 0.45, 0.82]) / np.linalg.norm([0.35, 0.45, 0.82])
 
 
@@ -206,28 +207,40 @@ class _Canvas:
     def lamps(self, prim: Primitive) -> None:
         te = self.scene.tes[prim.te_index]
         c = te.face_center_world_m + te.normal_world * 0.004
-        corners = self.to_cam(te.outline_world_m())
+        corners = self.to_cam(te.outline_world_m(with_backplate=False))
         if np.any(corners[:, 2] < Z_NEAR_M):
             return
         uv, _ = self.camera.project_cam(corners)
         face_w = (uv[:, 0].max() - uv[:, 0].min()) * SS
         face_h = (uv[:, 1].max() - uv[:, 1].min()) * SS
-        r_m = LAMP_RADIUS_FRAC * te.width_m
+        horizontal = te.lamp_axis == "right"
+        r_m = LAMP_RADIUS_FRAC * (te.height_m if horizontal else te.width_m)
         lit = LIT_LAMP.get(te.class_id, -1)
-        for idx, off in enumerate(LAMP_OFFSETS_FRAC):
-            lc = c + te.up_world * off * te.height_m
+        n = te.lamp_count
+        if n == 2 and lit == 2:  # a pedestrian head: red on top, green below
+            lit = 1
+        offsets = LAMP_OFFSETS_FRAC if n == 3 else tuple(0.45 * (1.0 - 2.0 * (k + 0.5) / n) for k in range(n))
+        along_axis, along_m = (-te.right_world, te.width_m) if horizontal else (te.up_world, te.height_m)
+        for idx, off in enumerate(offsets):
+            lc = c + along_axis * off * along_m
             pts = self.to_cam(np.array([lc, lc + te.right_world * r_m, lc + te.up_world * r_m]))
             p2, _ = self.camera.project_cam(pts)
             p2 = p2 * SS + (SS - 1) / 2
             rx = max(float(np.linalg.norm(p2[1] - p2[0])), 1.6 * SS)
             ry = max(float(np.linalg.norm(p2[2] - p2[0])), 1.6 * SS)
-            rx = min(rx, 0.47 * face_w)
-            ry = min(ry, 0.16 * face_h)
+            if horizontal:
+                rx, ry = min(rx, 0.48 / n * face_w), min(ry, 0.47 * face_h)
+            else:
+                rx, ry = min(rx, 0.47 * face_w), min(ry, (0.16 if n == 3 else 0.48 / n) * face_h)
             u0, v0 = p2[0]
             if idx == lit:
-                on = np.array(LAMP_ON_RGB[idx], dtype=np.float64)
+                on = np.array(LAMP_ON_RGB[LIT_COLOR_INDEX.get(te.class_id, idx)], dtype=np.float64)
                 halo = tuple(int(v) for v in 0.55 * on + 0.45 * HOUSING_RGB)
-                hx, hy = min(rx * 1.3, 0.5 * face_w), min(ry * 1.3, 0.17 * face_h)
+                hx, hy = (
+                    (min(rx * 1.3, 0.5 / n * face_w), min(ry * 1.3, 0.5 * face_h))
+                    if horizontal
+                    else (min(rx * 1.3, 0.5 * face_w), min(ry * 1.3, (0.17 if n == 3 else 0.5 / n) * face_h))
+                )
                 self.draw.ellipse([u0 - hx, v0 - hy, u0 + hx, v0 + hy], fill=halo)
                 self.draw.ellipse([u0 - rx, v0 - ry, u0 + rx, v0 + ry], fill=tuple(int(v) for v in on))
             else:

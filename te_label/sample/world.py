@@ -66,6 +66,8 @@ INTENSITY = {
     "trunk": 14.0,
     "canopy": 9.0,
     "van": 55.0,
+    "wall": 40.0,
+    "backplate": 10.0,
 }
 
 
@@ -122,18 +124,30 @@ class TrafficElementSpec:
     up_world: np.ndarray
     width_m: float
     height_m: float
-    mount: str  # "post" | "arm" | "sign"
+    mount: str  # "post" | "arm" | "sign" (realistic sample: also "side")
     reference_frame: int  # frame of the scene it was placed for (visible there)
+    # the realistic sample (``realism="realistic"``); the defaults are the easy sample's elements
+    element_type: str = ""  # e.g. "vertical-3-300", "sign-900" (see LIGHT_TYPES, SIGN_SIZES_M)
+    lamp_count: int = 3
+    lamp_axis: str = "up"  # "up": lamps stacked vertically, "right": a horizontal housing
+    outline_pad_m: float = 0.0  # backplate border around the housing face (part of the visible element)
 
     @property
     def kind(self) -> str:
         return te_class(self.class_id).kind
 
-    def outline_world_m(self, n_disc: int = 64) -> np.ndarray:
-        """The face outline: 4 housing-face corners, or ``n_disc`` points on the disc perimeter."""
+    @property
+    def outline_long_side_m(self) -> float:
+        """The long side of the visible face (backplate included): what a size prior should know."""
+        return max(self.width_m, self.height_m) + 2.0 * self.outline_pad_m
+
+    def outline_world_m(self, n_disc: int = 64, with_backplate: bool = True) -> np.ndarray:
+        """The visible outline: 4 housing-face corners (grown by the backplate border unless
+        ``with_backplate`` is False), or ``n_disc`` points on the disc perimeter."""
         c, r, u = self.face_center_world_m, self.right_world, self.up_world
         if self.kind == LIGHT:
-            hw, hh = 0.5 * self.width_m, 0.5 * self.height_m
+            pad = self.outline_pad_m if with_backplate else 0.0
+            hw, hh = 0.5 * self.width_m + pad, 0.5 * self.height_m + pad
             s = np.array([[-1, 1], [1, 1], [1, -1], [-1, -1]], dtype=np.float64)
             return c + s[:, :1] * hw * r + s[:, 1:] * hh * u
         a = np.linspace(0.0, 2.0 * np.pi, n_disc, endpoint=False)[:, None]
@@ -397,17 +411,23 @@ def build_scene(
     te_classes: list[int],
     empty_last_frame: bool,
     element_id_base: int,
+    realism: str = "easy",
 ) -> tuple[SceneWorld, list[int]]:
     """Lay out one scene. Returns the world and the TE classes that could not be placed.
 
     ``cam_times_us`` are the scene's CAM_FRONT timestamps (one per frame); every TE is placed
     where it is visible from one of those cameras. With ``empty_last_frame`` all TEs stay behind
-    the last frame's camera, so that frame shows no TE.
+    the last frame's camera, so that frame shows no TE. ``realism="realistic"`` draws the elements,
+    walls, occluders and ego speed of ``te_label.sample.realism``.
     """
+    from te_label.sample import realism as _realism
+
+    realistic = _realism.check_realism(realism) == _realism.REALISM_REALISTIC
+    speed_sway = _realism.motion_speed(rng) if realistic else None
     motion = EgoMotion(
         start_us=start_us,
-        speed_mps=rng.uniform(8.0, 12.0),
-        sway_amp_m=rng.uniform(0.05, 0.25),
+        speed_mps=rng.uniform(8.0, 12.0) if speed_sway is None else speed_sway[0],
+        sway_amp_m=rng.uniform(0.05, 0.25) if speed_sway is None else speed_sway[1],
         sway_rad_s=rng.uniform(0.3, 0.8),
         sway_phase_rad=rng.uniform(0, 2 * np.pi),
         pitch_amp_rad=rng.uniform(0.001, 0.006),
@@ -428,7 +448,7 @@ def build_scene(
     te_info = []
     for class_id in te_classes:
         for _ in range(40):
-            te = _te_parts(rng, class_id, cam_x, x_cap)
+            te = _realism.te_parts(rng, class_id, cam_x, x_cap) if realistic else _te_parts(rng, class_id, cam_x, x_cap)
             if te is None:
                 break
             if b.fits(_aabb_union(te["parts"]), clearance_m=0.4) and _te_unblocked(te, te_info, b, cam_road):
@@ -459,6 +479,16 @@ def build_scene(
                 height_m=float(te["height"]),
                 mount=te["mount"],
                 reference_frame=te["reference_frame"],
+                **(
+                    {}
+                    if "element_type" not in te
+                    else dict(
+                        element_type=te["element_type"],
+                        lamp_count=te["lamp_count"],
+                        lamp_axis=te["lamp_axis"],
+                        outline_pad_m=float(te["outline_pad"]),
+                    )
+                ),
             )
         )
     te_centers_road = np.array([t[3]["face_center"] for t in te_info]).reshape(-1, 3)
@@ -508,6 +538,10 @@ def build_scene(
         )
         if b.fits(_aabb_union(parts), clearance_m=1.0):
             b.add_group("building", parts)
+
+    if realistic:  # surfaces close behind, and occluders that cover part of an element
+        _realism.add_close_walls(b, rng, te_info, te_cams_road, te_centers_road)
+        _realism.add_partial_occluders(b, rng, te_info, te_cams_road, te_centers_road)
 
     # Occluders in front of the ego's view: trees on the sidewalk, vans parked beside the lane.
     # They may cover TEs, but never the centre of a TE seen from its reference frame's camera.

@@ -49,8 +49,29 @@ TRUTH_SCHEMA = pa.schema(
         pa.field("num_lidar_hits", pa.int64(), nullable=False),
         pa.field("has_background_points", pa.bool_(), nullable=False),
         pa.field("in_openlanev2", pa.bool_(), nullable=False),
+        # what makes the case hard (``annotate`` module docstring)
+        pa.field("element_type", pa.string(), nullable=False),
+        pa.field("mount", pa.string(), nullable=False),
+        pa.field("size_ratio_to_prior", pa.float64(), nullable=False),
+        pa.field("occluded_fraction", pa.float64(), nullable=False),
+        pa.field("num_points_in_box", pa.int64(), nullable=False),
+        pa.field("num_other_points_in_box", pa.int64(), nullable=False),
+        pa.field("num_foreground_points", pa.int64(), nullable=False),
+        pa.field("num_background_points", pa.int64(), nullable=False),
     ],
     metadata={"te_label.sample": "synthetic ground truth: one row per annotated TE per frame"},
+)
+
+
+_HARDNESS = (
+    "element_type",
+    "mount",
+    "size_ratio_to_prior",
+    "occluded_fraction",
+    "num_points_in_box",
+    "num_other_points_in_box",
+    "num_foreground_points",
+    "num_background_points",
 )
 
 
@@ -293,6 +314,8 @@ def truth_table(scenes: Sequence[SceneOut], frames: Sequence[FrameOut]) -> pa.Ta
             cols["num_lidar_hits"].append(t.num_lidar_hits)
             cols["has_background_points"].append(t.has_background_points)
             cols["in_openlanev2"].append(fr.in_openlanev2)
+            for name in _HARDNESS:
+                cols[name].append(getattr(t, name))
     arrays = [pa.array(cols[f.name], type=f.type) for f in TRUTH_SCHEMA]
     return pa.Table.from_arrays(arrays, schema=TRUTH_SCHEMA)
 

@@ -6,6 +6,10 @@ joined on (frame_token, te_id), or by 2D box where the ids are a detector's, as 
 does (``te_label.consumers.evaluation.lift3d.assign_truth``). Range is the truth center's distance from the ego origin, binned like
 ``te-label eval-3d`` (0-15, 15-30, 30-60, 60+ m).
 
+Every group reports the median, the p90 and the share over 0.5 m and over 2 m, single-frame and
+aggregated; ``by_track`` does the same over tracks (a track's error: the median aggregated error of
+its matched observations), so that one whole track placed metres off is visible.
+
 Identity agreement: per scene, tracks and elements are matched one to one (Hungarian on the number
 of observations they share); an observation agrees when its track is matched to its element. A
 split track or a merge of two elements therefore costs the observations of the smaller part.
@@ -20,7 +24,7 @@ from typing import Optional
 import numpy as np
 import pyarrow.parquet as pq
 
-from te_label.consumers.evaluation.lift3d import assign_truth, read_truth
+from te_label.consumers.evaluation.lift3d import _truth_support, assign_truth, read_truth
 from te_label.foundation.errors import OutputError
 from te_label.io.shards.reader import run_folder_shards
 from te_label.runs.aggregate.records import AGGREGATE_DIR
@@ -33,22 +37,55 @@ def _bin_name(lo: float, hi: float) -> str:
 
 
 def _stats(single: list[float], agg: list[float]) -> dict:
+    from te_label.consumers.evaluation.lift3d import tail_shares
+
     if not single:
         return {"n": 0, "single_median_m": None, "aggregated_median_m": None, "single_p90_m": None, "aggregated_p90_m": None}
-    return {
+    out = {
         "n": len(single),
         "single_median_m": float(np.median(single)),
         "aggregated_median_m": float(np.median(agg)),
         "single_p90_m": float(np.percentile(single, 90)),
         "aggregated_p90_m": float(np.percentile(agg, 90)),
     }
+    out.update({f"single_{k}": v for k, v in tail_shares(single).items()})
+    out.update({f"aggregated_{k}": v for k, v in tail_shares(agg).items()})
+    return out
+
+
+def _track_stats(errors: dict[tuple, list[float]], flagged: set[tuple]) -> dict:
+    from te_label.consumers.evaluation.lift3d import tail_shares
+
+    per_track = np.array([float(np.median(v)) for v in errors.values()])
+    if per_track.size == 0:
+        return {"n": 0}
+    ok = np.array([k not in flagged for k in errors])
+    out = {
+        "n": int(per_track.size),
+        "median_m": float(np.median(per_track)),
+        "p90_m": float(np.percentile(per_track, 90)),
+        **tail_shares(per_track),
+        "flagged": int((~ok).sum()),
+    }
+    if ok.any() and (~ok).any():
+        out["unflagged"] = {
+            "n": int(ok.sum()),
+            "median_m": float(np.median(per_track[ok])),
+            "p90_m": float(np.percentile(per_track[ok], 90)),
+            **tail_shares(per_track[ok]),
+        }
+    return out
 
 
 def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
     """Errors by range bin and method, and identity agreement (when the truth has ``element_id``)."""
 
     run_dir = Path(run_dir)
-    rows = read_truth(truth_path, ("frame_token", "te_id", "center_ego_m"), ("element_id",))
+    rows = read_truth(
+        truth_path,
+        ("frame_token", "te_id", "center_ego_m"),
+        ("element_id", "num_lidar_hits", "num_points_in_box", "num_other_points_in_box"),
+    )
     files = sorted((run_dir / AGGREGATE_DIR).glob("*.parquet"))
     if not files:
         raise OutputError(f"no aggregate tables in {run_dir / AGGREGATE_DIR} (run te-label aggregate first)")
@@ -56,6 +93,10 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
     bins: dict[str, tuple[list, list]] = {_bin_name(lo, hi): ([], []) for lo, hi in RANGE_BINS_M}
     methods: dict[str, tuple[list, list]] = defaultdict(lambda: ([], []))
     contingency: dict[str, dict[tuple, int]] = defaultdict(lambda: defaultdict(int))
+    track_errors: dict[tuple, list[float]] = defaultdict(list)
+    flagged: set[tuple] = set()
+    lidar_supported: tuple[list, list] = ([], [])
+    within: dict[str, list[bool]] = {_bin_name(lo, hi): [] for lo, hi in RANGE_BINS_M}
     n_obs = unmatched = 0
     for f in files:
         for row in pq.read_table(f, columns=["frame_token", "scene_token", "tes"]).to_pylist():
@@ -73,8 +114,18 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
                     if lo <= r < hi:
                         bins[_bin_name(lo, hi)][0].append(e_single)
                         bins[_bin_name(lo, hi)][1].append(e_agg)
+                        if te.get("error_bound_90_m") is not None:
+                            within[_bin_name(lo, hi)].append(e_agg <= te["error_bound_90_m"])
                 methods[te["method"]][0].append(e_single)
                 methods[te["method"]][1].append(e_agg)
+                if (_truth_support(t) or 0) > 0:
+                    lidar_supported[0].append(e_single)
+                    lidar_supported[1].append(e_agg)
+                if te["track_id"] is not None:
+                    key = (row["scene_token"], te["track_id"])
+                    track_errors[key].append(e_agg)
+                    if te.get("quality") == "inconsistent":
+                        flagged.add(key)
                 if "element_id" in t and te["track_id"] is not None:
                     contingency[row["scene_token"]][(te["track_id"], t["element_id"])] += 1
     all_single = [e for s, _ in bins.values() for e in s]
@@ -85,7 +136,12 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
         "overall": _stats(all_single, all_agg),
         "by_range": {k: _stats(*v) for k, v in bins.items()},
         "by_method": {k: _stats(*v) for k, v in sorted(methods.items())},
+        "by_track": _track_stats(track_errors, flagged),
     }
+    if lidar_supported[0]:
+        report["lidar_supported"] = _stats(*lidar_supported)
+    if any(within.values()):  # the share of aggregated errors within the stated 90% bound, per range bin
+        report["within_bound_90_by_range"] = {k: (float(np.mean(v)) if v else None) for k, v in within.items()}
     if contingency:
         report["identity"] = _identity(contingency)
     return report
@@ -114,12 +170,41 @@ def format_report(report: dict) -> str:
     def fmt(v: Optional[float]) -> str:
         return "-" if v is None else f"{v:.3f}"
 
-    lines = [f"{'group':<16}{'n':>6}{'single med':>12}{'agg med':>10}{'single p90':>12}{'agg p90':>10}"]
-    for name, s in [("all", report["overall"]), *report["by_range"].items(), *report["by_method"].items()]:
+    def pct(v: Optional[float]) -> str:
+        return "-" if v is None else f"{100 * v:.1f}%"
+
+    lines = [
+        f"{'group':<16}{'n':>6}{'single med':>12}{'agg med':>10}{'single p90':>12}{'agg p90':>10}"
+        f"{'single >0.5':>13}{'agg >0.5':>10}{'single >2':>11}{'agg >2':>8}"
+    ]
+    groups = [
+        ("all", report["overall"]),
+        *(([("lidar-supported", report["lidar_supported"])]) if "lidar_supported" in report else []),
+        *report["by_range"].items(),
+        *report["by_method"].items(),
+    ]
+    for name, s in groups:
         lines.append(
             f"{name:<16}{s['n']:>6}{fmt(s['single_median_m']):>12}{fmt(s['aggregated_median_m']):>10}"
             f"{fmt(s['single_p90_m']):>12}{fmt(s['aggregated_p90_m']):>10}"
+            f"{pct(s.get('single_share_over_0.5m')):>13}{pct(s.get('aggregated_share_over_0.5m')):>10}"
+            f"{pct(s.get('single_share_over_2m')):>11}{pct(s.get('aggregated_share_over_2m')):>8}"
         )
+    cal = report.get("within_bound_90_by_range")
+    if cal:
+        lines.append("aggregated errors within the 90% bound: " + ", ".join(f"{k} {pct(v)}" for k, v in cal.items()))
+    t = report.get("by_track", {})
+    if t.get("n"):
+        lines.append(
+            f"per track ({t['n']} tracks, {t['flagged']} flagged inconsistent): median {fmt(t['median_m'])} m, "
+            f"p90 {fmt(t['p90_m'])} m, > 0.5 m {pct(t['share_over_0.5m'])}, > 2 m {pct(t['share_over_2m'])}"
+        )
+        u = t.get("unflagged")
+        if u:
+            lines.append(
+                f"  unflagged tracks ({u['n']}): median {fmt(u['median_m'])} m, p90 {fmt(u['p90_m'])} m, "
+                f"> 0.5 m {pct(u['share_over_0.5m'])}, > 2 m {pct(u['share_over_2m'])}"
+            )
     if "identity" in report:
         i = report["identity"]
         lines.append(

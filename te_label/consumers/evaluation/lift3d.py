@@ -2,13 +2,21 @@
 
 Truth: a Parquet table with ``frame_token``, ``te_id``, ``center_ego_m`` (ego frame at camera
 time) and ``depth_m`` (camera z), e.g. the built-in sample's ``truth.parquet``; optional columns
-``has_background_points`` (the box holds points of a surface behind the element) add a group.
+``has_background_points`` (the box holds points of a surface behind the element) add a group, and
+``num_lidar_hits`` (the element's own LiDAR returns; ``num_points_in_box - num_other_points_in_box``, those
+that project into its box, where the truth has them) the group of LiDAR-supported elements.
+Elements that carry a 90% error bound (``error_bound_90_m``, the ``robust`` fusion rule) are
+checked against it: ``within_bound_90`` per group is the share of errors at or under the bound,
+about 0.9 when the bound is calibrated.
 Elements are matched by (frame_token, te_id); a prediction whose te_id the truth does not know
 (a detector's ``CAM_FRONT:3``) is matched by its 2D box instead, when the truth has boxes
 (``camera``, ``x_min_px`` ... ``y_max_px``): one-to-one within the frame and camera, in score
 order, to the unmatched truth box of highest IoU >= ``BOX_MATCH_IOU`` (any class: this measures
 the 3D error, the detector's classes are eval-detect's business). Range is the truth center's
 distance from the ego origin. Groups: depth source, class kind, range bin (0-15, 15-30, 30-60, 60+ m).
+
+Medians hide what hurts a planner (a label 5 m off is a wrong label): every group reports the
+median, the p90 and the share of elements over 0.5 m and over 2 m (``TAIL_THRESHOLDS_M``).
 
 Comparisons (``compare``): several runs (each labelled by its fusion method, from the shard
 metadata) or one run re-lifted with each method of a list (``te_label.runs.fusion.fusion_variants``). Output: a table,
@@ -31,6 +39,7 @@ from te_label.io.shards.reader import read_shard_metadata, shard_files
 
 RANGE_BINS_M = ((0.0, 15.0), (15.0, 30.0), (30.0, 60.0), (60.0, float("inf")))
 BOX_MATCH_IOU = 0.5
+TAIL_THRESHOLDS_M = (0.5, 2.0)
 _TRUTH_BOX = ("camera", "x_min_px", "y_min_px", "x_max_px", "y_max_px")
 
 
@@ -44,6 +53,8 @@ class Matched:
     rel_depth_error: float
     range_m: float
     has_background_points: Optional[bool] = None
+    truth_lidar_hits: Optional[int] = None  # the element's own returns in the sweep (truth), when known
+    error_bound_90_m: Optional[float] = None  # the element's stated 90% bound, when the shard has one
 
 
 def range_bin_name(lo: float, hi: float) -> str:
@@ -99,7 +110,11 @@ def assign_truth(shards: str | Path | Sequence[Path], truth: list[dict]) -> tupl
 
 
 def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple[list[Matched], int, int, int]:
-    truth = read_truth(truth_path, ("frame_token", "te_id", "center_ego_m", "depth_m"), ("has_background_points",))
+    truth = read_truth(
+        truth_path,
+        ("frame_token", "te_id", "center_ego_m", "depth_m"),
+        ("has_background_points", "num_lidar_hits", "num_points_in_box", "num_other_points_in_box"),
+    )
     matched: list[Matched] = []
     labelled_frames: set[str] = set()
     unmatched = unlifted = 0
@@ -121,10 +136,19 @@ def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple
                     abs(te["depth_m"] - t["depth_m"]) / t["depth_m"],
                     float(np.linalg.norm(q)),
                     t.get("has_background_points"),
+                    _truth_support(t),
+                    te.get("error_bound_90_m"),
                 )
             )
     n_truth = sum(1 for t in truth if t["frame_token"] in labelled_frames)
     return matched, n_truth, unmatched, unlifted
+
+
+def _truth_support(t: dict) -> Optional[int]:
+    """The element's own LiDAR returns that project into its box (the sample's truth), else its returns in the sweep."""
+    if t.get("num_points_in_box") is not None and t.get("num_other_points_in_box") is not None:
+        return int(t["num_points_in_box"] - t["num_other_points_in_box"])
+    return t.get("num_lidar_hits")
 
 
 def _box_iou(a: dict, t: dict) -> float:
@@ -163,7 +187,24 @@ def _stats(items: list[Matched]) -> dict:
         "p90_error_m": float(np.percentile(err, 90)),
         "median_rel_depth_error": float(np.median(rel)),
         "p90_rel_depth_error": float(np.percentile(rel, 90)),
+        **tail_shares(err),
+        **_calibration(items),
     }
+
+
+def _calibration(items: list[Matched]) -> dict:
+    """``within_bound_90``: the share of errors at or under the elements' stated 90% bound (those that have one)."""
+    pairs = [(m.error_m, m.error_bound_90_m) for m in items if m.error_bound_90_m is not None]
+    if not pairs:
+        return {}
+    e, b = np.array(pairs).T
+    return {"with_bound": len(pairs), "within_bound_90": float(np.mean(e <= b)), "median_bound_90_m": float(np.median(b))}
+
+
+def tail_shares(errors_m) -> dict:
+    """``share_over_0.5m`` / ``share_over_2m``: the share of errors above each of ``TAIL_THRESHOLDS_M``."""
+    e = np.asarray(errors_m, dtype=np.float64)
+    return {f"share_over_{t:g}m": (float(np.mean(e > t)) if e.size else None) for t in TAIL_THRESHOLDS_M}
 
 
 def report_of(matched: list[Matched], n_truth: int, unmatched: int, unlifted: int = 0) -> dict:
@@ -181,6 +222,11 @@ def report_of(matched: list[Matched], n_truth: int, unmatched: int, unlifted: in
     }
     for lo, hi in RANGE_BINS_M:
         report["by_range"][range_bin_name(lo, hi)] = _stats([m for m in matched if lo <= m.range_m < hi])
+    if any(m.truth_lidar_hits is not None for m in matched):
+        report["by_truth_lidar_support"] = {
+            "supported": _stats([m for m in matched if (m.truth_lidar_hits or 0) > 0]),
+            "unsupported": _stats([m for m in matched if m.truth_lidar_hits == 0]),
+        }
     if any(m.has_background_points is not None for m in matched):
         report["by_background_points"] = {
             "with": _stats([m for m in matched if m.has_background_points]),
@@ -199,18 +245,24 @@ def _row(name: str, s: dict, width: int = 22) -> str:
         return f"{name:<{width}}{0:>6}"
     return (
         f"{name:<{width}}{s['n']:>6}{s['median_error_m']:>11.3f}{s['p90_error_m']:>9.3f}"
+        f"{100 * s['share_over_0.5m']:>9.1f}%{100 * s['share_over_2m']:>7.1f}%"
         f"{100 * s['median_rel_depth_error']:>10.1f}%{100 * s['p90_rel_depth_error']:>10.1f}%"
+        + (f"{100 * s['within_bound_90']:>10.1f}%{s['median_bound_90_m']:>10.2f}" if "within_bound_90" in s else "")
     )
 
 
 def format_report(report: dict) -> str:
     head = f"matched {report['matched']} of {report['truth_elements']} truth elements ({report['unmatched_predictions']} predictions unmatched"
     head += f", {report['unlifted']} boxes unlifted)" if report.get("unlifted") else ")"
-    lines = [head, f"{'group':<22}{'n':>6}{'median m':>11}{'p90 m':>9}{'med rel z':>11}{'p90 rel z':>11}"]
-    lines.append(_row("all", report["overall"]))
-    for group in ("by_depth_source", "by_kind", "by_range", "by_background_points"):
+    lines = [
+        head,
+        f"{'group':<30}{'n':>6}{'median m':>11}{'p90 m':>9}{'>0.5 m':>10}{'>2 m':>8}{'med rel z':>11}{'p90 rel z':>11}"
+        + (f"{'in 90% bd':>11}{'med bd m':>10}" if "within_bound_90" in report["overall"] else ""),
+    ]
+    lines.append(_row("all", report["overall"], 30))
+    for group in ("by_depth_source", "by_kind", "by_range", "by_truth_lidar_support", "by_background_points"):
         for k, s in report.get(group, {}).items():
-            lines.append(_row(f"{group[3:]}={k}", s))
+            lines.append(_row(f"{group[3:]}={k}", s, 30))
     return "\n".join(lines)
 
 
@@ -266,8 +318,9 @@ def comparison_json(result: dict) -> dict:
 def format_comparison(result: dict) -> str:
     bins = [range_bin_name(lo, hi) for lo, hi in RANGE_BINS_M]
     width = max([len("method")] + [len(k) for k in result["runs"]]) + 2
-    head = f"{'method':<{width}}{'n':>5}{'lidar':>7}{'median m':>10}{'p90 m':>8}{'med rel z':>11}" + "".join(
-        f"{'med ' + b:>13}" for b in bins
+    head = (
+        f"{'method':<{width}}{'n':>5}{'lidar':>7}{'median m':>10}{'p90 m':>8}{'>0.5 m':>8}{'>2 m':>7}{'med rel z':>11}"
+        + "".join(f"{'med ' + b:>13}" for b in bins)
     )
     has_bg = any("by_background_points" in r["report"] for r in result["runs"].values())
     if has_bg:
@@ -282,7 +335,7 @@ def format_comparison(result: dict) -> str:
             continue
         line = (
             f"{label:<{width}}{s['n']:>5}{lidar:>7}{s['median_error_m']:>10.3f}{s['p90_error_m']:>8.3f}"
-            f"{100 * s['median_rel_depth_error']:>10.1f}%"
+            f"{100 * s['share_over_0.5m']:>7.1f}%{100 * s['share_over_2m']:>6.1f}%{100 * s['median_rel_depth_error']:>10.1f}%"
         )
         for b in bins:
             bs = rep["by_range"][b]
@@ -291,6 +344,20 @@ def format_comparison(result: dict) -> str:
             bg = rep.get("by_background_points", {}).get("with", {})
             line += f"{bg['median_error_m']:>12.3f}" if bg.get("n") else f"{'-':>12}"
         lines.append(line)
+    sup = [
+        (label, r["report"]["by_truth_lidar_support"]["supported"])
+        for label, r in result["runs"].items()
+        if r["report"].get("by_truth_lidar_support", {}).get("supported", {}).get("n")
+    ]
+    if sup:
+        lines.append(
+            "LiDAR-supported elements (the truth's element has returns in the sweep): median / p90 / share > 0.5 m / > 2 m"
+        )
+        for label, s in sup:
+            lines.append(
+                f"  {label:<{width}}{s['n']:>5}{s['median_error_m']:>10.3f}{s['p90_error_m']:>8.3f}"
+                f"{100 * s['share_over_0.5m']:>7.1f}%{100 * s['share_over_2m']:>6.1f}%"
+            )
     for label, r in result["runs"].items():
         rep = r["report"]
         if rep["matched"] != rep["truth_elements"] or rep.get("unlifted"):

@@ -128,6 +128,8 @@ def _frames_of_table(
     distance_range_m: Optional[tuple[float, float]],
     statuses: Optional[set[str]],
     where: str,
+    max_error_bound_m: Optional[float] = None,
+    depth_qualities: Optional[set[str]] = None,
 ) -> list[FrameTEs]:
     tes = table.column("tes").combine_chunks()
     counts = np.asarray(pc.list_value_length(tes).fill_null(0).to_numpy(zero_copy_only=False), dtype=np.int64)
@@ -147,6 +149,10 @@ def _frames_of_table(
     if distance_range_m is not None:
         d = np.hypot(arrays["center_ego_m"][:, 0], arrays["center_ego_m"][:, 1]) if len(flat) else np.zeros(0)
         keep &= (d >= distance_range_m[0]) & (d <= distance_range_m[1])
+    if max_error_bound_m is not None:  # NaN (no bound stated) never passes
+        keep &= arrays["error_bound_90_m"] <= float(max_error_bound_m)
+    if depth_qualities is not None:
+        keep &= np.isin(arrays["depth_quality"].astype(str), list(depth_qualities))
     starts = np.concatenate([[0], np.cumsum(counts)])
     cols = {c: table.column(c).to_pylist() for c in (*KEY_COLUMNS, "status", *frame_columns)}
     out = []
@@ -170,6 +176,8 @@ def read_te_arrays(
     depth_sources: Iterable[str] | None = None,
     distance_range_m: Optional[tuple[float, float]] = None,
     statuses: Iterable[str] | None = (STATUS_OK,),
+    max_error_bound_m: Optional[float] = None,
+    depth_qualities: Iterable[str] | None = None,
 ) -> list[FrameTEs]:
     """Per-frame TE arrays of the shards in ``source``, filtered.
 
@@ -178,11 +186,18 @@ def read_te_arrays(
     ``hypot(x, y)`` of ``center_ego_m`` from the ego origin. ``statuses``: frames to return (default
     only ``ok``: a ``no_annotation`` frame has no labels, which is not "no TE"; ``None`` returns all).
     ``frame_columns``: extra frame-level columns (e.g. ``world_SE3_ego``, ``cameras``).
+    ``max_error_bound_m``: keep elements whose 90% error bound (``error_bound_90_m``, stated by the
+    ``robust`` fusion rule) is at most this, e.g. 0.5 for a 0.5 m BEV cell; elements without a bound
+    are dropped. ``depth_qualities``: e.g. ``{"lidar"}`` (not ``lidar-ambiguous``, ``mono-fallback``, ``mono``).
     """
     files = shard_files(source)
     if not files:
         raise FileNotFoundError(f"no shards in {source} (expected a run folder with {SHARD_DIR}/*.parquet, or shard files)")
-    fields = list(dict.fromkeys([*BASE_TE_FIELDS, *te_fields]))
+    extra = (["error_bound_90_m"] if max_error_bound_m is not None else []) + (
+        ["depth_quality"] if depth_qualities is not None else []
+    )
+    fields = list(dict.fromkeys([*BASE_TE_FIELDS, *te_fields, *extra]))
+    quality_set = set(depth_qualities) if depth_qualities is not None else None
     frame_columns = [c for c in dict.fromkeys(frame_columns) if c not in (*KEY_COLUMNS, "status", "tes")]
     class_set = class_id_set(classes)
     src_set = set(depth_sources) if depth_sources is not None else None
@@ -200,7 +215,19 @@ def read_te_arrays(
             raise ConfigError(f"shard {f}: no column(s) {missing} (columns: {names})")
         table = pq.read_table(f, columns=[*KEY_COLUMNS, "status", *frame_columns, "tes"])
         out.extend(
-            _frames_of_table(table, fields, frame_columns, class_set, min_score, src_set, distance_range_m, status_set, str(f))
+            _frames_of_table(
+                table,
+                fields,
+                frame_columns,
+                class_set,
+                min_score,
+                src_set,
+                distance_range_m,
+                status_set,
+                str(f),
+                max_error_bound_m,
+                quality_set,
+            )
         )
     return out
 

@@ -43,6 +43,10 @@ class TrafficElement3D:
     # dense depth backends: both samples of the map (z-depth, metres); None for size-prior / none
     reference_center_depth_m: Optional[float] = None  # bilinear at the box center
     reference_box_depth_m: Optional[float] = None  # median over the inner box (half its width and height)
+    # the robust fusion rule (None for the other rules): a 90% bound of the 3D center error (metres,
+    # calibrated per range bin, te_label.stages.lift.uncertainty) and how the depth was chosen
+    error_bound_90_m: Optional[float] = None
+    depth_quality: Optional[str] = None  # lidar | lidar-ambiguous (another surface was plausible) | mono-fallback | mono
 
 
 UNLIFTED_NO_LIDAR = "no_lidar_support"

@@ -13,7 +13,7 @@ from __future__ import annotations
 from te_label.foundation.records import FrameRecord
 from te_label.foundation.records.arrow import schema_of, schema_to_json
 
-SCHEMA_VERSION = "1"
+SCHEMA_VERSION = "2"  # 2: elements gained error_bound_90_m and depth_quality (robust fusion rule)
 FRAME_SCHEMA = schema_of(FrameRecord)
 SCHEMA_FILE = f"frames.v{SCHEMA_VERSION}.json"
 

@@ -18,6 +18,24 @@ is dropped, one at a time, and the fit repeated):
 
 Without rays (calibration ``none``) every observation is isotropic with its along-ray sigma.
 The covariance is ``(sum L_j)^-1`` scaled by the reduced chi-square when that exceeds 1.
+
+Robustness to wrong observations (a wall or an occluder chosen in some frames): the LiDAR consensus
+counts votes, one per LiDAR observation that agrees with the seed plus ``MONO_VOTE`` per monocular
+observation whose depth along its ray agrees (``MONO_VOTE_CHI2``), precision only breaking ties,
+so that a wrong surface with many points does not outweigh two frames that agree. A track whose
+observations do not agree is flagged rather than trusted (``quality``):
+
+- ``inconsistent``: the LiDAR observations the position rests on are no more than those it rejects
+  (a tie between surfaces), or two thirds of at least ``MIN_MONO_CHECK`` monocular depths disagree
+  with it (``outlier_along_chi2``);
+- ``mono``: no LiDAR-supported observation (triangulated or mono-fused);
+- ``single``: one observation; ``ok`` otherwise.
+
+``error_bound_90_m`` is a 90% bound of the position's 3D error: ``1.645`` sigma along the worst axis
+of the covariance, scaled per method and range bin (``BOUND_CALIBRATION``, measured on the
+realistic sample), for an inconsistent track at least the distance to the rejected LiDAR
+observations, and for a track without LiDAR at least the smallest single-frame bound of its
+observations (the size prior's error is the same in every frame, it does not average out).
 """
 
 from __future__ import annotations
@@ -28,7 +46,34 @@ from typing import Optional, Sequence
 import numpy as np
 
 from te_label.runs.aggregate.config import AggregateConfig
-from te_label.runs.aggregate.records import METHOD_LIDAR, METHOD_MONO, METHOD_SINGLE, METHOD_TRIANGULATED
+from te_label.runs.aggregate.records import (
+    METHOD_LIDAR,
+    METHOD_MONO,
+    METHOD_SINGLE,
+    METHOD_TRIANGULATED,
+    QUALITY_INCONSISTENT,
+    QUALITY_MONO,
+    QUALITY_OK,
+    QUALITY_SINGLE,
+)
+
+MONO_VOTE = 0.5
+MONO_VOTE_CHI2 = 3.84  # 1 dof, 95%: a monocular depth votes for a LiDAR point this close along its ray
+MIN_MONO_CHECK = 3
+Z90 = 1.645
+RANGE_BINS_M = (15.0, 30.0, 60.0)
+# (method, range bin of the mean observation range) -> factor on 1.645 sigma_max
+# (the realistic sample, seed 1, 200 frames, robust fusion: lidar-fused tracks covered 89-92% at 1.0; the
+# monocular tracks rest on their single-frame bounds, see estimate_track)
+BOUND_CALIBRATION: dict[tuple[str, int], float] = {
+    **{(m, b): 1.0 for m in (METHOD_LIDAR, METHOD_TRIANGULATED, METHOD_MONO, METHOD_SINGLE) for b in range(4)},
+    (METHOD_LIDAR, 2): 1.05,
+    (METHOD_LIDAR, 3): 1.08,
+}
+
+
+def _range_bin(range_m: float) -> int:
+    return sum(range_m >= e for e in RANGE_BINS_M)
 
 
 @dataclass(eq=False)
@@ -53,6 +98,9 @@ class Observation:
     sigma_along_m: float  # of p_world (LiDAR or mono)
     sigma_mono_m: float  # of p_mono_world
     sigma_assoc_along_m: float
+    sigma_consensus_m: Optional[float] = None  # LiDAR: the along-ray sigma of the depth itself (sigma_along_m may be
+    # widened where the lift found another plausible surface); the consensus compares depths with it
+    error_bound_90_m: Optional[float] = None  # the single-frame element's own bound, where the lift stated one
 
     def info(self, along_sigma_m: float, use_ray: bool = True, use_prior: bool = True) -> np.ndarray:
         if self.dir_world is None:
@@ -86,6 +134,8 @@ class Estimate:
     residual_m: Optional[float]
     baseline_m: Optional[float]
     parallax_deg: Optional[float]
+    quality: str = QUALITY_OK
+    error_bound_90_m: float = 0.0
 
 
 def _solve(info: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,15 +159,20 @@ def _fit_lidar(obs: Sequence[Observation], cfg: AggregateConfig) -> Optional[tup
     if not lid:
         return None
     pts = np.array([o.p_world for o in lid])
-    covs = np.array([o.cov(o.sigma_along_m) for o in lid])
+    covs = np.array([o.cov(o.sigma_consensus_m or o.sigma_along_m) for o in lid])
     floor = np.eye(3) * cfg.assoc_floor_m**2 * 0.25
-    # consensus: the observation with the largest weight of mutually consistent LiDAR observations
+    # consensus: the observation with the most votes of mutually consistent observations (one per LiDAR
+    # observation, MONO_VOTE per agreeing monocular depth), their precision breaking ties only
     w = np.array([1.0 / o.sigma_along_m**2 for o in lid])
     diff = pts[:, None, :] - pts[None, :, :]
     s = covs[:, None] + covs[None, :] + floor
     m2 = np.einsum("abi,abij,abj->ab", diff, np.linalg.inv(s), diff)
     agree = m2 < cfg.lidar_consensus_chi2
-    support = agree @ w
+    mono = [o for o in obs if not o.is_lidar]
+    votes = agree.sum(axis=1).astype(np.float64)
+    if mono:
+        votes += MONO_VOTE * _mono_agreement(pts, [o.sigma_along_m for o in lid], mono, MONO_VOTE_CHI2).sum(axis=1)
+    support = votes + 1e-9 * (agree @ w) / max(float(w.sum()), 1e-300)
     seed = int(np.argmax(support))
     keep = list(np.nonzero(agree[seed])[0])
     for _ in range(cfg.max_robust_iterations):
@@ -133,6 +188,19 @@ def _fit_lidar(obs: Sequence[Observation], cfg: AggregateConfig) -> Optional[tup
         cov = _inflate(cov, chi2, 3 * len(keep) - 3)
         return x, cov, [lid[k].index for k in keep], [o.index for k, o in enumerate(lid) if k not in keep]
     raise RuntimeError("internal error: the LiDAR fit did not converge")
+
+
+def _mono_agreement(points: np.ndarray, sigmas_m: Sequence[float], mono: Sequence[Observation], chi2: float) -> np.ndarray:
+    """(len(points), len(mono)): whether each monocular depth agrees, along its ray, with each point."""
+    pm = np.array([o.p_mono_world for o in mono])
+    # the lift's own bound of a monocular element, where it stated one, is the honest spread of its depth
+    sm = np.array([max(o.sigma_mono_m, (o.error_bound_90_m or 0.0) / Z90) for o in mono])
+    d = np.array([o.dir_world if o.dir_world is not None else np.zeros(3) for o in mono])
+    has_dir = np.array([o.dir_world is not None for o in mono])
+    r = points[:, None, :] - pm[None, :, :]
+    along = np.where(has_dir[None, :], np.einsum("aji,ji->aj", r, d), np.linalg.norm(r, axis=2))
+    var = sm[None, :] ** 2 + np.asarray(sigmas_m, dtype=np.float64)[:, None] ** 2
+    return along**2 / var < chi2
 
 
 def _fit_rays(obs: Sequence[Observation], cfg: AggregateConfig) -> tuple[np.ndarray, np.ndarray, list[int], list[int]]:
@@ -206,8 +274,21 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
     if len(obs) == 1:
         o = obs[0]
         cov = o.cov(o.sigma_along_m)
+        bound = Z90 * _sigma_max(cov) * BOUND_CALIBRATION[(METHOD_SINGLE, _range_bin(o.range_m))]
         return Estimate(
-            o.p_world.copy(), cov, METHOD_SINGLE, (o.index,), (), int(o.is_lidar), _sigma_max(cov), None, None, None, None
+            o.p_world.copy(),
+            cov,
+            METHOD_SINGLE,
+            (o.index,),
+            (),
+            int(o.is_lidar),
+            _sigma_max(cov),
+            None,
+            None,
+            None,
+            None,
+            QUALITY_SINGLE,
+            bound,
         )
     by_index = {o.index: o for o in obs}
     lidar = _fit_lidar(obs, cfg)
@@ -228,6 +309,17 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
     ):
         method = METHOD_TRIANGULATED
     spread = float(np.sqrt(np.mean([np.sum((o.p_world - x) ** 2) for o in sup]))) if len(sup) > 1 else None
+    quality, alternatives = _quality(obs, by_index, x, method, supporting, outliers, cfg)
+    mean_range = float(np.mean([o.range_m for o in obs]))
+    bound = Z90 * _sigma_max(cov) * BOUND_CALIBRATION[(method, _range_bin(mean_range))]
+    for a in alternatives:
+        bound = max(bound, a)
+    if method != METHOD_LIDAR:
+        # a monocular depth's error is mostly the element's size against the prior, the same in every frame:
+        # it does not average out over the track, so the track is no better than its best single frame
+        own = [o.error_bound_90_m for o in sup if o.error_bound_90_m is not None]
+        if own:
+            bound = max(bound, min(own))
     return Estimate(
         x,
         cov,
@@ -240,7 +332,34 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
         residual,
         baseline,
         parallax,
+        quality,
+        float(bound),
     )
+
+
+def _quality(
+    obs: Sequence[Observation],
+    by_index: dict,
+    x: np.ndarray,
+    method: str,
+    supporting: Sequence[int],
+    outliers: Sequence[int],
+    cfg: AggregateConfig,
+) -> tuple[str, list[float]]:
+    """The track's quality flag (module docstring) and, when inconsistent, the distances to the rejected LiDAR points."""
+    if method != METHOD_LIDAR:
+        return QUALITY_MONO, []
+    n_sup = sum(1 for i in supporting if by_index[i].is_lidar)
+    rejected = [by_index[i] for i in outliers if by_index[i].is_lidar]
+    mono = [o for o in obs if not o.is_lidar]
+    inconsistent = bool(rejected) and len(rejected) >= n_sup
+    if len(mono) >= MIN_MONO_CHECK:
+        sigma = float(np.mean([by_index[i].sigma_along_m for i in supporting]))
+        agree = _mono_agreement(x[None, :], [sigma], mono, cfg.outlier_along_chi2)[0]
+        inconsistent |= bool(agree.mean() < 1.0 / 3.0)
+    if not inconsistent:
+        return QUALITY_OK, []
+    return QUALITY_INCONSISTENT, [float(np.linalg.norm(o.p_world - x)) for o in rejected]
 
 
 __all__ = ["Observation", "Estimate", "estimate_track"]

@@ -23,7 +23,7 @@ from te_label.foundation.records.te3d import Vec3
 
 AGGREGATE_DIR = "aggregate"
 AGGREGATE_TABLE = "aggregate"
-AGGREGATE_SCHEMA_VERSION = "1"
+AGGREGATE_SCHEMA_VERSION = "2"  # 2: elements gained error_bound_90_m and quality
 AGGREGATE_SCHEMA_FILE = f"{AGGREGATE_TABLE}.v{AGGREGATE_SCHEMA_VERSION}.json"
 
 # how a track's position was estimated
@@ -44,6 +44,10 @@ CALIB_SHARD_FIT = "shard-fit"  # fitted from the shard's own center_cam_m / cent
 CALIB_NONE = "none"  # no rays: association by 3D proximity only, no triangulation
 
 ROLE_SUPPORTING, ROLE_UNUSED, ROLE_OUTLIER = "supporting", "unused", "outlier"
+
+# a track's quality flag (te_label.runs.aggregate.estimate): ok | inconsistent (its observations disagree:
+# flagged, not averaged) | mono (no LiDAR-supported observation) | single (seen once)
+QUALITY_OK, QUALITY_INCONSISTENT, QUALITY_MONO, QUALITY_SINGLE = "ok", "inconsistent", "mono", "single"
 
 LIGHT_STATES = {0: "unknown", 1: "red", 2: "green", 3: "yellow"}  # class id -> state
 
@@ -78,6 +82,8 @@ class AggregatedTE:
     raw_state: Optional[str]  # lights: the frame's state (red / yellow / green / unknown); None for signs
     smoothed_state: Optional[str]  # lights: the Viterbi state of the track at this observation
     smoothed_class_id: int  # lights: the smoothed state's class id; signs: the track's majority class
+    error_bound_90_m: Optional[float] = None  # 90% bound of the position's 3D error (metres)
+    quality: Optional[str] = None  # ok | inconsistent | mono | single (see QUALITY_*)
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ from te_label.runs.aggregate.records import (
     FALLBACK_SINGLE_OBSERVATION,
     LIGHT_STATES,
     METHOD_SINGLE,
+    QUALITY_SINGLE,
     ROLE_OUTLIER,
     ROLE_SUPPORTING,
     ROLE_UNUSED,
@@ -126,6 +127,8 @@ def _sigmas(
     if is_lidar:
         along = (cfg.lidar_sigma_m + cfg.lidar_sigma_per_m * range_m) / np.sqrt(min(n, cfg.lidar_max_points))
         along = float(np.hypot(along, cfg.pose_sigma_m))
+        if te.get("depth_quality") == "lidar-ambiguous" and te.get("error_bound_90_m") is not None:
+            along = max(along, float(te["error_bound_90_m"]) / 1.645)  # another surface was plausible
     else:
         along = float(np.hypot(cfg.mono_sigma_rel * range_m, cfg.pose_sigma_m))
     return perp, along, mono, is_lidar
@@ -158,6 +161,7 @@ def _observation(
         origin = direction = None
         fx = cfg.default_focal_px
     perp, along, mono, is_lidar = _sigmas(cfg, te, range_m, float(np.linalg.norm(p_mono_cam)), fx)
+    plain = _sigmas(cfg, {**te, "depth_quality": None}, range_m, range_m, fx)[1] if is_lidar else None
     if view is None:
         mono = float(np.hypot(cfg.mono_sigma_rel * range_m, cfg.pose_sigma_m))
     return Observation(
@@ -179,6 +183,8 @@ def _observation(
         sigma_along_m=along,
         sigma_mono_m=mono,
         sigma_assoc_along_m=max(along, cfg.assoc_depth_sigma_rel * range_m),
+        sigma_consensus_m=plain,
+        error_bound_90_m=float(te["error_bound_90_m"]) if te.get("error_bound_90_m") is not None else None,
     )
 
 
@@ -302,6 +308,8 @@ def _single(
         raw_state=state,
         smoothed_state=state,
         smoothed_class_id=int(te["class_id"]),
+        error_bound_90_m=float(te["error_bound_90_m"]) if te.get("error_bound_90_m") is not None else 1.645 * max(perp, along),
+        quality=QUALITY_SINGLE,
     )
 
 
@@ -478,7 +486,16 @@ def _element(
         raw_state=LIGHT_STATES[int(te["class_id"])] if light else None,
         smoothed_state=LIGHT_STATES[smoothed_class] if light else None,
         smoothed_class_id=int(smoothed_class),
+        error_bound_90_m=_track_bound(e, te),
+        quality=e.quality,
     )
+
+
+def _track_bound(e: Estimate, te: Mapping[str, Any]) -> float:
+    """The track's 90% bound; a track seen once keeps its single-frame bound where the lift stated one."""
+    if e.method == METHOD_SINGLE and te.get("error_bound_90_m") is not None:
+        return float(te["error_bound_90_m"])
+    return float(e.error_bound_90_m)
 
 
 __all__ = ["aggregate_scene", "AggregateStats"]

@@ -265,6 +265,10 @@ class DenseDepthBackend:
     name = "dense"
     provides_reference = True
     max_batch = 8
+    # the reference's uncertainty, a log-depth sigma, for the robust fusion rule: monocular metric networks
+    # reach AbsRel 0.05-0.1 in their training domain and 0.2-0.3 outside it (small, distant elements
+    # against the sky are the hard case); measure yours with te-label eval-depth and set it per backend
+    reference_sigma_log = 0.25
 
     def __init__(
         self, *, cache_dir: Optional[str] = None, reference_sample: str = "center", inner_fraction: float = 0.5, **_: object

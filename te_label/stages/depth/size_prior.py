@@ -33,6 +33,10 @@ DEFAULT_SIGN_LONG_SIDE_M = 0.75
 
 class SizePriorDepth:
     name = "size-prior"
+    # the reference's uncertainty (log-depth sigma) for the robust fusion rule: real heads and signs are
+    # 0.6-2 m long (200 mm pedestrian heads to 4-lamp 300 mm heads with backplates; 600-1200 mm discs),
+    # about +-30% around one prior, and a box is good to a pixel or two
+    reference_sigma_log = 0.30
 
     def __init__(
         self,

@@ -19,6 +19,11 @@ project inside the box, ``points_cam_m`` the same points in the camera frame (N,
   the reference (``mono``), or nothing without one.
 - ``lidar-median``: the median depth of all the box's points. No point: the reference, or nothing.
 - ``mono``: the reference only (the LiDAR depth closest to it is still recorded, for studies).
+- ``robust`` (``te_label.stages.lift.robust``): the box's points grouped into surfaces, each scored by
+  its agreement with the reference under the backend's own uncertainty, the physical size the
+  box implies at its depth, where its points sit in the box and their count; the best plausible
+  one wins, else the reference (``mono-fallback``). It needs the box and its points' pixels
+  (``context=BoxContext``, passed by the lifter to the rules in ``NEEDS_CONTEXT``).
 
 ``FusedDepth.lidar_depth_m`` is the LiDAR depth the rule looked at: the one closest to the
 reference (``reference``, ``mono``), the median (``lidar-median``), the chosen cluster's centroid
@@ -33,11 +38,12 @@ from typing import Callable, Optional
 import numpy as np
 
 from te_label.foundation.records import DEPTH_LIDAR, DEPTH_MONO
+from te_label.stages.lift.robust import BoxContext, choose_depth
 
 
 @dataclass(frozen=True)
 class FusionParams:
-    method: str = "reference"
+    method: str = "robust"
     tolerance_rel: float = 0.2
     tolerance_abs_m: float = 1.0
     band_m: float = 0.5
@@ -52,6 +58,8 @@ class FusedDepth:
     source: str  # lidar | mono
     lidar_depth_m: Optional[float]  # the LiDAR depth the rule looked at (None: no point)
     num_support_points: int
+    quality: Optional[str] = None  # robust rule: lidar | lidar-ambiguous | mono-fallback | mono
+    error_bound_90_m: Optional[float] = None  # robust rule: 90% bound of the 3D center error (te_label.stages.lift.uncertainty)
 
 
 def _closest(depths: np.ndarray, reference_m: Optional[float]) -> Optional[float]:
@@ -156,6 +164,21 @@ def fuse_lidar_cluster(
     return FusedDepth(depth, DEPTH_LIDAR, depth, support)
 
 
+def fuse_robust(
+    lidar_depths_m: np.ndarray,
+    reference_m: Optional[float],
+    params: FusionParams,
+    points_cam_m: Optional[np.ndarray] = None,
+    context: Optional[BoxContext] = None,
+) -> Optional[FusedDepth]:
+    if context is None:
+        raise ValueError("the robust fusion rule needs the box context (box, points' pixels, focal lengths, kind)")
+    if reference_m is None:
+        raise ValueError("the robust fusion rule needs a monocular reference depth (depth backend 'none' gives none)")
+    c = choose_depth(lidar_depths_m, reference_m, context)
+    return FusedDepth(c.depth_m, c.source, c.lidar_depth_m, c.num_support_points, c.quality, c.bound_m)
+
+
 FusionRule = Callable[..., Optional[FusedDepth]]
 
 # method name -> fusion rule (depths in the box, reference depth, params, points_cam_m) -> FusedDepth | None
@@ -164,8 +187,11 @@ FUSION_METHODS: dict[str, FusionRule] = {
     "lidar-cluster": fuse_lidar_cluster,
     "lidar-median": fuse_lidar_median,
     "mono": fuse_mono,
+    "robust": fuse_robust,
 }
 # rules that cannot work without a monocular reference (refused with depth backend "none")
-NEEDS_REFERENCE = ("reference", "mono")
+NEEDS_REFERENCE = ("reference", "mono", "robust")
 # rules that look at the points' 3D positions, not only their depths
 NEEDS_POINTS = ("lidar-cluster",)
+# rules that look at the box itself: its size, where its points sit (``robust.BoxContext``)
+NEEDS_CONTEXT = ("robust",)

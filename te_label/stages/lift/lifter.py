@@ -17,8 +17,9 @@ from te_label.foundation.errors import FrameError
 from te_label.foundation.records import BoxError, CameraView, Detection2D, Frame, TrafficElement3D, te_class
 from te_label.foundation.records.te3d import UNLIFTED_NO_LIDAR, UnliftedTE
 from te_label.stages.depth import BoxDepth, DepthBackend, provides_reference
-from te_label.stages.lift.fuse import FUSION_METHODS, NEEDS_POINTS, NEEDS_REFERENCE, FusionParams
+from te_label.stages.lift.fuse import FUSION_METHODS, NEEDS_CONTEXT, NEEDS_POINTS, NEEDS_REFERENCE, FusionParams
 from te_label.stages.lift.project import ProjectedPoints, project_to_camera
+from te_label.stages.lift.robust import BoxContext, reference_sigma_log
 
 
 def _vec(p: np.ndarray) -> tuple[float, float, float]:
@@ -88,6 +89,7 @@ def lift_frame(
             stage="lift",
         )
     want_points = params.method in NEEDS_POINTS
+    want_context = params.method in NEEDS_CONTEXT
 
     by_camera: dict[str, list[int]] = {}
     for i, det in enumerate(detections):
@@ -152,8 +154,20 @@ def lift_frame(
                 depths = projected.depth_m[inside]
                 pts = projected.points_cam_m[inside] if projected.points_cam_m is not None else None
             else:
+                inside = None
                 depths, pts = np.zeros(0), (np.zeros((0, 3)) if want_points else None)
-            fused = fuse(depths, ref_z, params, points_cam_m=pts)
+            extra = {}
+            if want_context:
+                extra["context"] = BoxContext(
+                    (det.box.x_min_px, det.box.y_min_px, det.box.x_max_px, det.box.y_max_px),
+                    projected.uv_px[inside] if projected is not None and inside is not None else np.zeros((0, 2)),
+                    cam.fx_px,
+                    cam.fy_px,
+                    te_class(det.class_id).kind,
+                    reference_sigma_log(backend),
+                    1.0 / float(rays_z[j]),
+                )
+            fused = fuse(depths, ref_z, params, points_cam_m=pts, **extra)
             fused_list.append((i, det, ref, ref_z, depths.size, fused))
 
         # back-project the lifted box centers together: p_cam = z K^-1 [u, v, 1]^T, then to ego and LiDAR
@@ -202,5 +216,7 @@ def lift_frame(
                 center_ego_m=_vec(p_ego[k]),
                 reference_center_depth_m=_opt(ref.center_depth_m) if ref is not None else None,
                 reference_box_depth_m=_opt(ref.box_depth_m) if ref is not None else None,
+                error_bound_90_m=_opt(fused.error_bound_90_m),
+                depth_quality=fused.quality,
             )
     return [results[i] for i in range(len(detections))]

@@ -1,0 +1,76 @@
+"""90% bounds of the 3D center error of single-frame elements (the ``robust`` fusion rule).
+
+A bound is built from what the rule knows, then scaled by a calibration factor per depth source
+and range bin (``CALIBRATION``), so that about 90% of true errors fall below it:
+
+- **LiDAR depth**: the depth error of the chosen surface (the spread of its points over the
+  square root of their number, and a floor ``LIDAR_FLOOR_M`` for the range noise and for the
+  element's depth extent: housing, backplate, pole), along the viewing ray; the lateral error of
+  the box center (``BOX_CENTER_SIGMA_PX``); at least the distance to any other plausible surface
+  the rule could not rule out (``robust.AMBIGUITY_SCORE``); and, when the chosen surface lies
+  outside the reference's own 90% interval, a share of the distance to the reference (the surface
+  may be an occluder or a wall the reference does not explain);
+- **monocular depth**: the reference's spread, ``z (exp(1.645 sigma) - 1)`` with the backend's
+  ``reference_sigma_log`` (the upper side, the wider one), along the ray.
+
+``CALIBRATION`` was measured on the realistic sample (``te-label sample --realism realistic``,
+seed 1, 80 frames, size-prior reference); the bounds are then checked on other seeds
+(``te-label eval-3d`` prints the share of errors under the bound per range bin). The factors
+are the sample's, not the world's: recalibrate on data with truth before trusting them
+elsewhere.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Sequence
+
+if TYPE_CHECKING:
+    from te_label.stages.lift.robust import BoxContext
+
+Z90 = 1.645  # the 90% quantile of |N(0, 1)| is 1.645
+LIDAR_FLOOR_M = 0.03
+BOX_CENTER_SIGMA_PX = 1.0
+DISPUTE_SHARE = 0.5
+RANGE_BINS_M = (15.0, 30.0, 60.0)  # by the element's depth: 0-15, 15-30, 30-60, 60+ m
+# (source, range bin index) -> factor
+CALIBRATION: dict[tuple[str, int], float] = {
+    ("lidar", 0): 0.62,
+    ("lidar", 1): 0.46,
+    ("lidar", 2): 1.0,
+    ("lidar", 3): 2.31,
+    ("mono", 0): 0.78,
+    ("mono", 1): 0.78,
+    ("mono", 2): 0.78,
+    ("mono", 3): 0.78,
+}
+
+
+def range_bin(depth_m: float) -> int:
+    for i, edge in enumerate(RANGE_BINS_M):
+        if depth_m < edge:
+            return i
+    return len(RANGE_BINS_M)
+
+
+def _lateral_m(depth_m: float, ctx: "BoxContext") -> float:
+    return Z90 * BOX_CENTER_SIGMA_PX * depth_m / ctx.fx_px
+
+
+def lidar_bound_m(
+    depth_m: float, spread_m: float, num_points: int, alternatives_m: Sequence[float], reference_m: float, ctx: "BoxContext"
+) -> float:
+    along = Z90 * math.sqrt(spread_m * spread_m / max(num_points, 1) + LIDAR_FLOOR_M * LIDAR_FLOOR_M)
+    for a in alternatives_m:
+        along = max(along, abs(a - depth_m))
+    r = math.log(depth_m / reference_m) / max(ctx.reference_sigma_log, 1e-3)
+    if abs(r) > Z90:
+        along = max(along, DISPUTE_SHARE * abs(depth_m - reference_m))
+    b = math.hypot(along * ctx.ray_scale, _lateral_m(depth_m, ctx))
+    return b * CALIBRATION[("lidar", range_bin(depth_m))]
+
+
+def mono_bound_m(reference_m: float, ctx: "BoxContext") -> float:
+    along = reference_m * (math.exp(Z90 * ctx.reference_sigma_log) - 1.0)
+    b = math.hypot(along * ctx.ray_scale, _lateral_m(reference_m, ctx))
+    return b * CALIBRATION[("mono", range_bin(reference_m))]
