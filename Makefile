@@ -28,6 +28,11 @@ bench-lift: $(STAMP)
 bench-detect: $(STAMP)
 	$(PY) benchmarks/bench_detect.py --letterbox-ab --json bench_out/bench_detect.json
 
+# reliability suite: the probe of issue 19 replayed (bad inputs, reruns, concurrent runs, corrupt shards, full disk)
+.PHONY: test-reliability
+test-reliability: $(STAMP)
+	$(PY) -m pytest -q -ra tests/test_reliability.py
+
 clean:
 	rm -rf demo_out .pytest_cache
 

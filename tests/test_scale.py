@@ -92,7 +92,9 @@ def test_failed_unit_is_retried_then_reported(sample20, tmp_path, monkeypatch, l
     logs = []
     with pytest.raises(UnitsFailedError, match="1 unit\\(s\\) failed.*always fails"):
         run_job(_cfg(sample20, out, retries=1), log=logs.append)
-    assert any("retrying 2 failed unit(s)" in m for m in logs)
+    assert any("retrying 1 failed unit(s)" in m for m in logs)  # the deterministic failure is not retried
+    assert sum("always fails" in m for m in logs) == 1
+    assert any(f"on frame {broken}" in m for m in logs)  # the unit-level failure names its frame
     written = shard_tables(out)
     assert len(written) == 4  # every unit but the broken one, the flaky one included
     ref = shard_tables(local1)

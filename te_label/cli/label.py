@@ -85,6 +85,12 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
         ),
         strict: bool = typer.Option(False, "--strict", help="Fail (exit 5) at the first frame error."),
         force: bool = typer.Option(False, "--force", help="Redo everything: remove this folder's shards first."),
+        prune: bool = typer.Option(
+            False, "--prune", help="Remove this configuration's shards outside this run's selection (else refused)."
+        ),
+        retry_errors: bool = typer.Option(
+            False, "--retry-errors", help="Relabel only the frames whose rows are errors (e.g. after repairing files)."
+        ),
         progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
         summary_json: Optional[Path] = typer.Option(None, "--summary-json", help="Also write the run summary here."),
     ) -> None:
@@ -128,6 +134,8 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "aggregate": None if aggregate else False,
                 "strict": strict or None,
                 "force": force or None,
+                "prune": prune or None,
+                "retry_errors": retry_errors or None,
                 "progress": None if progress else False,
             }
             cfg = load_config(pipeline, overrides)

@@ -167,6 +167,8 @@ class RunConfig:
     aggregate: bool = unhashed(True)  # after labelling, place each static element once per scene (te-label aggregate)
     strict: bool = unhashed(False)
     force: bool = unhashed(False)
+    prune: bool = unhashed(False)  # remove this configuration's shards outside this run's selection
+    retry_errors: bool = unhashed(False)  # relabel the frames whose rows are errors (the rest is kept)
     progress: bool = unhashed(True)
 
     def validate(self) -> "RunConfig":

@@ -106,8 +106,12 @@ class RunFolder:
     def config_hash(self) -> Optional[str]:
         return self.config_document().get("config_hash") if self.has_config() else None
 
-    def write_config(self, cfg: RunConfig, config_hash: str) -> None:
-        self.write_config_document({"config_hash": config_hash, "config": cfg.to_dict()})
+    def write_config(self, cfg: RunConfig, config_hash: str, inputs: Optional[Mapping[str, str]] = None) -> None:
+        """``inputs``: what the options point at, identified (``folder_guard.input_identity``; not in the hash)."""
+        doc: dict[str, Any] = {"config_hash": config_hash, "config": cfg.to_dict()}
+        if inputs is not None:
+            doc["inputs"] = dict(inputs)
+        self.write_config_document(doc)
 
     def write_config_document(self, doc: Mapping[str, Any]) -> None:
         self.path.mkdir(parents=True, exist_ok=True)
@@ -165,6 +169,9 @@ class RunFolder:
         """Write ``RUN/<name>`` atomically (a temporary file, then a rename)."""
         path = self.path / name
         tmp = path.parent / f".{path.name}.{socket.gethostname()}-{os.getpid()}{TMP_SUFFIX}"
-        tmp.write_text(json.dumps(doc, indent=2, default=default) + "\n")
-        os.replace(tmp, path)
+        try:
+            tmp.write_text(json.dumps(doc, indent=2, default=default) + "\n")
+            os.replace(tmp, path)
+        finally:  # a full disk must not leave the temporary file behind
+            tmp.unlink(missing_ok=True)
         return path
