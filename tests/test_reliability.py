@@ -218,3 +218,193 @@ def test_disk_full_names_the_path_exits_7_and_leaves_no_temp_file(sample, tmp_pa
     finally:
         subprocess.run(["umount", str(mnt)], check=False)
     assert kept < 7
+
+
+# -- items 4, 5, 7, 8, 12, 13: every bad value isolated to its frame -----------------------------
+def _tables(sample: Path) -> Path:
+    return sample / "nuscenes" / "v1.0-mini"
+
+
+def _load(sample: Path, name: str) -> list:
+    return json.loads((_tables(sample) / f"{name}.json").read_text())
+
+
+def _save(sample: Path, name: str, rows: list) -> Path:
+    path = _tables(sample) / f"{name}.json"
+    path.write_text(json.dumps(rows))
+    return path
+
+
+def _keyframe_rows(sample: Path) -> dict:
+    """sample token -> {"cam": sample_data row of CAM_FRONT, "lidar": of LIDAR_TOP} (indices into sample_data)."""
+    out: dict = {}
+    for i, sd in enumerate(_load(sample, "sample_data")):
+        kind = "cam" if "/CAM_FRONT/" in sd["filename"] else "lidar" if "/LIDAR_TOP/" in sd["filename"] else None
+        if kind and sd["is_key_frame"]:
+            out.setdefault(sd["sample_token"], {})[kind] = i
+    return out
+
+
+def _rows(out: Path) -> dict:
+    return {r["frame_token"]: r for f in shard_files(out) for r in pq.read_table(f).to_pylist()}
+
+
+@pytest.mark.parametrize("table", ["sample", "calibrated_sensor", "ego_pose"])
+def test_duplicate_tokens_are_dataset_errors(sample, tmp_path, table):
+    rows = _load(sample, table)
+    dup = dict(rows[1])
+    rows.append(dup)
+    path = _save(sample, table, rows)
+    args = ["run", "--dataroot", sample / "nuscenes", "--openlanev2", sample / "openlanev2", "--out", tmp_path / "o"]
+    proc = run_cli(*args, "--no-progress")
+    assert proc.returncode == 3, proc.stderr
+    assert str(path) in proc.stderr and dup["token"] in proc.stderr and "more than once" in proc.stderr
+
+
+def test_missing_or_empty_lidar_is_flagged_and_counted(sample, tmp_path):
+    frames = _keyframe_rows(sample)
+    tokens = sorted(frames)
+    sd = _load(sample, "sample_data")
+    missing, empty, dangling = tokens[2], tokens[5], tokens[8]
+    (sample / "nuscenes" / sd[frames[empty]["lidar"]]["filename"]).write_bytes(b"")
+    sd[frames[dangling]["lidar"]]["calibrated_sensor_token"] = "0" * 32  # its calibration does not exist
+    drop = frames[missing]["lidar"]
+    _save(sample, "sample_data", [r for i, r in enumerate(sd) if i != drop])
+    out = tmp_path / "run"
+    summary = run_job(_cfg(sample, out), **QUIET)
+    rows = _rows(out)
+    assert rows[missing]["lidar_status"] == rows[dangling]["lidar_status"] == "missing"
+    assert rows[empty]["lidar_status"] == "empty"
+    others = [r for t, r in rows.items() if t not in (missing, empty, dangling)]
+    labelled = [r for r in others if r["status"] == "ok"]  # no_annotation frames never read their sweep
+    assert labelled and all(r["lidar_status"] == "ok" for r in labelled)
+    assert all(r["lidar_status"] is None for r in others if r["status"] != "ok")
+    assert summary.totals.as_dict()["lidar_status"] == {"ok": len(labelled), "missing": 2, "empty": 1}
+    assert _counts(out, 20) == {"kept": 20, "flagged": 0, "lost": 0}
+
+
+def _mutate(sample: Path, frame: str, frames: dict, how: str) -> tuple[str, ...]:
+    """Break one value of ``frame``; returns what its error must name."""
+    sd = _load(sample, "sample_data")
+    cam = sd[frames[frame]["cam"]]
+    if how in ("quaternion-0.05", "intrinsic-text"):
+        cs = _load(sample, "calibrated_sensor")
+        calib = dict(next(c for c in cs if c["token"] == cam["calibrated_sensor_token"]))
+        calib["token"] = ("c" if how == "quaternion-0.05" else "d") * 32
+        if how == "quaternion-0.05":
+            calib["rotation"] = [0.05 * x for x in calib["rotation"]]
+        else:
+            calib["camera_intrinsic"] = "fx=1266 fy=1266"
+        cam["calibrated_sensor_token"] = calib["token"]
+        _save(sample, "calibrated_sensor", [*cs, calib])
+        _save(sample, "sample_data", sd)
+        return ("calibrated_sensor.json", "calibrated_sensor " + calib["token"])
+    if how == "no-width":
+        del cam["width"]
+        _save(sample, "sample_data", sd)
+        return ("sample_data.json", "width")
+    if how == "pose-text":
+        poses = _load(sample, "ego_pose")
+        pose = dict(next(p for p in poses if p["token"] == cam["ego_pose_token"]))
+        pose["token"] = "e" * 32
+        pose["rotation"] = "identity"
+        cam["ego_pose_token"] = pose["token"]
+        _save(sample, "ego_pose", [*poses, pose])
+        _save(sample, "sample_data", sd)
+        return ("ego_pose.json", "rotation")
+    if how == "path-escape":
+        cam["filename"] = "../../etc/passwd"
+        _save(sample, "sample_data", sd)
+        return ("outside the dataroot",)
+    image = sample / "nuscenes" / cam["filename"]
+    if how == "fifo-image":
+        image.unlink()
+        os.mkfifo(image)
+        return ("not a regular file", str(image))
+    if how == "jpeg-garbled":
+        data = bytearray(image.read_bytes())
+        n = len(data)
+        data[n // 2 : n // 2 + 1024] = os.urandom(1024)
+        image.write_bytes(bytes(data))
+        return ("cannot be decoded", str(image))
+    if how == "huge-sweep":
+        lidar = sample / "nuscenes" / sd[frames[frame]["lidar"]]["filename"]
+        with lidar.open("r+b") as fh:
+            fh.truncate(600 << 20)  # sparse: 600 MiB on paper, nothing on disk
+        return ("MiB limit", str(lidar))
+    raise AssertionError(how)
+
+
+PROBE = ["quaternion-0.05", "intrinsic-text", "no-width", "pose-text", "path-escape", "fifo-image", "jpeg-garbled", "huge-sweep"]
+
+
+def test_probe_bad_values_each_become_their_frames_error(sample, tmp_path):
+    """The probe's bad values, one per frame, in one run: each is its frame's error; nothing else is touched."""
+    frames = _keyframe_rows(sample)
+    tokens = sorted(frames)
+    expected = {tokens[2 * i]: (how, _mutate(sample, tokens[2 * i], frames, how)) for i, how in enumerate(PROBE)}
+    out = tmp_path / "run"
+    logs: list[str] = []
+    summary = run_job(_cfg(sample, out, retries=2), log=logs.append)
+    rows = _rows(out)
+    for token, (how, needles) in expected.items():
+        r = rows[token]
+        assert r["status"] == "error", (how, r)
+        assert token in r["error"], (how, r["error"])
+        for n in needles:
+            assert n in r["error"], (how, n, r["error"])
+    assert not summary.failed_units and not any("retrying" in m for m in logs)
+    counts = _counts(out, 20)
+    assert counts == {"kept": 20 - len(PROBE), "flagged": len(PROBE), "lost": 0}, counts
+
+
+def test_sample_without_timestamp_is_a_clear_dataset_error(sample, tmp_path):
+    rows = _load(sample, "sample")
+    del rows[3]["timestamp"]
+    path = _save(sample, "sample", rows)
+    proc = run_cli("run", "--dataroot", sample / "nuscenes", "--openlanev2", sample / "openlanev2", "--out", tmp_path / "o")
+    assert proc.returncode == 3 and "Traceback" not in proc.stderr
+    assert str(path) in proc.stderr and rows[3]["token"] in proc.stderr and "timestamp" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    "field,value,needle", [("score", float("nan"), "score"), ("x_min", True, "x_min"), ("score", "high", "score")]
+)
+def test_boxes_file_values_are_not_coerced(sample, tmp_path, field, value, needle):
+    frames = _keyframe_rows(sample)
+    tokens = sorted(frames)
+    boxes = tmp_path / "boxes.jsonl"
+    lines = [
+        {"frame_token": t, "camera": "CAM_FRONT", "x_min": 100.0, "y_min": 100.0, "x_max": 120.0, "y_max": 140.0,
+         "class_id": 1, "score": 0.9}
+        for t in tokens
+    ]  # fmt: skip
+    lines[4][field] = value
+    boxes.write_text("".join(json.dumps(r) + "\n" for r in lines))
+    out = tmp_path / "run"
+    run_job(_cfg(sample, out, boxes=str(boxes), box_source="boxes", openlanev2=None), **QUIET)
+    rows = _rows(out)
+    bad = rows[tokens[4]]
+    assert bad["status"] == "error" and needle in bad["error"] and str(boxes.resolve()) in bad["error"], bad
+    assert _counts(out, 20) == {"kept": 19, "flagged": 1, "lost": 0}
+
+
+def test_png_cut_to_a_third_fails_the_image_check(tmp_path):
+    import numpy as np
+    from PIL import Image
+
+    from te_label.foundation.errors import FrameError
+    from te_label.foundation.geometry import SE3, PinholeCamera
+    from te_label.foundation.records import CameraView
+    from te_label.io.datasets.images import check_image
+
+    path = tmp_path / "cam.png"
+    rng = np.random.default_rng(0)
+    Image.fromarray(rng.integers(0, 255, (90, 160, 3), dtype=np.uint8)).save(path)
+    K = np.array([[100.0, 0, 80], [0, 100.0, 45], [0, 0, 1]])
+    view = CameraView(PinholeCamera.from_K("CAM", K, 160, 90, SE3.identity()), path, "cam.png", 0, SE3.identity())
+    check_image(view, "f0", decode=True)  # whole: passes
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
+    check_image(view, "f0")  # the header alone still parses: the cheap check cannot see it
+    with pytest.raises(FrameError, match="cannot be decoded"):
+        check_image(view, "f0", decode=True)

@@ -73,23 +73,39 @@ class FrameLabeller:
                 return make_record(key, frame, STATUS_NO_ANNOTATION, None, ()), frame
             with self.timers("image"):
                 for view in frame.cameras:
-                    check_image(view, key.frame_token)
+                    check_image(view, key.frame_token, decode=True)  # a cut PNG / garbled JPEG has a valid header
             points = None
+            lidar_status = LIDAR_MISSING
             if frame.lidar is not None:
                 with self.timers("lidar"):
                     points = frame.lidar.load()
+                lidar_status = LIDAR_OK if len(points) else LIDAR_EMPTY
             skipped = tuple(_skipped(d) for d in detections if d.skip_reason)
             with self.timers("lift"):
                 tes = lift_frame(frame, [d for d in detections if not d.skip_reason], self.depth, self.fusion, points)
             lifted = tuple(t for t in tes if not isinstance(t, UnliftedTE))
             unlifted = tuple(t for t in tes if isinstance(t, UnliftedTE)) + skipped
-            return make_record(key, frame, STATUS_OK, None, lifted, unlifted), frame
+            return make_record(key, frame, STATUS_OK, None, lifted, unlifted, lidar_status), frame
         except FrameError as exc:
             return make_record(key, frame, STATUS_ERROR, str(exc), ()), frame
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+            # a malformed value an adapter or box source did not check: this frame's error, not its unit's
+            # (the unit would fail the same way on every retry)
+            msg = f"frame {key.frame_token}: malformed value ({type(exc).__name__}: {exc})"
+            return make_record(key, frame, STATUS_ERROR, msg, ()), frame
+
+
+LIDAR_OK, LIDAR_MISSING, LIDAR_EMPTY = "ok", "missing", "empty"  # FrameRecord.lidar_status
 
 
 def make_record(
-    key: FrameKey, frame: Optional[Frame], status: str, error: Optional[str], tes: tuple, unlifted: tuple = ()
+    key: FrameKey,
+    frame: Optional[Frame],
+    status: str,
+    error: Optional[str],
+    tes: tuple,
+    unlifted: tuple = (),
+    lidar_status: Optional[str] = None,
 ) -> FrameRecord:
     cameras: tuple[CameraRef, ...] = ()
     lidar_path = lidar_ts = pose = None
@@ -115,6 +131,7 @@ def make_record(
         num_tes=len(tes),
         tes=tes,
         unlifted=unlifted,
+        lidar_status=lidar_status,
     )
 
 

@@ -23,6 +23,7 @@ class ShardSummary:
     depth_sources: Counter = field(default_factory=Counter)
     errors: list[str] = field(default_factory=list)
     config_hashes: set = field(default_factory=set)
+    lidar_status: Counter = field(default_factory=Counter)  # frames by FrameRecord.lidar_status (missing, empty, ok)
 
     def as_dict(self, max_errors: int = 100) -> dict:
         return {
@@ -35,6 +36,7 @@ class ShardSummary:
             "depth_sources": dict(self.depth_sources),
             "errors": self.errors[:max_errors],
             "num_errors": self.status.get(STATUS_ERROR, 0),
+            "lidar_status": dict(self.lidar_status),
         }
 
 
@@ -44,8 +46,12 @@ def summarize_shards(files: Sequence[Path]) -> ShardSummary:
     for f in files:
         meta = pq.read_schema(f).metadata or {}
         s.config_hashes.add(meta.get(b"te_label.config_hash", b"").decode())
-        t = pq.read_table(f, columns=["scene_token", "frame_token", "status", "error", "num_tes", "tes"]).to_pylist()
+        columns = ["scene_token", "frame_token", "status", "error", "num_tes", "tes"]
+        has_lidar_status = "lidar_status" in pq.read_schema(f).names  # shards written before it have none
+        t = pq.read_table(f, columns=columns + (["lidar_status"] if has_lidar_status else [])).to_pylist()
         for row in t:
+            if row.get("lidar_status"):
+                s.lidar_status[row["lidar_status"]] += 1
             s.frames += 1
             scenes.add(row["scene_token"])
             s.status[row["status"]] += 1
@@ -68,6 +74,11 @@ def format_summary(s: ShardSummary) -> str:
         "TEs per class: " + ", ".join(f"{c.name}={s.tes_per_class[c.name]}" for c in TE_CLASSES if s.tes_per_class[c.name]),
         "depth sources: " + (", ".join(f"{k}={v}" for k, v in sorted(s.depth_sources.items())) or "-"),
     ]
+    flagged = {k: v for k, v in s.lidar_status.items() if k != "ok"}
+    if flagged:
+        lines.append(
+            "LiDAR: " + ", ".join(f"{k}={v}" for k, v in sorted(flagged.items())) + " frame(s) lifted mono-only (lidar_status)"
+        )
     if s.errors:
         lines.append(f"errors ({len(s.errors)}):")
         lines.extend(f"  {e}" for e in s.errors[:20])

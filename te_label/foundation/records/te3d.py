@@ -94,3 +94,7 @@ class FrameRecord:
     num_tes: int
     tes: tuple[TrafficElement3D, ...]
     unlifted: tuple[UnliftedTE, ...] = ()  # boxes reported but not lifted (depth backend none, no LiDAR support)
+    # the frame's LiDAR: ok (a sweep with points), missing (no sweep, or its calibration is dangling), empty
+    # (a sweep of 0 points); missing and empty frames are lifted mono-only. None on error rows and in
+    # shards written before the field existed.
+    lidar_status: Optional[str] = None

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from te_label.foundation.errors import FrameError
+from te_label.io.datasets.values import MAX_LIDAR_BYTES, regular_file
 
 NUSCENES_BIN_FIELDS = 5  # x, y, z, intensity, ring (float32)
 
@@ -15,12 +16,7 @@ def load_nuscenes_bin(path: Path, frame_token: str) -> np.ndarray:
     """A nuScenes ``.pcd.bin`` sweep: float32 records of (x, y, z, intensity, ring)."""
     path = Path(path)
     record_bytes = 4 * NUSCENES_BIN_FIELDS
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise FrameError(frame_token, "LiDAR file is missing", path, "lidar") from None
-    except OSError as exc:
-        raise FrameError(frame_token, f"LiDAR file cannot be read: {exc}", path, "lidar") from None
+    size = regular_file(path, frame_token, "lidar", "LiDAR file", MAX_LIDAR_BYTES)
     if size % record_bytes:
         raise FrameError(
             frame_token,

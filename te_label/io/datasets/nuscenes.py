@@ -12,12 +12,11 @@ import json
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
-
 from te_label.foundation.errors import DatasetError, FrameError
 from te_label.foundation.geometry import SE3, GeometryError, PinholeCamera
 from te_label.foundation.records import CameraView, Frame, FrameKey, LidarSweep
 from te_label.io.datasets.lidar_io import load_nuscenes_bin
+from te_label.io.datasets.values import confined, field, integer, numbers, unique_tokens, unit_quaternion
 
 REQUIRED_TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "log")
 LIDAR_CHANNEL = "LIDAR_TOP"
@@ -58,6 +57,10 @@ class NuScenesAdapter:
         if not self.cameras:
             raise DatasetError("at least one camera must be selected")
         tables = {name: self._read_table(name) for name in REQUIRED_TABLES}
+        for name, rows in tables.items():  # a duplicated token: two rows for one frame, or the last row wins
+            unique_tokens(rows, self._table_path(name))
+        for name, needed in _INDEX_FIELDS.items():
+            self._require(tables[name], name, needed)
         channel_of_sensor = {s["token"]: s["channel"] for s in tables["sensor"]}
         known_channels = set(channel_of_sensor.values())
         missing = [c for c in (*self.cameras, LIDAR_CHANNEL) if c not in known_channels]
@@ -99,11 +102,24 @@ class NuScenesAdapter:
                     scene=scene["name"],
                     scene_token=scene["token"],
                     frame_token=sample["token"],
-                    timestamp_us=int(sample["timestamp"]),
+                    timestamp_us=self._timestamp(sample),
                 )
             )
         keys.sort(key=lambda k: (k.scene, k.timestamp_us, k.frame_token))
         self._keys = keys
+
+    def _require(self, rows: list[dict], name: str, needed: tuple[str, ...]) -> None:
+        """The fields the index is built from; a row lacking one is a dataset error naming table, token and field."""
+        for row in rows:
+            missing = [k for k in needed if k not in row]
+            if missing:
+                raise DatasetError(f"{self._table_path(name)}: {name} {row.get('token')} has no field {missing[0]!r}")
+
+    def _timestamp(self, sample: dict) -> int:
+        t = sample["timestamp"]
+        if isinstance(t, bool) or not isinstance(t, (int, float)):
+            raise DatasetError(f"{self._table_path('sample')}: sample {sample['token']}: timestamp must be a number, got {t!r}")
+        return int(t)
 
     def _table_path(self, name: str) -> Path:
         return self.dataroot / self.version / f"{name}.json"
@@ -125,64 +141,89 @@ class NuScenesAdapter:
         return list(self._keys)
 
     def _pose(self, token: str, frame_token: str) -> SE3:
+        table = self._table_path("ego_pose")
         row = self._poses.get(token)
         if row is None:
-            raise FrameError(frame_token, f"ego_pose {token} is missing", self._table_path("ego_pose"), "load")
-        try:
-            return SE3.from_quat_wxyz(row["rotation"], row["translation"])
-        except GeometryError as exc:
-            raise FrameError(frame_token, f"ego_pose {token}: {exc}", self._table_path("ego_pose"), "load") from None
+            raise FrameError(frame_token, f"ego_pose {token} is missing", table, "load")
+        return self._se3(row, frame_token, table, f"ego_pose {token}")
+
+    def _calib_row(self, sd: dict, frame_token: str) -> dict:
+        token = sd["calibrated_sensor_token"]
+        calib = self._calib.get(token)
+        if calib is None:
+            raise FrameError(
+                frame_token,
+                f"sample_data {sd['token']}: calibrated_sensor {token} is missing",
+                self._table_path("sample_data"),
+                "load",
+            )
+        return calib
 
     def _sensor_SE3(self, calib: dict, frame_token: str) -> SE3:
+        return self._se3(calib, frame_token, self._table_path("calibrated_sensor"), f"calibrated_sensor {calib['token']}")
+
+    def _se3(self, row: dict, frame_token: str, table: Path, what: str) -> SE3:
+        q = unit_quaternion(row, "rotation", frame_token, table, what)
+        t = numbers(row, "translation", (3,), frame_token, table, what)
         try:
-            return SE3.from_quat_wxyz(calib["rotation"], calib["translation"])
+            return SE3.from_quat_wxyz(q, t)
         except GeometryError as exc:
-            raise FrameError(
-                frame_token, f"calibrated_sensor {calib['token']}: {exc}", self._table_path("calibrated_sensor"), "load"
-            ) from None
+            raise FrameError(frame_token, f"{what}: {exc}", table, "load") from None
 
     def load_frame(self, key: FrameKey) -> Frame:
         rows = self._sensor_rows.get(key.frame_token, {})
+        sd_table = self._table_path("sample_data")
         views = []
         for channel in self.cameras:
             sd = rows.get(channel)
             if sd is None:
-                raise FrameError(
-                    key.frame_token, f"no {channel} keyframe in sample_data", self._table_path("sample_data"), "load"
-                )
-            calib = self._calib[sd["calibrated_sensor_token"]]
+                raise FrameError(key.frame_token, f"no {channel} keyframe in sample_data", sd_table, "load")
+            what = f"sample_data {sd['token']}"
+            calib = self._calib_row(sd, key.frame_token)
+            calib_table, calib_what = self._table_path("calibrated_sensor"), f"calibrated_sensor {calib['token']}"
             try:
                 camera = PinholeCamera.from_K(
                     channel,
-                    np.asarray(calib["camera_intrinsic"], dtype=np.float64),
-                    int(sd["width"]),
-                    int(sd["height"]),
+                    numbers(calib, "camera_intrinsic", (3, 3), key.frame_token, calib_table, calib_what),
+                    integer(sd, "width", key.frame_token, sd_table, what),
+                    integer(sd, "height", key.frame_token, sd_table, what),
                     self._sensor_SE3(calib, key.frame_token),
                 )
             except GeometryError as exc:
-                raise FrameError(
-                    key.frame_token, f"calibrated_sensor {calib['token']}: {exc}", self._table_path("calibrated_sensor"), "load"
-                ) from None
+                raise FrameError(key.frame_token, f"{calib_what}: {exc}", calib_table, "load") from None
+            relpath = field(sd, "filename", key.frame_token, sd_table, what)
             views.append(
                 CameraView(
                     camera=camera,
-                    image_path=self.dataroot / sd["filename"],
-                    image_relpath=sd["filename"],
-                    timestamp_us=int(sd["timestamp"]),
-                    world_SE3_ego=self._pose(sd["ego_pose_token"], key.frame_token),
+                    image_path=confined(self.dataroot, relpath, key.frame_token, sd_table, what),
+                    image_relpath=relpath,
+                    timestamp_us=integer(sd, "timestamp", key.frame_token, sd_table, what),
+                    world_SE3_ego=self._pose(field(sd, "ego_pose_token", key.frame_token, sd_table, what), key.frame_token),
                 )
             )
         lidar = None
         sd = rows.get(LIDAR_CHANNEL)
         if sd is not None:
-            path = self.dataroot / sd["filename"]
+            what = f"sample_data {sd['token']}"
+            relpath = field(sd, "filename", key.frame_token, sd_table, what)
+            path = confined(self.dataroot, relpath, key.frame_token, sd_table, what)
             lidar = LidarSweep(
                 name=LIDAR_CHANNEL,
                 path=path,
-                relpath=sd["filename"],
-                timestamp_us=int(sd["timestamp"]),
-                ego_SE3_lidar=self._sensor_SE3(self._calib[sd["calibrated_sensor_token"]], key.frame_token),
-                world_SE3_ego=self._pose(sd["ego_pose_token"], key.frame_token),
+                relpath=relpath,
+                timestamp_us=integer(sd, "timestamp", key.frame_token, sd_table, what),
+                ego_SE3_lidar=self._sensor_SE3(self._calib_row(sd, key.frame_token), key.frame_token),
+                world_SE3_ego=self._pose(field(sd, "ego_pose_token", key.frame_token, sd_table, what), key.frame_token),
                 load=functools.partial(load_nuscenes_bin, path, key.frame_token),
             )
         return Frame(key=key, cameras=tuple(views), lidar=lidar)
+
+
+# the fields the index is built from (the others are checked where a frame is loaded, as that frame's error)
+_INDEX_FIELDS = {
+    "sample": ("token", "scene_token", "timestamp"),
+    "sample_data": ("token", "sample_token", "calibrated_sensor_token"),
+    "calibrated_sensor": ("token", "sensor_token"),
+    "sensor": ("token", "channel"),
+    "scene": ("token", "name", "log_token"),
+}

@@ -63,6 +63,11 @@ def _as_int(value: object) -> object:
     return int(as_float) if as_float.is_integer() else value
 
 
+def _is_number(value: object) -> bool:
+    """An int or float that is not a bool (JSON ``true`` is not 1 px)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 class BoxesFile:
     name = "boxes"
 
@@ -92,10 +97,10 @@ class BoxesFile:
             if all(v is None or (isinstance(v, float) and math.isnan(v)) for v in vals):
                 continue  # frame seen, no TE
             where_row = f"row {row_no}"
-            try:
-                box = Box2D(*(float(v) for v in vals))
-            except (TypeError, ValueError):
-                raise FrameError(token, f"{where_row}: box {vals} is not numeric", self.path, "boxes") from None
+            bad = [k for k, v in zip(BOX_FIELDS, vals) if not _is_number(v)]
+            if bad:  # true, "12" or null: never coerced to a pixel
+                raise FrameError(token, f"{where_row}: {bad[0]} {row.get(bad[0])!r} is not a number", self.path, "boxes")
+            box = Box2D(*(float(v) for v in vals))
             try:
                 if row.get("class_id") is not None:
                     cls = te_class(_as_int(row["class_id"]))
@@ -106,6 +111,8 @@ class BoxesFile:
             except UnknownClassError as exc:
                 raise FrameError(token, f"{where_row}: {exc}", self.path, "boxes") from None
             score = row.get("score")
+            if score is not None and not (_is_number(score) and math.isfinite(score)):
+                raise FrameError(token, f"{where_row}: score {score!r} is not a finite number", self.path, "boxes")
             te_id = row.get("te_id")
             out.append(
                 Detection2D(
