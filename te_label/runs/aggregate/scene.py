@@ -26,6 +26,7 @@ from te_label.foundation.records.classes import LIGHT
 from te_label.runs.aggregate.calib import AdapterCalibration, CameraPose, SceneFit, pose_from_row
 from te_label.runs.aggregate.config import AggregateConfig
 from te_label.runs.aggregate.estimate import Estimate, Observation, estimate_track
+from te_label.runs.aggregate.gating import assign_sparse, gated_pairs, gated_self_pairs
 from te_label.runs.aggregate.records import (
     CALIB_NONE,
     FALLBACK_NO_POSE,
@@ -188,8 +189,6 @@ def _mahalanobis2(r: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 
 def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
-    from scipy.optimize import linear_sum_assignment
-
     by_step: dict[int, list[Observation]] = {}
     for o in observations:
         by_step.setdefault(o.step, []).append(o)
@@ -202,16 +201,15 @@ def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats:
             x = np.array([t.estimate.position_world_m for t in tracks])
             c = np.array([t.estimate.cov_m2 for t in tracks])
             kinds = np.array([t.kind for t in tracks])
-            cost = np.full((len(tracks), len(obs)), _BIG)
-            for j, o in enumerate(obs):
-                same = np.nonzero(kinds == o.kind)[0]
-                if same.size == 0:
-                    continue
-                m2 = _mahalanobis2(o.p_world - x[same], c[same] + (o.cov(o.sigma_assoc_along_m) + floor)[None])
-                ok = m2 < cfg.gate_chi2
-                cost[same[ok], j] = m2[ok]
-            rows, cols = linear_sum_assignment(cost)
-            matched = {int(cc): int(rr) for rr, cc in zip(rows, cols) if cost[rr, cc] < _BIG}
+            # only the pairs a k-d tree finds within the gate's reach are tested (gating.py: none is lost)
+            x_obs = np.array([o.p_world for o in obs])
+            c_obs = np.array([o.cov(o.sigma_assoc_along_m) for o in obs])
+            ti, oj = gated_pairs(x, c, x_obs, c_obs, float(np.trace(floor)), cfg.gate_chi2)
+            same = kinds[ti] == np.array([o.kind for o in obs])[oj]
+            ti, oj = ti[same], oj[same]
+            m2 = _mahalanobis2(x_obs[oj] - x[ti], c[ti] + c_obs[oj] + floor[None])
+            ok = m2 < cfg.gate_chi2
+            matched = assign_sparse(ti[ok], oj[ok], m2[ok], len(tracks), len(obs), _BIG)
         for j, o in enumerate(obs):
             if j in matched:
                 t = tracks[matched[j]]
@@ -227,14 +225,14 @@ def _merge(tracks: list[_Track], cfg: AggregateConfig, stats: AggregateStats) ->
     """Merge tracks of one kind never seen in the same step whose positions agree, best pair first."""
     floor = np.eye(3) * cfg.assoc_floor_m**2
     while len(tracks) > 1:
-        a_idx, b_idx = np.triu_indices(len(tracks), k=1)
+        x = np.array([t.estimate.position_world_m for t in tracks])
+        c = np.array([t.estimate.cov_m2 for t in tracks])
+        a_idx, b_idx = gated_self_pairs(x, c, float(np.trace(floor)), cfg.merge_chi2)  # k-d tree, not all pairs
         kinds = np.array([t.kind for t in tracks])
         keep = kinds[a_idx] == kinds[b_idx]
         a_idx, b_idx = a_idx[keep], b_idx[keep]
         if a_idx.size == 0:
             break
-        x = np.array([t.estimate.position_world_m for t in tracks])
-        c = np.array([t.estimate.cov_m2 for t in tracks])
         m2 = _mahalanobis2(x[a_idx] - x[b_idx], c[a_idx] + c[b_idx] + floor[None])
         best = None
         for k in np.argsort(m2):

@@ -1,0 +1,78 @@
+"""Spatial gating for the association: only pairs that can pass the chi-square gate are ever formed.
+
+The association tests r^T S^-1 r < chi2 for a residual r and a covariance S. Since
+r^T S^-1 r >= |r|^2 / lambda_max(S) and lambda_max(S) <= trace(S) for a covariance, a pair can pass
+only if |r| < sqrt(chi2 * trace(S)); with S = C_a + C_b (+ a floor), trace(S) <= max_a trace(C_a) +
+trace(C_b) + trace(floor). A k-d tree (scipy's cKDTree) finds the pairs within that radius, so
+the cost of a scene grows with its elements times their neighbours instead of elements squared,
+and no pair the dense gate would accept is lost (the radius is an upper bound, the exact
+Mahalanobis test runs on the candidates). The assignment then runs per connected component of
+the gated pairs: a global assignment over a matrix padded with a prohibitive cost decomposes
+exactly into those components (a pair across components costs the padding and is never matched).
+"""
+
+from __future__ import annotations
+
+from typing import Iterator
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+
+def _trace(cov: np.ndarray) -> np.ndarray:
+    return np.einsum("nii->n", cov)
+
+
+def gated_pairs(
+    x_a: np.ndarray, cov_a: np.ndarray, x_b: np.ndarray, cov_b: np.ndarray, floor_trace: float, chi2: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i into a, j into b) whose distance can pass the gate (a superset of those that do)."""
+    if len(x_a) == 0 or len(x_b) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    radius = np.sqrt(chi2 * (float(_trace(cov_a).max()) + _trace(cov_b) + floor_trace))
+    hits = cKDTree(x_a).query_ball_point(x_b, r=radius)
+    j = np.repeat(np.arange(len(x_b)), [len(h) for h in hits])
+    i = np.fromiter((k for h in hits for k in h), dtype=np.int64, count=len(j))
+    return i, j.astype(np.int64)
+
+
+def gated_self_pairs(x: np.ndarray, cov: np.ndarray, floor_trace: float, chi2: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (a < b) of one set whose distance can pass the gate for S = C_a + C_b + floor."""
+    if len(x) < 2:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    radius = float(np.sqrt(chi2 * (2.0 * float(_trace(cov).max()) + floor_trace)))
+    pairs = cKDTree(x).query_pairs(r=radius, output_type="ndarray")
+    if len(pairs) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]  # (a, b) in row order, as numpy.triu_indices gives them
+    return pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64)
+
+
+def _components(rows: np.ndarray, cols: np.ndarray, n_rows: int, n_cols: int) -> Iterator[np.ndarray]:
+    """The pair indices of each connected component of the bipartite graph of the pairs."""
+    graph = coo_matrix((np.ones(len(rows)), (rows, n_rows + cols)), shape=(n_rows + n_cols,) * 2)
+    _, label = connected_components(graph, directed=False)
+    pair_label = label[rows]
+    order = np.argsort(pair_label, kind="stable")
+    bounds = np.flatnonzero(np.diff(pair_label[order])) + 1
+    yield from np.split(order, bounds)
+
+
+def assign_sparse(rows: np.ndarray, cols: np.ndarray, cost: np.ndarray, n_rows: int, n_cols: int, big: float) -> dict[int, int]:
+    """col -> row of the minimum-cost assignment over the given pairs (the others cost ``big``: never matched)."""
+    matched: dict[int, int] = {}
+    if len(rows) == 0:
+        return matched
+    for group in _components(rows, cols, n_rows, n_cols):
+        comp_rows, r_at = np.unique(rows[group], return_inverse=True)
+        comp_cols, c_at = np.unique(cols[group], return_inverse=True)
+        dense = np.full((len(comp_rows), len(comp_cols)), big)
+        dense[r_at, c_at] = cost[group]
+        rr, cc = linear_sum_assignment(dense)
+        for a, b in zip(rr, cc):
+            if dense[a, b] < big:
+                matched[int(comp_cols[b])] = int(comp_rows[a])
+    return matched
