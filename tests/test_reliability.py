@@ -58,11 +58,16 @@ def test_rerun_with_limit_or_other_dataroot_deletes_nothing(sample, tmp_path):
     with pytest.raises(OutputError, match="does not plan.*Nothing was deleted.*--prune"):
         run_job(_cfg(sample, out, limit=4), **QUIET)
     assert shard_tables(out).keys() == before.keys()
-    other = tmp_path / "copy"
-    shutil.copytree(sample, other)
-    with pytest.raises(OutputError, match="inputs changed.*dataroot"):
-        run_job(_cfg(other, out), **QUIET)
+    from te_label.sample import generate_sample
+
+    generate_sample(tmp_path / "other", frames=20, seed=7)  # another dataset: other frames
+    with pytest.raises(OutputError, match="inputs changed.*dataroot: frames:"):
+        run_job(_cfg(tmp_path / "other", out), **QUIET)
     assert shard_tables(out).keys() == before.keys()
+    moved = tmp_path / "moved"
+    shutil.move(sample, moved)  # the same dataset, elsewhere: resumes
+    assert run_job(_cfg(moved, out), **QUIET).frames_labelled == 0
+    shutil.move(moved, sample)
     assert _counts(out, 20) == {"kept": 20, "flagged": 0, "lost": 0}
     # the same command as before still resumes; --prune removes only what the selection leaves out
     assert run_job(_cfg(sample, out), **QUIET).frames_labelled == 0
@@ -408,3 +413,12 @@ def test_png_cut_to_a_third_fails_the_image_check(tmp_path):
     check_image(view, "f0")  # the header alone still parses: the cheap check cannot see it
     with pytest.raises(FrameError, match="cannot be decoded"):
         check_image(view, "f0", decode=True)
+
+
+def test_inspect_names_a_garbled_shard_instead_of_a_raw_pyarrow_error(sample, tmp_path):
+    out = tmp_path / "run"
+    run_job(_cfg(sample, out), **QUIET)
+    victim = shard_files(out)[1]
+    _garble_pages(victim)
+    proc = run_cli("inspect", out)
+    assert proc.returncode == 6 and str(victim) in proc.stderr and "Traceback" not in proc.stderr, proc.stderr

@@ -66,15 +66,22 @@ class StrictModeError(TELabelError):
 
 
 class OutputError(TELabelError):
-    """The output folder holds shards of another configuration, or a run folder lacks what the command reads.
+    """The output folder cannot take this run, or a run folder lacks or garbles what the command reads.
 
-    E.g. a run folder without its run configuration or frames shards, given to a post-pass or consumer.
+    Refused, with nothing deleted: shards of another configuration, shards outside this run's selection
+    (`--prune` removes them), inputs changed since the labels were written, a folder in use by another run.
+    Also a run folder without its configuration or frames shards, or with an unreadable shard, given to a
+    post-pass or consumer.
     """
 
     exit_code = 6
 
 
 class UnitsFailedError(TELabelError):
-    """Some units failed after their retries; the others were written (``failed_units`` in ``run.json``)."""
+    """Some units failed (after their retries where a retry can help); the others were written (``failed_units`` in ``run.json``).
+
+    Also a file of the run that cannot be written (disk full, permissions): the message names it, and no
+    temporary file is left.
+    """
 
     exit_code = 7

@@ -5,7 +5,8 @@
   second run is nearly always a mistake). ``--shard i/N`` slices of one configuration share the lock
   (``LOCK_SH``); a slice of another configuration is refused while slices hold it.
 - **Inputs.** The config hash covers the options; the inputs they point at are identified beside it
-  in ``config.json`` (``inputs``): the resolved dataroot, a digest of the boxes file (content), of the
+  in ``config.json`` (``inputs``): the dataroot by the frames it lists (a digest of their tokens and
+  timestamps: a moved or copied dataset is the same dataset), a digest of the boxes file (content), of the
   OpenLane-V2 index (names, sizes and modification times of its ``info/*.json`` files: hashing their
   content would read gigabytes on every rerun) and of the local model weights (content). The config
   hash is unchanged by this, so folders written before keep their hash. A rerun whose inputs differ
@@ -165,9 +166,17 @@ def _local_model(spec: Optional[str]) -> Optional[Path]:
     return p if p.exists() else None  # a built-in name or a hub id: the name (hashed in the config) is its identity
 
 
-def input_identity(cfg: Any) -> dict[str, str]:
-    """What the run's options point at, identified (see the module docstring)."""
-    ident: dict[str, str] = {"dataroot": str(Path(cfg.dataroot).expanduser().resolve())}
+def frames_digest(keys: Sequence[Any]) -> str:
+    """A digest of the frames a dataroot lists (dataset, log, scene, tokens, timestamps), in order."""
+    h = hashlib.sha256()
+    for k in keys:
+        h.update(f"{k.dataset}\0{k.log}\0{k.scene}\0{k.scene_token}\0{k.frame_token}\0{k.timestamp_us}\n".encode())
+    return "frames:" + h.hexdigest()[:32]
+
+
+def input_identity(cfg: Any, keys: Sequence[Any]) -> dict[str, str]:
+    """What the run's options point at, identified (see the module docstring); ``keys``: the selected frames."""
+    ident: dict[str, str] = {"dataroot": frames_digest(keys)}
     if cfg.box_source == "boxes" and cfg.boxes:
         boxes = Path(cfg.boxes).expanduser()
         ident["boxes"] = content_digest(boxes) if boxes.is_file() else "absent"

@@ -319,6 +319,7 @@ def run(
     with timers("index"):
         adapter, _, _ = open_sources(cfg)  # fails fast on a bad dataroot or option
         keys = adapter.frame_keys()
+    all_keys = keys  # the selection before --limit: the dataroot's identity
     if cfg.limit is not None:
         keys = keys[: cfg.limit]
     plans = plan_shards(keys, cfg.frames_per_shard, config_hash, cfg.dataset)
@@ -330,7 +331,7 @@ def run(
     lock = RunLock(out)
     lock.acquire(slice_n > 1, config_hash, folder.config_hash)
     try:
-        inputs = input_identity(cfg)
+        inputs = input_identity(cfg, all_keys)
         retry_errors = _prepare_out(folder, cfg, config_hash, inputs, plans, components, log)
         try:
             folder.write_config(cfg, config_hash, inputs)

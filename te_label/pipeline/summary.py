@@ -9,6 +9,7 @@ from typing import Sequence
 
 import pyarrow.parquet as pq
 
+from te_label.foundation.errors import OutputError
 from te_label.foundation.records import STATUS_ERROR, TE_CLASSES
 
 
@@ -44,27 +45,37 @@ def summarize_shards(files: Sequence[Path]) -> ShardSummary:
     s = ShardSummary()
     scenes = set()
     for f in files:
-        meta = pq.read_schema(f).metadata or {}
-        s.config_hashes.add(meta.get(b"te_label.config_hash", b"").decode())
-        columns = ["scene_token", "frame_token", "status", "error", "num_tes", "tes"]
-        has_lidar_status = "lidar_status" in pq.read_schema(f).names  # shards written before it have none
-        t = pq.read_table(f, columns=columns + (["lidar_status"] if has_lidar_status else [])).to_pylist()
-        for row in t:
-            if row.get("lidar_status"):
-                s.lidar_status[row["lidar_status"]] += 1
-            s.frames += 1
-            scenes.add(row["scene_token"])
-            s.status[row["status"]] += 1
-            if row["status"] == STATUS_ERROR and row["error"]:
-                s.errors.append(row["error"])
-            if row["num_tes"]:
-                s.frames_with_te += 1
-            for te in row["tes"]:
-                s.tes += 1
-                s.tes_per_class[te["class_name"]] += 1
-                s.depth_sources[te["depth_source"]] += 1
+        try:
+            _summarize_file(s, scenes, f)
+        except OSError as exc:
+            raise OutputError(f"{f}: {exc}") from None
+        except Exception as exc:  # pyarrow's errors on garbled pages name no file
+            raise OutputError(f"{f} cannot be read ({type(exc).__name__}: {exc}); rerun te-label run to relabel it") from None
     s.scenes = len(scenes)
     return s
+
+
+def _summarize_file(s: "ShardSummary", scenes: set, f: Path) -> None:
+    """Add one frames shard to ``s`` (``scenes``: the scene tokens seen)."""
+    meta = pq.read_schema(f).metadata or {}
+    s.config_hashes.add(meta.get(b"te_label.config_hash", b"").decode())
+    columns = ["scene_token", "frame_token", "status", "error", "num_tes", "tes"]
+    has_lidar_status = "lidar_status" in pq.read_schema(f).names  # shards written before it have none
+    t = pq.read_table(f, columns=columns + (["lidar_status"] if has_lidar_status else [])).to_pylist()
+    for row in t:
+        if row.get("lidar_status"):
+            s.lidar_status[row["lidar_status"]] += 1
+        s.frames += 1
+        scenes.add(row["scene_token"])
+        s.status[row["status"]] += 1
+        if row["status"] == STATUS_ERROR and row["error"]:
+            s.errors.append(row["error"])
+        if row["num_tes"]:
+            s.frames_with_te += 1
+        for te in row["tes"]:
+            s.tes += 1
+            s.tes_per_class[te["class_name"]] += 1
+            s.depth_sources[te["depth_source"]] += 1
 
 
 def format_summary(s: ShardSummary) -> str:
