@@ -422,3 +422,32 @@ def test_inspect_names_a_garbled_shard_instead_of_a_raw_pyarrow_error(sample, tm
     _garble_pages(victim)
     proc = run_cli("inspect", out)
     assert proc.returncode == 6 and str(victim) in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+
+
+def test_a_failing_post_pass_is_recorded_in_run_json_not_a_traceback(sample, tmp_path, monkeypatch):
+    from te_label.runs import job
+
+    def out_of_memory(run_dir, **_):
+        raise MemoryError("Unable to allocate 931. GiB")
+
+    monkeypatch.setattr(job, "aggregate_run", out_of_memory)
+    out = tmp_path / "run"
+    with pytest.raises(Exception, match="aggregate failed: MemoryError") as info:
+        job.run_job(_cfg(sample, out, aggregate=True), **QUIET)
+    assert getattr(info.value, "exit_code", None) == 1
+    summary = json.loads((out / "run.json").read_text())
+    assert "MemoryError" in summary["aggregate"]["failed"]
+    assert _counts(out, 20) == {"kept": 20, "flagged": 0, "lost": 0}
+
+
+def test_a_flipped_byte_in_a_page_is_caught_by_its_checksum(sample, tmp_path):
+    from te_label.pipeline.folder_guard import table_problem
+
+    out = tmp_path / "run"
+    run_job(_cfg(sample, out), **QUIET)
+    f = shard_files(out)[0]
+    assert table_problem(f, 3) is None
+    data = bytearray(f.read_bytes())
+    data[len(data) // 3] ^= 0x01
+    f.write_bytes(bytes(data))
+    assert table_problem(f, 3) is not None

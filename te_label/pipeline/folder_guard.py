@@ -205,7 +205,7 @@ def table_problem(path: Path, expected_rows: Optional[int], expected_tokens: Opt
     if not path.is_file():
         return "missing"
     try:
-        pf = pq.ParquetFile(path)
+        pf = pq.ParquetFile(path, page_checksum_verification=True)  # pages written without CRCs pass
         n = pf.metadata.num_rows
         read = 0
         tokens: list[str] = []

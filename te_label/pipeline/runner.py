@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 from tqdm import tqdm
 
 from te_label import __version__
-from te_label.foundation.errors import OutputError, StrictModeError, UnitsFailedError  # noqa: F401 (UnitsFailedError re-exported)
+from te_label.foundation.errors import OutputError, StrictModeError, TELabelError, UnitsFailedError  # noqa: F401 (UnitsFailedError re-exported)
 from te_label.foundation.records import STATUS_ERROR, FrameKey
 from te_label.foundation.records.arrow import schema_of
 from te_label.io.shards.reader import SHARD_DIR, read_shard_metadata
@@ -401,10 +401,18 @@ def _label_and_summarize(
         totals,
         failed,
     )
+    post_error: Optional[str] = None
     if post_passes and slice_n == 1 and not failed:
         for name, post_pass in post_passes:
-            with timers(name):
-                summary.post_passes[name] = post_pass(out, cfg, log)
+            try:
+                with timers(name):
+                    summary.post_passes[name] = post_pass(out, cfg, log)
+            except (KeyboardInterrupt, TELabelError):
+                raise
+            except (MemoryError, OSError, ValueError, RuntimeError) as exc:  # the labels are written: say so in run.json
+                post_error = f"{name} failed: {type(exc).__name__}: {exc}"
+                summary.post_passes[name] = {"failed": post_error}
+                break
         summary.timers = timers.as_dict()
         summary.elapsed_s = time.perf_counter() - t0
     elif post_passes and slice_n > 1:
@@ -417,6 +425,8 @@ def _label_and_summarize(
             f"cannot write {folder.summary_path(slice_i, slice_n)}: {exc.strerror or exc}"
             + (f" (and {write_error})" if write_error else "")
         ) from None
+    if post_error is not None:
+        raise TELabelError(f"{post_error} (the frames shards are written and kept; run.json records it)")
     if write_error is not None:
         raise UnitsFailedError(f"{write_error}; the units written before it are kept (free space, then rerun to resume)")
     if failed:

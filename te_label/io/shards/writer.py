@@ -41,7 +41,8 @@ def write_table_atomic(path: Path, table: pa.Table) -> Path:
     tmp = path.with_name(f".{path.name}.{socket.gethostname()}-{os.getpid()}{TMP_SUFFIX}")
     try:
         with tmp.open("wb") as fh:
-            pq.write_table(table, fh, compression="zstd")
+            # page CRCs: a flipped byte that still decompresses is caught when resume verifies the file
+            pq.write_table(table, fh, compression="zstd", write_page_checksum=True)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
