@@ -2,13 +2,14 @@
 
 A run folder (``te-label run --out RUN``) holds::
 
-    RUN/config.json          the run's configuration (``{"config_hash", "config"}``), written by the runner
+    RUN/config.json          the run's configuration (``{"config_hash", "config", "inputs"}``), written by the runner
     RUN/run.json             the run summary (``run.<i>-of-<N>.json`` for a ``--shard i/N`` slice)
     RUN/shards/*.parquet     the frames shards (one row per frame)
     RUN/<component>/         per-frame component tables (``topology/``, ``navsim/``), one file per shard
     RUN/aggregate/           the multi-frame aggregation (``te-label aggregate``)
     RUN/fusion/<method>/     re-lifts of the run with another fusion method (``te-label eval-3d --fusion``)
     RUN/report/, RUN/render/ human tooling output
+    RUN/.te-label.lock       held (flock) by the run labelling the folder (te_label.pipeline.folder_guard)
 
 Every module that reads or writes one of these goes through ``RunFolder``, so the layout and the
 rules for reading it back (a missing or unreadable configuration, the dataset's default camera,
