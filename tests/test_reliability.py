@@ -451,3 +451,17 @@ def test_a_flipped_byte_in_a_page_is_caught_by_its_checksum(sample, tmp_path):
     data[len(data) // 3] ^= 0x01
     f.write_bytes(bytes(data))
     assert table_problem(f, 3) is not None
+
+
+def test_aggregate_is_refused_while_a_run_labels_the_folder(sample, tmp_path):
+    out = tmp_path / "run"
+    run_job(_cfg(sample, out), **QUIET)
+    holder = RunLock(out)
+    holder.acquire(False, "x", lambda: None)
+    holder.prepared()
+    try:
+        proc = run_cli("aggregate", out)
+        assert proc.returncode == 6 and "in use by another te-label run" in proc.stderr, proc.stderr
+    finally:
+        holder.release()
+    assert run_cli("aggregate", out).returncode == 0

@@ -23,9 +23,19 @@ def aggregate_cmd(
     """Track each static traffic element over its scene, place it once, smooth light states; writes RUN/aggregate/<shard>.parquet."""
 
     def go() -> int:
+        from te_label.pipeline.folder_guard import RunLock
+        from te_label.pipeline.run_folder import RunFolder
         from te_label.runs.aggregate import aggregate_run
 
-        summary = aggregate_run(run_dir, force=force, log=echo_err)
+        folder = RunFolder(run_dir).path
+        lock = RunLock(folder)
+        if folder.is_dir():  # not while a run labels the folder (a missing folder is aggregate_run's error)
+            lock.acquire(False, "", lambda: None)
+            lock.prepared()
+        try:
+            summary = aggregate_run(run_dir, force=force, log=echo_err)
+        finally:
+            lock.release()
         report = None
         if truth is not None:
             from te_label.consumers.evaluation.aggregate import evaluate_aggregate
