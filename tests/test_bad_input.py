@@ -86,10 +86,13 @@ def test_missing_lidar(sample6_copy, tmp_path):
     f.lidar.path.unlink()
     summary, rows = _run(sample6_copy, tmp_path / "o")
     r = rows[f.key.frame_token]
-    assert r["status"] == "ok" and r["lidar_missing"] is True and r["num_tes"] == before[f.key.frame_token]["num_tes"] > 0
+    assert r["status"] == "ok" and r["lidar_status"] == "missing" and r["num_tes"] == before[f.key.frame_token]["num_tes"] > 0
     assert all(te["depth_source"] == "mono" and te["num_lidar_points"] == 0 for te in r["tes"])
     assert any(te["depth_source"] == "lidar" for te in before[f.key.frame_token]["tes"])  # it had LiDAR support
-    assert not any(row["lidar_missing"] for t, row in rows.items() if t != f.key.frame_token) and summary.num_errors == 0
+    assert (
+        not any(row["lidar_status"] not in ("ok", None) for t, row in rows.items() if t != f.key.frame_token)
+        and summary.num_errors == 0
+    )
     summary, rows = _run(sample6_copy, tmp_path / "o2", require_lidar=True)
     _check_one_error(rows, summary, f.key.frame_token, "LiDAR file is missing", str(f.lidar.path))
 

@@ -540,9 +540,9 @@ def test_missing_pcd_is_lifted_mono_only_and_flagged(fixture, fixture_copy, tmp_
     )
     rows = {r["frame_token"]: r for r in read_table(out).to_pylist()}
     r = rows[victim.frame_token]
-    assert r["status"] == "ok" and r["lidar_missing"] is True and r["num_tes"] == 2
+    assert r["status"] == "ok" and r["lidar_status"] == "missing" and r["num_tes"] == 2
     assert {te["depth_source"] for te in r["tes"]} == {"mono"}  # the light had LiDAR on its face; now the size prior
-    assert not any(x["lidar_missing"] for t, x in rows.items() if t != victim.frame_token)
+    assert not any(x["lidar_status"] not in ("ok", None) for t, x in rows.items() if t != victim.frame_token)
     strict = tmp_path / "strict"
     run_cli(
         "run",

@@ -86,10 +86,16 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
         require_lidar: bool = typer.Option(
             False,
             "--require-lidar",
-            help="A frame whose LiDAR file is missing is an error (default: lift it from the image alone, flagged lidar_missing).",
+            help="A frame whose LiDAR file is missing is an error (default: lift it from the image alone, flagged lidar_status missing).",
         ),
         strict: bool = typer.Option(False, "--strict", help="Fail (exit 5) at the first frame error."),
         force: bool = typer.Option(False, "--force", help="Redo everything: remove this folder's shards first."),
+        prune: bool = typer.Option(
+            False, "--prune", help="Remove this configuration's shards outside this run's selection (else refused)."
+        ),
+        retry_errors: bool = typer.Option(
+            False, "--retry-errors", help="Relabel only the frames whose rows are errors (e.g. after repairing files)."
+        ),
         progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
         summary_json: Optional[Path] = typer.Option(None, "--summary-json", help="Also write the run summary here."),
     ) -> None:
@@ -134,6 +140,8 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "require_lidar": require_lidar or None,
                 "strict": strict or None,
                 "force": force or None,
+                "prune": prune or None,
+                "retry_errors": retry_errors or None,
                 "progress": None if progress else False,
             }
             cfg = load_config(pipeline, overrides)

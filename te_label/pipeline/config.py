@@ -159,7 +159,7 @@ class RunConfig:
     topo: TopoConfig = field(default_factory=TopoConfig)
     bev: BevConfig = unhashed(default_factory=BevConfig)  # read by the planner API, not written into shards
     frames_per_shard: int = 500
-    # a frame whose LiDAR file is missing: lifted from the image alone and flagged (lidar_missing), or
+    # a frame whose LiDAR file is missing: lifted from the image alone and flagged (lidar_status missing), or
     # with require_lidar an error row as before
     require_lidar: bool = hashed_unless_default(False)
     # execution (none of it changes what is written)
@@ -172,6 +172,8 @@ class RunConfig:
     aggregate: bool = unhashed(True)  # after labelling, place each static element once per scene (te-label aggregate)
     strict: bool = unhashed(False)
     force: bool = unhashed(False)
+    prune: bool = unhashed(False)  # remove this configuration's shards outside this run's selection
+    retry_errors: bool = unhashed(False)  # relabel the frames whose rows are errors (the rest is kept)
     progress: bool = unhashed(True)
 
     def validate(self) -> "RunConfig":

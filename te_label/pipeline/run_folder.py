@@ -2,13 +2,14 @@
 
 A run folder (``te-label run --out RUN``) holds::
 
-    RUN/config.json          the run's configuration (``{"config_hash", "config"}``), written by the runner
+    RUN/config.json          the run's configuration (``{"config_hash", "config", "inputs"}``), written by the runner
     RUN/run.json             the run summary (``run.<i>-of-<N>.json`` for a ``--shard i/N`` slice)
     RUN/shards/*.parquet     the frames shards (one row per frame)
     RUN/<component>/         per-frame component tables (``topology/``, ``navsim/``), one file per shard
     RUN/aggregate/           the multi-frame aggregation (``te-label aggregate``)
     RUN/fusion/<method>/     re-lifts of the run with another fusion method (``te-label eval-3d --fusion``)
     RUN/report/, RUN/render/ human tooling output
+    RUN/.te-label.lock       held (flock) by the run labelling the folder (te_label.pipeline.folder_guard)
 
 Every module that reads or writes one of these goes through ``RunFolder``, so the layout and the
 rules for reading it back (a missing or unreadable configuration, the dataset's default camera,
@@ -106,8 +107,12 @@ class RunFolder:
     def config_hash(self) -> Optional[str]:
         return self.config_document().get("config_hash") if self.has_config() else None
 
-    def write_config(self, cfg: RunConfig, config_hash: str) -> None:
-        self.write_config_document({"config_hash": config_hash, "config": cfg.to_dict()})
+    def write_config(self, cfg: RunConfig, config_hash: str, inputs: Optional[Mapping[str, str]] = None) -> None:
+        """``inputs``: what the options point at, identified (``folder_guard.input_identity``; not in the hash)."""
+        doc: dict[str, Any] = {"config_hash": config_hash, "config": cfg.to_dict()}
+        if inputs is not None:
+            doc["inputs"] = dict(inputs)
+        self.write_config_document(doc)
 
     def write_config_document(self, doc: Mapping[str, Any]) -> None:
         self.path.mkdir(parents=True, exist_ok=True)
@@ -165,6 +170,9 @@ class RunFolder:
         """Write ``RUN/<name>`` atomically (a temporary file, then a rename)."""
         path = self.path / name
         tmp = path.parent / f".{path.name}.{socket.gethostname()}-{os.getpid()}{TMP_SUFFIX}"
-        tmp.write_text(json.dumps(doc, indent=2, default=default) + "\n")
-        os.replace(tmp, path)
+        try:
+            tmp.write_text(json.dumps(doc, indent=2, default=default) + "\n")
+            os.replace(tmp, path)
+        finally:  # a full disk must not leave the temporary file behind
+            tmp.unlink(missing_ok=True)
         return path

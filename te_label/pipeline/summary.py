@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from te_label.foundation.errors import OutputError
 from te_label.foundation.records import STATUS_ERROR, STATUS_OK, TE_CLASSES
 
 
@@ -38,6 +39,7 @@ class ShardSummary:
     errors: list[str] = field(default_factory=list)
     datasets: Counter = field(default_factory=Counter)
     config_hashes: set = field(default_factory=set)
+    lidar_status: Counter = field(default_factory=Counter)  # frames by FrameRecord.lidar_status (missing, empty, ok)
 
     def as_dict(self, max_errors: int = 100) -> dict[str, Any]:
         def share(a: int, b: int) -> float | None:
@@ -63,6 +65,7 @@ class ShardSummary:
             "depth_source_shares": {k: share(v, self.tes) for k, v in sorted(self.depth_sources.items())},
             "num_errors": self.status.get(STATUS_ERROR, 0),
             "errors": self.errors[:max_errors],
+            "lidar_status": dict(self.lidar_status),
         }
 
 
@@ -71,44 +74,59 @@ def summarize_shards(files: Sequence[Path]) -> ShardSummary:
     s = ShardSummary(shards=len(files))
     scenes, labelled_scenes, te_scenes = set(), set(), set()
     for f in files:
-        meta = pq.read_schema(f).metadata or {}
-        s.config_hashes.add(meta.get(b"te_label.config_hash", b"").decode())
-        t = pq.read_table(f, columns=["dataset", "scene_token", "status", "error", "num_tes", "tes"])
-        status = t.column("status").to_pylist()
-        scene = t.column("scene_token").to_pylist()
-        num = t.column("num_tes").to_pylist()
-        for ds in t.column("dataset").to_pylist():
-            s.datasets[ds] += 1
-        for err, st in zip(t.column("error").to_pylist(), status):
-            if st == STATUS_ERROR and err:
-                s.errors.append(err)
-        for st, sc, n in zip(status, scene, num):
-            s.frames += 1
-            s.status[st] += 1
-            scenes.add(sc)
-            if st == STATUS_OK:
-                s.frames_labelled += 1
-                labelled_scenes.add(sc)
-            if n:
-                s.frames_with_te += 1
-                te_scenes.add(sc)
-        flat = pc.list_flatten(t.column("tes"))
-        s.tes += len(flat)
-        if len(flat):
-            for name, count in zip(
-                *np.unique(np.asarray(pc.struct_field(flat, "class_name").to_pylist(), dtype=object), return_counts=True)
-            ):
-                s.tes_per_class[name] += int(count)
-            for name, count in zip(
-                *np.unique(np.asarray(pc.struct_field(flat, "depth_source").to_pylist(), dtype=object), return_counts=True)
-            ):
-                s.depth_sources[name] += int(count)
+        try:
+            _summarize_file(s, f, scenes, labelled_scenes, te_scenes)
+        except OSError as exc:
+            raise OutputError(f"{f}: {exc}") from None
+        except Exception as exc:  # pyarrow's errors on garbled pages name no file
+            raise OutputError(f"{f} cannot be read ({type(exc).__name__}: {exc}); rerun te-label run to relabel it") from None
     s.scenes, s.scenes_labelled, s.scenes_with_te = len(scenes), len(labelled_scenes), len(te_scenes)
     return s
 
 
 def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100.0 * x:.1f}%"
+
+
+def _summarize_file(s: ShardSummary, f: Path, scenes: set, labelled_scenes: set, te_scenes: set) -> None:
+    meta = pq.read_schema(f).metadata or {}
+    s.config_hashes.add(meta.get(b"te_label.config_hash", b"").decode())
+    has_lidar_status = "lidar_status" in pq.read_schema(f).names  # shards written before it have none
+    columns = ["dataset", "scene_token", "status", "error", "num_tes", "tes"] + (["lidar_status"] if has_lidar_status else [])
+    t = pq.read_table(f, columns=columns)
+    if has_lidar_status:
+        for v in t.column("lidar_status").to_pylist():
+            if v:
+                s.lidar_status[v] += 1
+    status = t.column("status").to_pylist()
+    scene = t.column("scene_token").to_pylist()
+    num = t.column("num_tes").to_pylist()
+    for ds in t.column("dataset").to_pylist():
+        s.datasets[ds] += 1
+    for err, st in zip(t.column("error").to_pylist(), status):
+        if st == STATUS_ERROR and err:
+            s.errors.append(err)
+    for st, sc, n in zip(status, scene, num):
+        s.frames += 1
+        s.status[st] += 1
+        scenes.add(sc)
+        if st == STATUS_OK:
+            s.frames_labelled += 1
+            labelled_scenes.add(sc)
+        if n:
+            s.frames_with_te += 1
+            te_scenes.add(sc)
+    flat = pc.list_flatten(t.column("tes"))
+    s.tes += len(flat)
+    if len(flat):
+        for name, count in zip(
+            *np.unique(np.asarray(pc.struct_field(flat, "class_name").to_pylist(), dtype=object), return_counts=True)
+        ):
+            s.tes_per_class[name] += int(count)
+        for name, count in zip(
+            *np.unique(np.asarray(pc.struct_field(flat, "depth_source").to_pylist(), dtype=object), return_counts=True)
+        ):
+            s.depth_sources[name] += int(count)
 
 
 def format_summary(s: ShardSummary) -> str:
@@ -138,6 +156,12 @@ def format_summary(s: ShardSummary) -> str:
     lines.append(f"{'depth source':<14}{'TEs':>8}{'share':>9}")
     for name, n in d["depth_sources"].items():
         lines.append(f"{name:<14}{n:>8}{_pct(d['depth_source_shares'][name]):>9}")
+    flagged = {k: v for k, v in s.lidar_status.items() if k != "ok"}
+    if flagged:
+        lines.append("")
+        lines.append(
+            "LiDAR: " + ", ".join(f"{k}={v}" for k, v in sorted(flagged.items())) + " frame(s) lifted mono-only (lidar_status)"
+        )
     lines.append("")
     lines.append(f"errors: {d['num_errors']}")
     lines.extend(f"  {e}" for e in s.errors[:20])

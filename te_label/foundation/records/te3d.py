@@ -98,6 +98,8 @@ class FrameRecord:
     num_tes: int
     tes: tuple[TrafficElement3D, ...]
     unlifted: tuple[UnliftedTE, ...] = ()  # boxes reported but not lifted (depth backend none, no LiDAR support)
-    # the frame names a LiDAR sweep whose file is missing: its elements were lifted from the image alone
-    # (mono-only; with --require-lidar such a frame is an error instead)
-    lidar_missing: bool = False
+    # the frame's LiDAR: ok (a sweep with points), missing (no sweep, a dangling calibration, or a sweep file that is absent; with --require-lidar
+    # an absent file is an error instead), empty
+    # (a sweep of 0 points); missing and empty frames are lifted mono-only. None on error rows and in
+    # shards written before the field existed.
+    lidar_status: Optional[str] = None
