@@ -24,7 +24,7 @@ from te_label.foundation.records import (
 from te_label.foundation.records.arrow import to_row
 from te_label.foundation.records.te3d import UnliftedTE
 from te_label.io.datasets import DatasetAdapter
-from te_label.io.datasets.images import check_image
+from te_label.io.datasets.images import FrameImages, check_image
 from te_label.pipeline.components import COMPONENTS, FrameComponent, open_component
 from te_label.pipeline.config import RunConfig
 from te_label.pipeline.sources import open_sources
@@ -67,20 +67,32 @@ class FrameLabeller:
         try:
             with self.timers("load"):
                 frame = self.adapter.load_frame(key)
+            # one read and decode per camera image, shared by the detector and a dense depth network
+            images = FrameImages(key.frame_token)
             with self.timers("boxes"):
-                detections = self.boxes.boxes_for(frame)
+                if getattr(self.boxes, "reads_images", False):
+                    detections = self.boxes.boxes_for(frame, images=images)  # type: ignore[call-arg]
+                else:
+                    detections = self.boxes.boxes_for(frame)
             if detections is None:
                 return make_record(key, frame, STATUS_NO_ANNOTATION, None, ()), frame
             with self.timers("image"):
+                depth_decodes = getattr(self.depth, "reads_images", False)
+                boxed = {d.camera for d in detections if not d.skip_reason} if depth_decodes else set()
                 for view in frame.cameras:
-                    check_image(view, key.frame_token)
+                    if view.name in images:
+                        continue  # decoded (and checked) for the detector
+                    if view.name in boxed:
+                        images.bgr(view)  # the depth network's input, decoded once here (checked as it decodes)
+                    else:
+                        check_image(view, key.frame_token)
             points = None
             if frame.lidar is not None:
                 with self.timers("lidar"):
                     points = frame.lidar.load()
             skipped = tuple(_skipped(d) for d in detections if d.skip_reason)
             with self.timers("lift"):
-                tes = lift_frame(frame, [d for d in detections if not d.skip_reason], self.depth, self.fusion, points)
+                tes = lift_frame(frame, [d for d in detections if not d.skip_reason], self.depth, self.fusion, points, images)
             lifted = tuple(t for t in tes if not isinstance(t, UnliftedTE))
             unlifted = tuple(t for t in tes if isinstance(t, UnliftedTE)) + skipped
             return make_record(key, frame, STATUS_OK, None, lifted, unlifted), frame

@@ -1,9 +1,18 @@
-"""Image checks shared by the stages (a frame's image must exist, be readable and match its camera)."""
+"""Camera images for the stages: checks (exist, readable, the calibrated size) and one decode per frame.
+
+``FrameImages`` holds the decoded images of one frame: each camera image is read and decoded
+once, on first use, and the array is shared by every model that needs its pixels (the detector
+takes BGR, a dense depth network RGB), so a frame labelled with a detector and a depth network
+reads each of its images once.
+"""
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
+from typing import Optional
 
+import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from te_label.foundation.errors import FrameError
@@ -21,17 +30,16 @@ def check_image(view: CameraView, frame_token: str, decode: bool = False) -> Non
     """
     path = view.image_path
     try:
-        with Image.open(path) as im:
-            size, fmt = im.size, im.format
-            if decode:
-                im.draft("RGB", (max(1, size[0] // 8), max(1, size[1] // 8)))
-                im.load()
-        if fmt == "JPEG" and not decode:
-            with open(path, "rb") as fh:
-                fh.seek(max(0, os.path.getsize(path) - 64))
-                tail = fh.read()
-            if _JPEG_EOI not in tail:
-                raise OSError("JPEG is truncated (no end-of-image marker)")
+        with open(path, "rb") as fh:  # one open for the header and the tail
+            with Image.open(fh) as im:
+                size, fmt = im.size, im.format
+                if decode:
+                    im.draft("RGB", (max(1, size[0] // 8), max(1, size[1] // 8)))
+                    im.load()
+            if fmt == "JPEG" and not decode:
+                fh.seek(max(0, os.fstat(fh.fileno()).st_size - 64))
+                if _JPEG_EOI not in fh.read():
+                    raise OSError("JPEG is truncated (no end-of-image marker)")
     except FileNotFoundError:
         raise FrameError(frame_token, f"{view.name} image is missing", path, "image") from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
@@ -48,3 +56,79 @@ def check_image(view: CameraView, frame_token: str, decode: bool = False) -> Non
             path,
             "image",
         )
+
+
+_JPEG_SOI = b"\xff\xd8"
+
+
+def decode_image_bytes(data: bytes) -> Optional[np.ndarray]:
+    """BGR uint8 pixels of an encoded image, or None; a JPEG without its end marker is truncated (ValueError)."""
+    import cv2
+
+    if data[:2] == _JPEG_SOI and _JPEG_EOI not in data[-64:]:
+        raise ValueError("JPEG is truncated (no end-of-image marker)")
+    return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+
+
+def decode_bgr(view: CameraView, frame_token: str) -> np.ndarray:
+    """The camera image as a BGR uint8 array; FrameError naming the frame and file when it is bad.
+
+    One read and one OpenCV decode (which releases the GIL, so decode threads overlap the
+    model); a JPEG must end with its end-of-image marker, which catches truncated files, and
+    the decoded size must be the calibrated one.
+    """
+    path = view.image_path
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise FrameError(frame_token, f"{view.name} image is missing", path, "image") from None
+    except OSError as exc:
+        raise FrameError(frame_token, f"{view.name} image cannot be read: {exc}", path, "image") from None
+    try:
+        img = decode_image_bytes(data)
+    except ValueError as exc:
+        raise FrameError(frame_token, f"{view.name} image cannot be decoded: {exc}", path, "image") from None
+    if img is None:
+        raise FrameError(frame_token, f"{view.name} image cannot be decoded: not an image OpenCV can read", path, "image")
+    cam = view.camera
+    h, w = img.shape[:2]
+    if (w, h) != (cam.width_px, cam.height_px):
+        raise FrameError(
+            frame_token, f"{view.name} image is {w}x{h} but the calibration says {cam.width_px}x{cam.height_px}", path, "image"
+        )
+    return img
+
+
+def bgr_to_rgb(bgr: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+class FrameImages:
+    """The decoded camera images of one frame, each read and decoded once and shared by the models.
+
+    ``bgr(view)`` decodes on first use (``decode_bgr``: size and truncation checked) and returns
+    the same array afterwards; ``rgb(view)`` converts that array (no second read). ``decodes``
+    counts the images decoded. Arrays are shared: callers must not write into them.
+    """
+
+    def __init__(self, frame_token: str) -> None:
+        self.frame_token = frame_token
+        self._bgr: dict[str, np.ndarray] = {}
+        self.decodes = 0
+
+    def __contains__(self, camera: str) -> bool:
+        return camera in self._bgr
+
+    def bgr(self, view: CameraView) -> np.ndarray:
+        img = self._bgr.get(view.name)
+        if img is None:
+            img = decode_bgr(view, self.frame_token)
+            img.setflags(write=False)
+            self._bgr[view.name] = img
+            self.decodes += 1
+        return img
+
+    def rgb(self, view: CameraView) -> np.ndarray:
+        return bgr_to_rgb(self.bgr(view))

@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Optional, Sequence
 import numpy as np
 
 from te_label.foundation.errors import ConfigError, FrameError
+from te_label.io.datasets.images import FrameImages
 from te_label.stages.depth import BoxDepth
 
 if TYPE_CHECKING:
@@ -217,25 +218,12 @@ def model_key(backend: str, source: str, **settings: object) -> str:
 
 
 def load_rgb(view: "CameraView", frame_token: str) -> np.ndarray:
-    """The camera image as (H, W, 3) uint8 RGB; FrameError naming the frame and the file otherwise."""
-    from PIL import Image, UnidentifiedImageError
+    """The camera image as (H, W, 3) uint8 RGB; FrameError naming the frame and the file otherwise.
 
-    try:
-        with Image.open(view.image_path) as im:
-            rgb = np.array(im.convert("RGB"))
-    except FileNotFoundError:
-        raise FrameError(frame_token, f"{view.name} image is missing", view.image_path, "depth") from None
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        raise FrameError(frame_token, f"{view.name} image cannot be decoded: {exc}", view.image_path, "depth") from None
-    cam = view.camera
-    if rgb.shape[:2] != (cam.height_px, cam.width_px):
-        raise FrameError(
-            frame_token,
-            f"{view.name} image is {rgb.shape[1]}x{rgb.shape[0]} but the calibration says {cam.width_px}x{cam.height_px}",
-            view.image_path,
-            "depth",
-        )
-    return rgb
+    The same OpenCV decode as the frame's shared ``FrameImages`` (so a map is the same whether the
+    image came from there or from here).
+    """
+    return FrameImages(frame_token).rgb(view)
 
 
 def torch_device(device: str, backend: str):
@@ -264,6 +252,7 @@ class DenseDepthBackend:
 
     name = "dense"
     provides_reference = True
+    reads_images = True  # estimate_views takes the frame's shared FrameImages (one decode per image for every model)
     max_batch = 8
 
     def __init__(
@@ -293,9 +282,10 @@ class DenseDepthBackend:
             self._cache = DepthMapCache(self._cache_dir, self.model_key)
         return self._cache
 
-    def _run_network(self, frame: "Frame", views: Sequence["CameraView"]) -> list[DepthMap]:
+    def _run_network(self, frame: "Frame", views: Sequence["CameraView"], shared: Optional[FrameImages] = None) -> list[DepthMap]:
         token = frame.key.frame_token
-        images = [load_rgb(v, token) for v in views]
+        shared = shared if shared is not None else FrameImages(token)
+        images = [shared.rgb(v) for v in views]
         out: list[Optional[DepthMap]] = [None] * len(views)
         groups: dict[tuple, list[int]] = {}
         for i, img in enumerate(images):
@@ -318,13 +308,17 @@ class DenseDepthBackend:
                     out[i] = m
         return [m for m in out if m is not None]
 
-    def depth_maps(self, frame: "Frame", views: Sequence["CameraView"]) -> list[DepthMap]:
-        """One map per view, from the cache where present, else from one batched network pass."""
+    def depth_maps(self, frame: "Frame", views: Sequence["CameraView"], images: Optional[FrameImages] = None) -> list[DepthMap]:
+        """One map per view, from the cache where present, else from one batched network pass.
+
+        ``images``: the frame's decoded images (shared with the detector); an image not there yet is
+        decoded into it, so nothing is read twice.
+        """
         cache, key = self.cache, frame.key
         maps: list[Optional[DepthMap]] = [cache.load(key.dataset, key.frame_token, v.name) if cache else None for v in views]
         missing = [i for i, m in enumerate(maps) if m is None]
         if missing:
-            fresh = self._run_network(frame, [views[i] for i in missing])
+            fresh = self._run_network(frame, [views[i] for i in missing], images)
             for i, m in zip(missing, fresh):
                 if cache is not None:
                     m = m.float16_rounded()
@@ -333,7 +327,10 @@ class DenseDepthBackend:
         return [m for m in maps if m is not None]
 
     def estimate_views(
-        self, frame: "Frame", items: Sequence[tuple["CameraView", Sequence["Detection2D"]]]
+        self,
+        frame: "Frame",
+        items: Sequence[tuple["CameraView", Sequence["Detection2D"]]],
+        images: Optional[FrameImages] = None,
     ) -> list[list[BoxDepth]]:
         """Reference depths for several cameras of a frame; the cameras go through the network together."""
         items = [(v, d) for v, d in items]
@@ -341,7 +338,7 @@ class DenseDepthBackend:
         result: list[list[BoxDepth]] = [[] for _ in items]
         if not with_boxes:
             return result
-        maps = self.depth_maps(frame, [items[i][0] for i in with_boxes])
+        maps = self.depth_maps(frame, [items[i][0] for i in with_boxes], images)
         for i, m in zip(with_boxes, maps):
             view, dets = items[i]
             result[i] = sample_boxes(m, view.camera, dets, self.reference_sample, self.inner_fraction)

@@ -32,6 +32,8 @@ import numpy as np
 from te_label.foundation.errors import ConfigError, FrameError
 from te_label.foundation.records import Box2D, Detection2D, Frame
 from te_label.foundation.records.classes import NUM_CLASSES, TE_CLASSES
+from te_label.io.datasets.images import FrameImages, decode_image_bytes
+from te_label.io.datasets.images import decode_bgr as decode_bgr  # re-exported: detect.stream, benchmarks, tests
 
 TE_NAMES = tuple(c.name for c in TE_CLASSES)
 # Detectors shipped inside the package, by the name users give as --model.
@@ -334,52 +336,11 @@ def sanitize(raw: RawBoxes, width: int, height: int, min_side_px: float = 1.0) -
     return RawBoxes(xyxy[ok], raw.scores[ok], raw.class_ids[ok])
 
 
-_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
-
-
-def _decode(data: bytes) -> Optional[np.ndarray]:
-    """BGR uint8 pixels of an encoded image, or None; a JPEG without its end marker is truncated."""
-    import cv2
-
-    if data[:2] == _JPEG_SOI and _JPEG_EOI not in data[-64:]:
-        raise ValueError("JPEG is truncated (no end-of-image marker)")
-    return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-
-
 def decode_image_file(path: str | Path) -> np.ndarray:
     """An image file as a BGR uint8 array; OSError/ValueError when it is missing or bad."""
-    img = _decode(Path(path).read_bytes())
+    img = decode_image_bytes(Path(path).read_bytes())
     if img is None:
         raise ValueError(f"{path} is not an image OpenCV can decode")
-    return img
-
-
-def decode_bgr(view, frame_token: str) -> np.ndarray:
-    """The camera image as a BGR uint8 array; FrameError naming the frame and file when it is bad.
-
-    One read and one OpenCV decode (which releases the GIL, so decode threads overlap the
-    model); a JPEG must end with its end-of-image marker, which catches truncated files, and
-    the decoded size must be the calibrated one.
-    """
-    path = view.image_path
-    try:
-        data = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise FrameError(frame_token, f"{view.name} image is missing", path, "image") from None
-    except OSError as exc:
-        raise FrameError(frame_token, f"{view.name} image cannot be read: {exc}", path, "image") from None
-    try:
-        img = _decode(data)
-    except ValueError as exc:
-        raise FrameError(frame_token, f"{view.name} image cannot be decoded: {exc}", path, "image") from None
-    if img is None:
-        raise FrameError(frame_token, f"{view.name} image cannot be decoded: not an image OpenCV can read", path, "image")
-    cam = view.camera
-    h, w = img.shape[:2]
-    if (w, h) != (cam.width_px, cam.height_px):
-        raise FrameError(
-            frame_token, f"{view.name} image is {w}x{h} but the calibration says {cam.width_px}x{cam.height_px}", path, "image"
-        )
     return img
 
 
@@ -568,8 +529,14 @@ class YoloDetector:
             for i in range(len(raw))
         ]
 
-    def boxes_for(self, frame: Frame) -> list[Detection2D]:
-        """The frame's detections in the detector's cameras (decoded and run now, one frame)."""
+    reads_images = True  # boxes_for takes the frame's shared FrameImages (one decode per image for every model)
+
+    def boxes_for(self, frame: Frame, images: Optional[FrameImages] = None) -> list[Detection2D]:
+        """The frame's detections in the detector's cameras (decoded and run now, one frame).
+
+        With ``images`` (the frame's decoded images, shared with the depth network) each image is
+        decoded there, once; without, here.
+        """
         token = frame.key.frame_token
         views = []
         for cam in self.cameras:
@@ -577,8 +544,9 @@ class YoloDetector:
                 views.append(frame.camera(cam))
             except KeyError as exc:
                 raise FrameError(token, str(exc.args[0]), None, "detect") from None
-        images = [decode_bgr(v, token) for v in views]
+        shared = images if images is not None else FrameImages(token)
+        bgr = [shared.bgr(v) for v in views]
         out: list[Detection2D] = []
-        for view, raw in zip(views, self.detect_images(images)):
+        for view, raw in zip(views, self.detect_images(bgr)):
             out.extend(self.detections(view.name, raw))
         return out

@@ -16,6 +16,7 @@ import numpy as np
 from te_label.foundation.errors import FrameError
 from te_label.foundation.records import BoxError, CameraView, Detection2D, Frame, TrafficElement3D, te_class
 from te_label.foundation.records.te3d import UNLIFTED_NO_LIDAR, UnliftedTE
+from te_label.io.datasets.images import FrameImages
 from te_label.stages.depth import BoxDepth, DepthBackend, provides_reference
 from te_label.stages.lift.fuse import FUSION_METHODS, NEEDS_POINTS, NEEDS_REFERENCE, FusionParams
 from te_label.stages.lift.project import ProjectedPoints, project_to_camera
@@ -30,13 +31,15 @@ def _opt(x: Optional[float]) -> Optional[float]:
 
 
 def _references(
-    frame: Frame, backend: DepthBackend, items: list[tuple[CameraView, list[Detection2D]]]
+    frame: Frame, backend: DepthBackend, items: list[tuple[CameraView, list[Detection2D]]], images: Optional[FrameImages]
 ) -> list[list[Optional[BoxDepth]]]:
     """One reference per box, per camera; the backend is called once per frame when it can batch cameras."""
     if not provides_reference(backend):
         return [[None] * len(dets) for _, dets in items]
     estimate_views = getattr(backend, "estimate_views", None)
-    if estimate_views is not None:
+    if estimate_views is not None and images is not None and getattr(backend, "reads_images", False):
+        refs = estimate_views(frame, items, images)
+    elif estimate_views is not None:
         refs = estimate_views(frame, items)
     else:
         refs = [backend.estimate(frame, view, dets) for view, dets in items]
@@ -66,10 +69,13 @@ def lift_frame(
     backend: DepthBackend,
     params: FusionParams,
     points_lidar: Optional[np.ndarray] = None,
+    images: Optional[FrameImages] = None,
 ) -> list[Union[TrafficElement3D, UnliftedTE]]:
     """3D elements for the detections of a frame, in detection order.
 
-    ``points_lidar`` is the frame's sweep in its own frame (None: no LiDAR, mono only). A box that
+    ``points_lidar`` is the frame's sweep in its own frame (None: no LiDAR, mono only). ``images``:
+    the frame's decoded camera images, shared with the detector, so a dense depth network reads
+    nothing again (None: the backend reads what it needs). A box that
     the rule cannot lift (depth backend ``none`` and no LiDAR support) comes back as an
     ``UnliftedTE``, which ``FrameRecord`` files under ``unlifted``.
     """
@@ -112,7 +118,7 @@ def lift_frame(
             )
         items.append((view, dets))
 
-    refs_per_camera = _references(frame, backend, items)
+    refs_per_camera = _references(frame, backend, items, images)
     results: dict[int, Union[TrafficElement3D, UnliftedTE]] = {}
     for (view, dets), indices, refs in zip(items, by_camera.values(), refs_per_camera):
         cam = view.camera
