@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.te-label-installed
 
-.PHONY: test demo env schemas clean bench bench-run bench-lift bench-detect
+.PHONY: test demo env schemas clean bench bench-run bench-lift bench-detect bench-cluster bench-gpu
 
 $(STAMP): pyproject.toml constraints.txt scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV)
@@ -27,6 +27,10 @@ bench-lift: $(STAMP)
 # detect throughput: pipelined stage vs a bare model.predict loop (not part of `make test`); JSON in bench_out/
 bench-detect: $(STAMP)
 	$(PY) benchmarks/bench_detect.py --letterbox-ab --json bench_out/bench_detect.json
+
+# lidar-cluster's DBSCAN: the own (scipy) one vs open3d's cluster_dbscan, same clusters and speed; JSON in bench_out/
+bench-cluster: $(STAMP)
+	$(PY) benchmarks/bench_cluster.py --json bench_out/bench_cluster.json
 
 clean:
 	rm -rf demo_out .pytest_cache

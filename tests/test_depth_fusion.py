@@ -14,7 +14,7 @@ from te_label.pipeline import load_config
 from te_label.runs.job import run_job
 from te_label.stages.depth import BACKENDS
 from te_label.stages.lift import FusionParams
-from te_label.stages.lift.fuse import dbscan, fuse_lidar_cluster, fuse_lidar_median, fuse_mono, fuse_reference
+from te_label.stages.lift.fuse import dbscan, dbscan_scipy, fuse_lidar_cluster, fuse_lidar_median, fuse_mono, fuse_reference
 
 P = FusionParams()
 
@@ -52,15 +52,17 @@ def test_lidar_cluster_takes_the_cluster_nearest_the_ego():
 
 
 def test_dbscan_matches_open3d():
-    o3d = pytest.importorskip("open3d")
+    """The scipy fallback gives open3d's clusters (``dbscan`` itself is open3d when it is installed)."""
+    o3d = pytest.importorskip("open3d", reason="open3d (the pointcloud extra) is not installed")
     rng = np.random.default_rng(4)
     pts = np.concatenate(
         [_cluster(c, n, rng, 0.15) for c, n in [((0, 0, 10), 30), ((3, 0, 10), 20), ((0, 0, 25), 40)]]
         + [rng.uniform(-10, 10, (15, 3)) + [0, 0, 40]]
     )
-    ours = dbscan(pts, 0.6, 3)
+    ours = dbscan_scipy(pts, 0.6, 3)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     theirs = np.asarray(pcd.cluster_dbscan(eps=0.6, min_points=3))
+    np.testing.assert_array_equal(dbscan(pts, 0.6, 3), theirs)
     assert ours.max() == theirs.max() == 2
     # same partition (cluster numbers may differ): a bijection between labels
     pairs = set(zip(ours.tolist(), theirs.tolist()))

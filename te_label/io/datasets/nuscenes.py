@@ -64,6 +64,9 @@ class NuScenesAdapter:
         if missing:
             raise DatasetError(f"{self._table_path('sensor')}: no sensor channel {missing} (has {sorted(known_channels)})")
         self._calib = {c["token"]: c for c in tables["calibrated_sensor"]}
+        # validated once per calibrated_sensor (a log's calibration), not once per frame; failures are not kept
+        self._sensor_SE3_of: dict[str, SE3] = {}
+        self._camera_of: dict[tuple[str, int, int], PinholeCamera] = {}
         channel_of_calib = {c["token"]: channel_of_sensor.get(c["sensor_token"]) for c in tables["calibrated_sensor"]}
         self._poses = {p["token"]: p for p in tables["ego_pose"]}
         wanted = set(self.cameras) | {LIDAR_CHANNEL}
@@ -134,8 +137,12 @@ class NuScenesAdapter:
             raise FrameError(frame_token, f"ego_pose {token}: {exc}", self._table_path("ego_pose"), "load") from None
 
     def _sensor_SE3(self, calib: dict, frame_token: str) -> SE3:
+        cached = self._sensor_SE3_of.get(calib["token"])
+        if cached is not None:
+            return cached
         try:
-            return SE3.from_quat_wxyz(calib["rotation"], calib["translation"])
+            pose = self._sensor_SE3_of[calib["token"]] = SE3.from_quat_wxyz(calib["rotation"], calib["translation"])
+            return pose
         except GeometryError as exc:
             raise FrameError(
                 frame_token, f"calibrated_sensor {calib['token']}: {exc}", self._table_path("calibrated_sensor"), "load"
@@ -151,18 +158,25 @@ class NuScenesAdapter:
                     key.frame_token, f"no {channel} keyframe in sample_data", self._table_path("sample_data"), "load"
                 )
             calib = self._calib[sd["calibrated_sensor_token"]]
-            try:
-                camera = PinholeCamera.from_K(
-                    channel,
-                    np.asarray(calib["camera_intrinsic"], dtype=np.float64),
-                    int(sd["width"]),
-                    int(sd["height"]),
-                    self._sensor_SE3(calib, key.frame_token),
-                )
-            except GeometryError as exc:
-                raise FrameError(
-                    key.frame_token, f"calibrated_sensor {calib['token']}: {exc}", self._table_path("calibrated_sensor"), "load"
-                ) from None
+            camera_key = (calib["token"], int(sd["width"]), int(sd["height"]))
+            camera = self._camera_of.get(camera_key)
+            if camera is None:
+                try:
+                    camera = PinholeCamera.from_K(
+                        channel,
+                        np.asarray(calib["camera_intrinsic"], dtype=np.float64),
+                        camera_key[1],
+                        camera_key[2],
+                        self._sensor_SE3(calib, key.frame_token),
+                    )
+                except GeometryError as exc:
+                    raise FrameError(
+                        key.frame_token,
+                        f"calibrated_sensor {calib['token']}: {exc}",
+                        self._table_path("calibrated_sensor"),
+                        "load",
+                    ) from None
+                self._camera_of[camera_key] = camera
             views.append(
                 CameraView(
                     camera=camera,

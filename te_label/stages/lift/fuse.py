@@ -99,12 +99,33 @@ def fuse_mono(
 
 
 def dbscan(points: np.ndarray, eps_m: float, min_points: int) -> np.ndarray:
-    """DBSCAN cluster labels (N,) of 3D points, -1 for noise; clusters numbered in order of discovery.
+    """DBSCAN cluster labels (N,) of 3D points, -1 for noise.
 
     A core point has at least ``min_points`` points (itself included) within ``eps_m``; clusters
-    are the core points connected through such neighbourhoods, plus the border points they reach
-    (a border point reachable from two clusters joins the first one found, scanning by index).
-    Same definition as open3d's ``PointCloud.cluster_dbscan``.
+    are the core points connected through such neighbourhoods, plus the border points they reach.
+    open3d's ``PointCloud.cluster_dbscan`` when open3d is installed (the ``pointcloud`` extra),
+    else :func:`dbscan_scipy`. ``make bench-cluster`` (benchmarks/bench_cluster.py, 200 box-sized
+    sets per size, 3-1,500 points, 2-core machine): the same clusters in every set and the same
+    ``lidar-cluster`` depth, open3d 2-4x faster at every size (one OpenMP thread: 0.05 vs 0.10 ms
+    at 3 points, 0.45 vs 1.3 ms at 100, 66 vs 228 ms at 1,500). Importing open3d costs ~2 s once
+    per process, paid only by runs with ``lidar-cluster``.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(p) == 0 or len(p) < min_points:
+        return np.full(len(p), -1, dtype=np.int64)
+    try:  # function-local: open3d is an optional, heavy dependency (the pointcloud extra)
+        import open3d as o3d
+    except ImportError:
+        return dbscan_scipy(p, eps_m, min_points)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    return np.asarray(pcd.cluster_dbscan(eps=float(eps_m), min_points=int(min_points), print_progress=False), dtype=np.int64)
+
+
+def dbscan_scipy(points: np.ndarray, eps_m: float, min_points: int) -> np.ndarray:
+    """DBSCAN as :func:`dbscan` defines it, on scipy's cKDTree (used when open3d is not installed).
+
+    Clusters numbered in order of discovery; a border point reachable from two clusters joins the
+    first one found, scanning by index (as open3d does).
     """
     from scipy.spatial import cKDTree
 
