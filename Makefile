@@ -32,6 +32,10 @@ bench-detect: $(STAMP)
 bench-cluster: $(STAMP)
 	$(PY) benchmarks/bench_cluster.py --json bench_out/bench_cluster.json
 
+# the model path on a GPU: batched detect -> depth -> lift vs a bare sequential loop (skips without CUDA); JSON in bench_out/
+bench-gpu: $(STAMP)
+	$(PY) benchmarks/bench_gpu.py --json bench_out/bench_gpu.json
+
 clean:
 	rm -rf demo_out .pytest_cache
 

@@ -95,7 +95,7 @@ class DepthAnythingDepth(DenseDepthBackend):
         import torch
 
         inputs = self.processor(images=images, return_tensors="pt")
-        pixel_values = inputs["pixel_values"].to(self.device)
+        pixel_values = inputs["pixel_values"].to(self.device, dtype=self.model.dtype)  # FP16 when the model was halved
         with torch.inference_mode():
             depth = self.model(pixel_values=pixel_values).predicted_depth  # (B, h, w) metres
         depth = depth.float().cpu().numpy()
