@@ -87,3 +87,31 @@ def test_the_shared_images_give_the_same_lift_as_reading_them_again(sample6, tmp
         assert np.isfinite([te.reference_depth_m for te in shared]).all()
         compared += 1
     assert compared >= 3
+
+
+def test_boxes_file_and_depth_network_read_once_and_a_cached_relift_does_not_decode(sample6, tmp_path):
+    """Boxes from OpenLane-V2 (no detector): the depth input is decoded once; with cached maps only the check reads."""
+    adapter = NuScenesAdapter(sample6 / "nuscenes")
+    boxes = open_box_source("openlanev2", str(sample6 / "openlanev2"))
+    depth = open_depth_backend(
+        "depth-anything", model=str(build_tiny_depth_anything(tmp_path / "da")), cache_dir=str(tmp_path / "c")
+    )
+    forwards = ForwardCounter(depth.model)
+    labeller = FrameLabeller(adapter, boxes, depth, FusionParams(), StageTimers())
+    opens = OpenCounter()
+    records = {}
+    for attempt in ("fill", "cached"):
+        before = forwards.n
+        for key in adapter.frame_keys():
+            frame = adapter.load_frame(key)
+            opens.watch = {str(Path(v.image_path).resolve()) for v in frame.cameras}
+            opens.counts.clear()
+            opens.on = True
+            record = labeller(key)
+            opens.on = False
+            if record.status == "ok":
+                assert dict(opens.counts) == {p: 1 for p in opens.watch}, (attempt, key.frame_token)
+            records.setdefault(key.frame_token, []).append(record)
+        ran = forwards.n - before
+        assert ran >= 3 if attempt == "fill" else ran == 0
+    assert all(a == b for a, b in records.values())  # the cached lift equals the one that filled the cache

@@ -82,7 +82,7 @@ class FrameLabeller:
                 for view in frame.cameras:
                     if view.name in images:
                         continue  # decoded (and checked) for the detector
-                    if view.name in boxed:
+                    if view.name in boxed and self.depth.needs_image(frame, view):  # type: ignore[attr-defined]
                         images.bgr(view)  # the depth network's input, decoded once here (checked as it decodes)
                     else:
                         check_image(view, key.frame_token)

@@ -282,6 +282,11 @@ class DenseDepthBackend:
             self._cache = DepthMapCache(self._cache_dir, self.model_key)
         return self._cache
 
+    def needs_image(self, frame: "Frame", view: "CameraView") -> bool:
+        """Whether a lift of this camera would run the network (no cached map), i.e. needs the pixels."""
+        cache = self.cache
+        return cache is None or not cache.path(frame.key.dataset, frame.key.frame_token, view.name).is_file()
+
     def _run_network(self, frame: "Frame", views: Sequence["CameraView"], shared: Optional[FrameImages] = None) -> list[DepthMap]:
         token = frame.key.frame_token
         shared = shared if shared is not None else FrameImages(token)
