@@ -59,9 +59,15 @@ class _MapsOfFrame:
     """A depth backend over maps already computed for this frame (what the lift asks for)."""
 
     provides_reference = True
+    reads_images = False  # the maps are there already
 
     def __init__(self, backend: DenseDepthBackend, maps: dict[str, DepthMap]) -> None:
         self.name, self.backend, self.maps = backend.name, backend, maps
+
+    def __getattr__(self, name: str) -> object:  # the rest (e.g. reference_sigma_log) is the backend's
+        if name == "backend":
+            raise AttributeError(name)
+        return getattr(self.backend, name)
 
     def estimate_views(self, frame: Frame, items: Sequence[tuple[CameraView, Sequence[Detection2D]]]) -> list[list[BoxDepth]]:
         b = self.backend
