@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.te-label-installed
 
-.PHONY: test demo env schemas clean bench bench-run bench-lift bench-detect
+.PHONY: test demo env schemas clean bench bench-run bench-lift bench-detect bench-cluster bench-gpu
 
 $(STAMP): pyproject.toml constraints.txt scripts/setup_env.sh
 	bash scripts/setup_env.sh $(VENV)
@@ -32,6 +32,14 @@ bench-detect: $(STAMP)
 .PHONY: test-reliability
 test-reliability: $(STAMP)
 	$(PY) -m pytest -q -ra tests/test_reliability.py
+
+# lidar-cluster's DBSCAN: the own (scipy) one vs open3d's cluster_dbscan, same clusters and speed; JSON in bench_out/
+bench-cluster: $(STAMP)
+	$(PY) benchmarks/bench_cluster.py --json bench_out/bench_cluster.json
+
+# the model path on a GPU: batched detect -> depth -> lift vs a bare sequential loop (skips without CUDA); JSON in bench_out/
+bench-gpu: $(STAMP)
+	$(PY) benchmarks/bench_gpu.py --json bench_out/bench_gpu.json
 
 clean:
 	rm -rf demo_out .pytest_cache

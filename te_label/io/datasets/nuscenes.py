@@ -67,6 +67,9 @@ class NuScenesAdapter:
         if missing:
             raise DatasetError(f"{self._table_path('sensor')}: no sensor channel {missing} (has {sorted(known_channels)})")
         self._calib = {c["token"]: c for c in tables["calibrated_sensor"]}
+        # validated once per calibrated_sensor (a log's calibration), not once per frame; failures are not kept
+        self._sensor_SE3_of: dict[str, SE3] = {}
+        self._camera_of: dict[tuple[str, int, int], PinholeCamera] = {}
         channel_of_calib = {c["token"]: channel_of_sensor.get(c["sensor_token"]) for c in tables["calibrated_sensor"]}
         self._poses = {p["token"]: p for p in tables["ego_pose"]}
         wanted = set(self.cameras) | {LIDAR_CHANNEL}
@@ -160,7 +163,12 @@ class NuScenesAdapter:
         return calib
 
     def _sensor_SE3(self, calib: dict, frame_token: str) -> SE3:
-        return self._se3(calib, frame_token, self._table_path("calibrated_sensor"), f"calibrated_sensor {calib['token']}")
+        # validated once per calibration row (a bad one fails every frame that uses it), then cached
+        cached = self._sensor_SE3_of.get(calib["token"])
+        if cached is None:
+            table, what = self._table_path("calibrated_sensor"), f"calibrated_sensor {calib['token']}"
+            cached = self._sensor_SE3_of[calib["token"]] = self._se3(calib, frame_token, table, what)
+        return cached
 
     def _se3(self, row: dict, frame_token: str, table: Path, what: str) -> SE3:
         q = unit_quaternion(row, "rotation", frame_token, table, what)
@@ -181,16 +189,22 @@ class NuScenesAdapter:
             what = f"sample_data {sd['token']}"
             calib = self._calib_row(sd, key.frame_token)
             calib_table, calib_what = self._table_path("calibrated_sensor"), f"calibrated_sensor {calib['token']}"
-            try:
-                camera = PinholeCamera.from_K(
-                    channel,
-                    numbers(calib, "camera_intrinsic", (3, 3), key.frame_token, calib_table, calib_what),
-                    integer(sd, "width", key.frame_token, sd_table, what),
-                    integer(sd, "height", key.frame_token, sd_table, what),
-                    self._sensor_SE3(calib, key.frame_token),
-                )
-            except GeometryError as exc:
-                raise FrameError(key.frame_token, f"{calib_what}: {exc}", calib_table, "load") from None
+            width_px = integer(sd, "width", key.frame_token, sd_table, what)
+            height_px = integer(sd, "height", key.frame_token, sd_table, what)
+            camera_key = (calib["token"], width_px, height_px)
+            camera = self._camera_of.get(camera_key)  # validated and built once per calibration and image size
+            if camera is None:
+                try:
+                    camera = PinholeCamera.from_K(
+                        channel,
+                        numbers(calib, "camera_intrinsic", (3, 3), key.frame_token, calib_table, calib_what),
+                        width_px,
+                        height_px,
+                        self._sensor_SE3(calib, key.frame_token),
+                    )
+                except GeometryError as exc:
+                    raise FrameError(key.frame_token, f"{calib_what}: {exc}", calib_table, "load") from None
+                self._camera_of[camera_key] = camera
             relpath = field(sd, "filename", key.frame_token, sd_table, what)
             views.append(
                 CameraView(
