@@ -1,18 +1,44 @@
 # `make test` and `make demo` create .venv when it is missing and install everything first.
+#
+# The dev loop (CI, .ci/run, runs lint, typecheck and test):
+#   make lint        ruff check, ruff format --check, import-linter's layer contracts
+#   make typecheck   mypy, with the files and strictness of [tool.mypy] in pyproject.toml
+#   make test-fast   every test but the @pytest.mark.slow ones (detector training, Ray, the sentence encoder)
+#   make test        the whole suite
+#
+# The core profile: te-label's core (foundation, io, lift, size-prior depth, pipeline, aggregation,
+# consumers without torch) installed without the models/pointcloud/readers/ray extras, for a fast
+# loop; the tests that need an extra skip, saying which:
+#   make test-fast VENV=/tmp/core-venv PROFILE=core
+# (PROFILE=core makes the environment with TE_LABEL_PROFILE=core scripts/setup_env.sh, i.e.
+# `pip install -e '.[dev]'`; a venv made that way by hand works too.)
 VENV ?= .venv
+PROFILE ?= full
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.te-label-installed
+STAMP := $(VENV)/.te-label-installed$(if $(filter core,$(PROFILE)),-core,)
+PYTEST_ARGS ?=
 
-.PHONY: test demo env schemas clean bench bench-run bench-lift bench-detect
+.PHONY: test test-fast lint typecheck demo env schemas clean bench bench-run bench-lift bench-detect
 
 $(STAMP): pyproject.toml constraints.txt scripts/setup_env.sh
-	bash scripts/setup_env.sh $(VENV)
+	TE_LABEL_PROFILE=$(PROFILE) bash scripts/setup_env.sh $(VENV)
 	touch $(STAMP)
 
 env: $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -ra
+	$(PY) -m pytest -q -ra $(PYTEST_ARGS)
+
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -ra -m "not slow" $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports
+
+typecheck: $(STAMP)
+	$(PY) -m mypy
 
 demo: $(STAMP)
 	VENV=$(VENV) bash scripts/demo.sh

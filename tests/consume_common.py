@@ -1,37 +1,16 @@
 """One labelled run of the sample20 fixture, shared by the planner/consume test modules.
 
-``labelled_sample20(sample20, tmp_path_factory)`` runs ``te-label run`` once per test session
-(the first module that asks) and returns the run folder; treat it as read-only (copy it first
-to change anything).
+``labelled_sample20(sample20, tmp_path_factory)`` returns the run folder of conftest's session run
+(``te-label run`` once per test session, the first module that asks); treat it as read-only (copy
+it first to change anything).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from conftest import run_cli
-
-_RUNS: dict[str, Path] = {}
+from conftest import labelled_sample20_run
 
 
 def labelled_sample20(sample20: Path, tmp_path_factory) -> Path:
-    key = str(sample20)
-    if key not in _RUNS:
-        out = tmp_path_factory.mktemp("consume_run") / "run"
-        run_cli(
-            "run",
-            "--pipeline",
-            "pipelines/nuscenes.yaml",
-            "--dataroot",
-            sample20 / "nuscenes",
-            "--openlanev2",
-            sample20 / "openlanev2",
-            "--out",
-            out,
-            "--frames-per-shard",
-            "8",
-            "--no-progress",
-            check=True,
-        )
-        _RUNS[key] = out
-    return _RUNS[key]
+    return labelled_sample20_run(sample20, tmp_path_factory)[0]

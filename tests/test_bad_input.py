@@ -169,6 +169,7 @@ def test_strict_fails_with_exit_code(sample6_copy, tmp_path):
         tmp_path / "o",
         "--strict",
         "--no-progress",
+        subprocess=True,  # the exit code of the installed console script, not only of the Typer app
     )
     assert proc.returncode == 5, proc.stderr
     assert f.key.frame_token in proc.stderr and "LiDAR file is missing" in proc.stderr

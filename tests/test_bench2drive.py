@@ -8,7 +8,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from bench2drive_fixture import GOLDEN_PIXEL_101, LIGHTS, ROUTE, write_route
-from conftest import run_cli
+from conftest import need, run_cli
 
 from te_label.foundation.errors import DatasetError, FrameError
 from te_label.foundation.records import te_class
@@ -24,6 +24,7 @@ from te_label.io.datasets.bench2drive import (
 
 @pytest.fixture(scope="module")
 def b2d_root(tmp_path_factory):
+    need("laspy", extra="pointcloud")  # the route's LiDAR is .laz
     root = tmp_path_factory.mktemp("b2d") / "v1_parent"
     write_route(root / "v1")
     return root

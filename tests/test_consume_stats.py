@@ -6,7 +6,7 @@ from collections import Counter
 
 import pyarrow.parquet as pq
 import pytest
-from conftest import run_cli
+from conftest import need, run_cli
 from consume_common import labelled_sample20
 
 from te_label.consumers.stats import compute_stats, format_stats
@@ -35,6 +35,7 @@ def test_stats_equal_independent_counts(run_dir, sample20, tmp_path):
     with_te = {t["frame_token"] for t in truth}
     per_class = Counter(TE_CLASSES[t["class_id"]].name for t in truth)
     # the depth-source mix from the shards, with duckdb
+    need("duckdb", extra="readers")
     import duckdb
 
     files = sorted(str(p) for p in (run_dir / "shards").glob("*.parquet"))

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 import test_depth_support  # noqa: F401  (offline environment first)
-from conftest import run_cli
+from conftest import need, run_cli
 from test_depth_support import build_tiny_depth_anything, build_tiny_yolo_depth
 
 from te_label.consumers.evaluation.depth import evaluate_depth
@@ -25,11 +25,13 @@ from te_label.stages.lift import FusionParams, lift_frame, project_to_camera
 
 @pytest.fixture(scope="module")
 def tiny_da(tmp_path_factory):
+    need("torch", "transformers", extra="models")
     return build_tiny_depth_anything(tmp_path_factory.mktemp("tiny-da") / "model")
 
 
 @pytest.fixture(scope="module")
 def tiny_yolo_pt(tmp_path_factory):
+    need("torch", "ultralytics", extra="models")
     return build_tiny_yolo_depth(tmp_path_factory.mktemp("tiny-yolo") / "yolo26n-depth-cal.pt", cal_b=2.5)
 
 
@@ -86,6 +88,7 @@ def test_depth_anything_from_a_saved_folder_lifts_a_frame(tiny_da, sample6):
 
 
 def test_depth_anything_refuses_relative_models_and_missing_folders(tmp_path):
+    need("torch", "transformers", extra="models")
     rel = build_tiny_depth_anything(tmp_path / "relative", metric=False)
     with pytest.raises(ConfigError, match="relative"):
         open_depth_backend("depth-anything", model=str(rel))
@@ -242,6 +245,7 @@ def test_eval_depth_metrics_against_projected_lidar(sample6):
 
 
 def test_eval_depth_command_with_a_network(sample6, tmp_path):
+    need("torch", "ultralytics", extra="models")
     pipeline = tmp_path / "depth.yaml"
     pipeline.write_text("depth:\n  backend: ultralytics-depth\n  model: yolo26n-depth.yaml\n  metric: true\n  imgsz: 256\n")
     out = tmp_path / "eval-depth.json"

@@ -12,7 +12,7 @@ import shutil
 
 import pytest
 import yaml
-from conftest import REPO, run_cli
+from conftest import REPO, need, run_cli
 from detect_common import boxes_rows, recall
 
 from te_label.foundation.errors import ConfigError
@@ -24,6 +24,8 @@ RECALL_BOUND = 0.8  # class-agnostic, IoU >= 0.5 one-to-one, conf 0.25, on sampl
 CLASS_RECALL_BOUND = 0.65  # class-aware, same matching
 PRECISION_BOUND = 0.7  # matched boxes / boxes, class-agnostic
 HELD_OUT_MAP50_BOUND = 0.7  # the card's own held-out measurement (eval-detect on seed 21)
+
+need("ultralytics", "cv2", extra="models")
 
 
 def test_the_builtin_model_ships_in_the_package_with_its_card():

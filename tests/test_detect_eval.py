@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import run_cli
+from conftest import need, run_cli
 
 from te_label.consumers.evaluation.detect import Box, evaluate_boxes
 
@@ -36,6 +36,7 @@ PREDS = [
 
 
 def _pycocotools(truth, preds, images):
+    need("pycocotools", extra="models")  # the reference implementation the mAP is checked against
     from pycocotools.coco import COCO
     from pycocotools.cocoeval import COCOeval
 

@@ -7,7 +7,8 @@ import os
 import subprocess
 import sys
 
-from conftest import REPO
+import pytest
+from conftest import REPO, need
 
 HOOKED = r"""
 import json, socket, sys
@@ -36,7 +37,9 @@ print("RESULT " + json.dumps({"events": events, "codes": codes}))
 """
 
 
+@pytest.mark.slow  # trains a detector (one epoch) in a fresh interpreter
 def test_no_socket_during_train_detect_and_eval(sample6, tmp_path):
+    need("torch", "ultralytics", extra="models")
     train_out, boxes, report = tmp_path / "train", tmp_path / "boxes.jsonl", tmp_path / "eval.json"
     commands = [
         [

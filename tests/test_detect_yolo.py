@@ -22,11 +22,14 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import yaml
-from conftest import REPO, run_cli
+from conftest import REPO, need, run_cli
 from detect_common import boxes_rows as _rows
 from detect_common import recall as _recall
 
 from te_label.io.shards.reader import read_table
+
+pytestmark = pytest.mark.slow  # trains a detector (minutes on CPU)
+need("torch", "ultralytics", extra="models")
 
 RECALL_BOUND = 0.3  # class-agnostic, IoU >= 0.5, conf 0.25, on sample6 (measured 0.42)
 CLASS_RECALL_BOUND = 0.15  # class-aware, same matching (measured 0.24)

@@ -10,7 +10,7 @@ import navsim_fixture as nf
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import run_cli
+from conftest import need, run_cli
 
 from te_label.foundation.errors import DatasetError, FrameError
 from te_label.io.datasets import open_adapter
@@ -23,6 +23,7 @@ LOG_A, LOG_B = list(nf.LOGS)
 
 @pytest.fixture(scope="module")
 def fixture(tmp_path_factory):
+    need("pypcd4", extra="pointcloud")  # the logs' LiDAR is .pcd
     return nf.write_navsim_fixture(tmp_path_factory.mktemp("navsim") / "openscene")
 
 

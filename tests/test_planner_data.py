@@ -8,6 +8,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from conftest import need
 from consume_common import labelled_sample20
 
 from te_label.consumers.planner import bev_grid, read_te_arrays
@@ -65,6 +66,7 @@ def test_filters_select_what_they_say(run_dir):
 
 
 def test_dataloader_batches_of_4_with_2_workers(run_dir):
+    need("torch", extra="models")
     import torch
     from torch.utils.data import DataLoader
 
@@ -100,6 +102,7 @@ def test_dataloader_batches_of_4_with_2_workers(run_dir):
 
 
 def test_topology_table_is_joined_when_present(run_dir, tmp_path):
+    need("torch", extra="models")  # TEDataset is a torch Dataset
     from te_label.consumers.planner import TEDataset, collate_tes
 
     run = tmp_path / "run"

@@ -1,35 +1,19 @@
-"""End to end on the generated sample, through the CLI as a subprocess."""
+"""End to end on the generated sample, through the CLI."""
 
 import json
 
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import run_cli
+from conftest import need, run_cli
 
 from te_label.consumers.evaluation.lift3d import evaluate
 from te_label.io.shards.reader import read_shard_metadata, read_table, shard_files
 
 
 @pytest.fixture(scope="module")
-def sample_run(sample20, tmp_path_factory):
-    out = tmp_path_factory.mktemp("run") / "run"
-    proc = run_cli(
-        "run",
-        "--pipeline",
-        "pipelines/nuscenes.yaml",
-        "--dataroot",
-        sample20 / "nuscenes",
-        "--openlanev2",
-        sample20 / "openlanev2",
-        "--out",
-        out,
-        "--frames-per-shard",
-        "8",
-        "--no-progress",
-        check=True,
-    )
-    return out, proc
+def sample_run(sample20_run):
+    return sample20_run  # conftest's session run: te-label run --pipeline pipelines/nuscenes.yaml, 8 frames per shard
 
 
 def test_accuracy_on_the_sample(sample_run, sample20):
@@ -89,6 +73,7 @@ def test_every_element_reprojects_onto_its_box_center(sample_run, sample20):
 def test_shards_read_with_pandas_polars_duckdb(sample_run):
     out, _ = sample_run
     files = [str(f) for f in shard_files(out)]
+    need("duckdb", "pandas", "polars", extra="readers")
     import duckdb
     import pandas as pd
     import polars as pl

@@ -38,6 +38,7 @@ def test_two_workers_write_identical_shards(sample20, tmp_path, local1):
         "2",
         "--no-progress",
         check=True,
+        subprocess=True,  # worker processes of the real console script, not forks of pytest
     )
     assert "labelled 20 frame(s)" in proc.stdout
     a, b = shard_tables(local1), shard_tables(out)
@@ -104,6 +105,7 @@ def test_failed_unit_is_retried_then_reported(sample20, tmp_path, monkeypatch, l
     assert len(summary["failed_units"]) == 1 and "always fails" in summary["failed_units"][0]["failed"]
 
 
+@pytest.mark.slow  # starts a Ray cluster
 def test_ray_executor_matches_local_run(sample20, tmp_path, local1):
     ray = pytest.importorskip("ray", reason="Ray is an optional extra (te-label[ray])")
     os.environ["RAY_USAGE_STATS_ENABLED"] = "0"
