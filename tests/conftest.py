@@ -28,10 +28,13 @@ TE_LABEL = Path(sys.executable).parent / "te-label"
 def need(*modules: str, extra: str) -> None:
     """Skip unless the optional packages are installed (``te-label[EXTRA]``; the core profile has none).
 
-    In a test or fixture it skips that test; at module level, the module.
+    In a test or fixture it skips that test; at module level, the module. The reason names the
+    caller (pytest reports the skip at this line).
     """
+    caller = sys._getframe(1)
+    where = f"{Path(caller.f_code.co_filename).name}:{caller.f_lineno}"
     for name in modules:
-        pytest.importorskip(name, reason=f"needs {name}, an optional dependency (te-label[{extra}]); not installed here")
+        pytest.importorskip(name, reason=f"{where} needs {name}, an optional dependency (te-label[{extra}]); not installed here")
 
 
 @pytest.fixture(scope="session")

@@ -61,7 +61,8 @@ TRAIN_ARGS = [
 @pytest.fixture(scope="module")
 def trained(sample20, tmp_path_factory):
     out = tmp_path_factory.mktemp("detector")
-    proc = run_cli("train-detector", "--sample", sample20, "--out", out, *TRAIN_ARGS, timeout=900, check=True)
+    # a process of its own: training seeds the global RNGs and sets torch's thread count and deterministic mode
+    proc = run_cli("train-detector", "--sample", sample20, "--out", out, *TRAIN_ARGS, timeout=900, check=True, subprocess=True)
     return out, proc
 
 
