@@ -122,7 +122,8 @@ class CliResult:
 
 
 def run_cli(*args: str, timeout: float = 300, check: bool = False, subprocess: bool = False) -> CliResult:
-    """``te-label ARGS``: in this process by default; ``subprocess=True`` runs the installed console script."""
+    """``te-label ARGS``: in this process by default; ``subprocess=True`` runs the installed console script
+    (``timeout`` applies to it; in process, pytest-timeout's limit holds)."""
     argv = [str(a) for a in args]
     if subprocess:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
