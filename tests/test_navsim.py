@@ -11,7 +11,7 @@ import navsim_fixture as nf
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import run_cli
+from conftest import need, run_cli
 
 from te_label.foundation.errors import DatasetError, FrameError
 from te_label.io.datasets import open_adapter
@@ -33,6 +33,7 @@ def index_cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def fixture(tmp_path_factory, index_cache):
+    need("pypcd4", extra="pointcloud")  # the logs' LiDAR is .pcd
     return nf.write_navsim_fixture(tmp_path_factory.mktemp("navsim") / "openscene")
 
 
