@@ -168,6 +168,7 @@ def test_non_identity_lidar2ego_is_ignored_and_reported(fixture, tmp_path, capfd
         "--no-progress",
         "--no-aggregate",
         check=True,
+        subprocess=True,  # the warning is once per log and process: a fresh process, as a user runs it
     )
     warned = [line for line in proc.stderr.splitlines() if "lidar2ego is not the identity" in line]
     assert len(warned) == 2 and any(LOG_A in w for w in warned) and any(LOG_B in w for w in warned)
