@@ -19,6 +19,12 @@ def sample_cmd(
     seed: int = typer.Option(0, "--seed", help="Random seed (the sample is deterministic for a seed)."),
     frames_per_scene: int = typer.Option(10, "--frames-per-scene", help="Keyframes per scene."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a sample already in OUT_DIR."),
+    style: str = typer.Option(
+        "default",
+        "--style",
+        help="Look of the images: default (fixed), random (domain randomisation, for training data) or holdout "
+        "(a look random never draws, for measuring generalisation).",
+    ),
 ) -> None:
     """Generate the built-in sample: a nuScenes-layout dataset with OpenLane-V2 boxes and exact truth."""
 
@@ -28,7 +34,11 @@ def sample_cmd(
 
         if frames < 1 or frames_per_scene < 1:
             raise ConfigError("--frames and --frames-per-scene must be >= 1")
-        s = generate_sample(out_dir, frames=frames, seed=seed, frames_per_scene=frames_per_scene, overwrite=overwrite)
+        if style not in ("default", "random", "holdout"):
+            raise ConfigError(f"--style must be default, random or holdout, got {style!r}")
+        s = generate_sample(
+            out_dir, frames=frames, seed=seed, frames_per_scene=frames_per_scene, overwrite=overwrite, style=style
+        )
         typer.echo(f"wrote {s.frames} frame(s) in {s.scenes} scene(s), {s.tes} TE(s) to {out_dir}")
         return 0
 

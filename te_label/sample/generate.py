@@ -32,11 +32,12 @@ import numpy as np
 
 from te_label.foundation.errors import ConfigError, OutputError
 from te_label.foundation.records.classes import LIGHT, SIGN, TE_CLASSES
+from te_label.sample import style as st
 from te_label.sample.annotate import TETruth, annotate_frame
 from te_label.sample.lanes import build_lanes, find_intersection, frame_annotation
 from te_label.sample.lidar import simulate_sweep
 from te_label.sample.raycast import RayCaster
-from te_label.sample.render import JPEG_QUALITY, render_frame
+from te_label.sample.render import render_frame
 from te_label.sample.sensors import (
     CAM_FRONT_K,
     CAM_NAME,
@@ -65,7 +66,7 @@ SIGN_CLASSES = tuple(c.class_id for c in TE_CLASSES if c.kind == SIGN)
 _OUTPUTS = ("nuscenes", "openlanev2", "truth.parquet")
 
 # rng stream keys (new streams are appended, so the existing ones keep their draws)
-_RNG_LAYOUT, _RNG_SCENE, _RNG_RENDER, _RNG_LIDAR, _RNG_BOXES, _RNG_SELECT, _RNG_LANES = range(7)
+_RNG_LAYOUT, _RNG_SCENE, _RNG_RENDER, _RNG_LIDAR, _RNG_BOXES, _RNG_SELECT, _RNG_LANES, _RNG_STYLE, _RNG_SIZES = range(9)
 
 
 class SampleOptionError(ConfigError, ValueError):
@@ -141,7 +142,13 @@ def _scene_te_classes(n_scenes: int, rng: np.random.Generator) -> list[list[int]
 
 
 def generate_sample(
-    out_dir: Path, frames: int = 20, seed: int = 0, frames_per_scene: int = 10, *, overwrite: bool = False
+    out_dir: Path,
+    frames: int = 20,
+    seed: int = 0,
+    frames_per_scene: int = 10,
+    *,
+    overwrite: bool = False,
+    style: str = "default",
 ) -> SampleSummary:
     """Generate the synthetic sample under ``out_dir`` (see the module docstring).
 
@@ -151,7 +158,13 @@ def generate_sample(
     Raises ``SampleExistsError`` (a FileExistsError) when ``out_dir`` already holds sample outputs
     and ``overwrite`` is False (with ``overwrite`` only those outputs are removed first), and
     ``SampleOptionError`` (a ValueError) for invalid arguments.
+
+    ``style`` (``te_label.sample.style``): ``default`` (the fixed look), ``random`` (domain
+    randomisation for training data) or ``holdout`` (a look ``random`` never draws, for
+    evaluating how a detector generalises).
     """
+    if style not in st.STYLES:
+        raise SampleOptionError(f"style must be one of {', '.join(st.STYLES)}, got {style!r}")
     if isinstance(frames, bool) or int(frames) != frames or frames < 1:
         raise SampleOptionError(f"frames must be a positive integer, got {frames!r}")
     if isinstance(frames_per_scene, bool) or int(frames_per_scene) != frames_per_scene or frames_per_scene < 1:
@@ -185,9 +198,19 @@ def generate_sample(
         t_lidar = [start_us + i * KEYFRAME_INTERVAL_US + (int(rng_s.integers(-4000, 4001)) if i else 0) for i in range(n_frames)]
         t_cam = [t - int(rng_s.integers(20_000, 45_001)) for t in t_lidar]
         wanted = carry + classes_per_scene[s]
+        sizes_range = st.size_range(style)
         scene, unplaced = build_scene(
-            s, rng_s, start_us, t_cam, wanted, empty_frame is not None and empty_frame[0] == s, element_base
+            s,
+            rng_s,
+            start_us,
+            t_cam,
+            wanted,
+            empty_frame is not None and empty_frame[0] == s,
+            element_base,
+            size_rng=None if sizes_range == (1.0, 1.0) else _rng(seed, _RNG_SIZES, s),
+            size_range=sizes_range,
         )
+        scene_style = st.scene_style(style, _rng(seed, _RNG_STYLE, s), [te.class_id for te in scene.tes])
         # lanes and topology: their own stream, laid around the finished layout (which they never change)
         rng_lanes = _rng(seed, _RNG_LANES, s)
         cam_x = np.array([scene.road_SE3_ego(t).compose(EGO_SE3_CAM_FRONT).translation[0] for t in t_cam])
@@ -227,7 +250,9 @@ def generate_sample(
         )
         for i in range(n_frames):
             frames_out.append(
-                _make_frame(seed, scene, caster, camera, s, i, sample_tokens[i], t_lidar[i], t_cam[i], logfile, nus_root)
+                _make_frame(
+                    seed, scene, caster, camera, s, i, sample_tokens[i], t_lidar[i], t_cam[i], logfile, nus_root, scene_style
+                )
             )
 
     first = np.cumsum([0] + sizes[:-1])
@@ -280,17 +305,11 @@ def _make_frame(
     t_cam_us: int,
     logfile: str,
     nus_root: Path,
+    scene_style: st.SceneStyle = st.DEFAULT_STYLE,
 ) -> FrameOut:
     world_SE3_ego_lidar = scene.world_SE3_ego(t_lidar_us)
     world_SE3_ego_cam = scene.world_SE3_ego(t_cam_us)
-    img = render_frame(scene, camera, world_SE3_ego_cam.compose(EGO_SE3_CAM_FRONT), _rng(seed, _RNG_RENDER, s, i))
-    buf = io.BytesIO()
-    img.save(buf, format="JPEG", quality=JPEG_QUALITY, subsampling=0)
-    jpeg = buf.getvalue()
-    cam_filename = f"samples/{CAM_NAME}/{logfile}__{CAM_NAME}__{t_cam_us}.jpg"
-    (nus_root / cam_filename).parent.mkdir(parents=True, exist_ok=True)
-    (nus_root / cam_filename).write_bytes(jpeg)
-
+    # LiDAR and truth first (their own rng streams): the style's occluders are drawn over truth boxes.
     sweep = simulate_sweep(scene, caster, world_SE3_ego_lidar.compose(EGO_SE3_LIDAR_TOP), _rng(seed, _RNG_LIDAR, s, i))
     lidar_filename = f"samples/{LIDAR_NAME}/{logfile}__{LIDAR_NAME}__{t_lidar_us}.pcd.bin"
     (nus_root / lidar_filename).parent.mkdir(parents=True, exist_ok=True)
@@ -299,6 +318,24 @@ def _make_frame(
     truths: list[TETruth] = annotate_frame(
         scene, caster, camera, world_SE3_ego_cam, world_SE3_ego_lidar, EGO_SE3_LIDAR_TOP, sweep, _rng(seed, _RNG_BOXES, s, i)
     )
+    style_rng = _rng(seed, _RNG_STYLE, s, i)
+    look = st.camera_look(scene_style.name, style_rng)
+    img = render_frame(
+        scene,
+        camera,
+        world_SE3_ego_cam.compose(EGO_SE3_CAM_FRONT),
+        _rng(seed, _RNG_RENDER, s, i),
+        style=scene_style,
+        look=look,
+        occlude_boxes=[t.box_px for t in truths],
+        style_rng=style_rng,
+    )
+    buf = io.BytesIO()
+    img.save(buf, format="JPEG", quality=look.jpeg_quality, subsampling=0)
+    jpeg = buf.getvalue()
+    cam_filename = f"samples/{CAM_NAME}/{logfile}__{CAM_NAME}__{t_cam_us}.jpg"
+    (nus_root / cam_filename).parent.mkdir(parents=True, exist_ok=True)
+    (nus_root / cam_filename).write_bytes(jpeg)
     return FrameOut(
         scene_index=s,
         sample_token=sample_token,

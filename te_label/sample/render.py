@@ -9,6 +9,9 @@ partly behind the camera are drawn correctly and those fully behind it are skipp
 Pixel convention: a projected point ``(u, v) = K p / z`` is in output pixels with pixel centres
 on integers (the convention of the written intrinsics). The supersampled canvas maps it to
 ``SS * u + (SS - 1) / 2``; ``Image.reduce(SS)`` averages each SS x SS block back to one pixel.
+
+Colours, lamp looks, sign artwork and camera effects come from a ``style.SceneStyle`` and a
+``style.CameraLook`` (the default ones: the constants below, the look the tests measure).
 """
 
 from __future__ import annotations
@@ -17,7 +20,8 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from te_label.foundation.geometry import SE3, PinholeCamera
-from te_label.sample.glyphs import SIGN_BACK, SIGN_FACES
+from te_label.sample import style as st
+from te_label.sample.glyphs import SIGN_BACK
 from te_label.sample.world import (
     LAMP_OFFSETS_FRAC,
     LAMP_RADIUS_FRAC,
@@ -30,18 +34,18 @@ from te_label.sample.world import (
 
 SS = 2
 Z_NEAR_M = 0.1
-JPEG_QUALITY = 90
+JPEG_QUALITY = st.JPEG_QUALITY
 
-SKY_TOP_RGB = np.array([92.0, 140.0, 206.0])
-SKY_HORIZON_RGB = np.array([204.0, 216.0, 228.0])
-ROAD_RGB = (72, 72, 75)
-SIDEWALK_RGB = (160, 157, 150)
-MARKING_RGB = (232, 232, 226)
-HOUSING_RGB = np.array([24.0, 24.0, 26.0])
-LAMP_ON_RGB = ((255, 40, 28), (255, 196, 0), (30, 240, 120))  # red, yellow, green
-LAMP_OFF_RGB = (52, 53, 50)
+SKY_TOP_RGB = np.array(st.SKY_TOP_RGB)
+SKY_HORIZON_RGB = np.array(st.SKY_HORIZON_RGB)
+ROAD_RGB = st.ROAD_RGB
+SIDEWALK_RGB = st.SIDEWALK_RGB
+MARKING_RGB = st.MARKING_RGB
+HOUSING_RGB = np.array(st.HOUSING_RGB, dtype=np.float64)
+LAMP_ON_RGB = st.LAMP_ON_RGB  # red, yellow, green
+LAMP_OFF_RGB = st.LAMP_OFF_RGB
 LIT_LAMP = {1: 0, 2: 2, 3: 1}  # class id -> lit lamp index (0 top/red, 1 middle/yellow, 2 bottom/green)
-_SUN_ROAD = np.array([0.35, 0.45, 0.82]) / np.linalg.norm([0.35, 0.45, 0.82])
+_SUN_ROAD = np.array(st.SUN_ROAD) / np.linalg.norm(st.SUN_ROAD)
 
 
 def painter_order(aabbs_lo: np.ndarray, aabbs_hi: np.ndarray, cam: np.ndarray) -> list[int]:
@@ -77,17 +81,24 @@ def painter_order(aabbs_lo: np.ndarray, aabbs_hi: np.ndarray, cam: np.ndarray) -
 
 
 class _Canvas:
-    def __init__(self, scene: SceneWorld, camera: PinholeCamera, world_SE3_cam: SE3):
+    def __init__(self, scene: SceneWorld, camera: PinholeCamera, world_SE3_cam: SE3, style: st.SceneStyle = st.DEFAULT_STYLE):
         self.scene = scene
+        self.style = style
         self.camera = camera
         self.cam_SE3_world = world_SE3_cam.inverse()
         self.cam_pos_world = world_SE3_cam.translation
-        self.sun_world = scene.world_SE3_road.rotation @ _SUN_ROAD
+        default = style is st.DEFAULT_STYLE
+        sun = _SUN_ROAD if default else np.array(style.sun_road) / np.linalg.norm(style.sun_road)
+        self.sun_world = scene.world_SE3_road.rotation @ sun
+        self.sky_horizon = SKY_HORIZON_RGB if default else np.array(style.sky_horizon_rgb)
+        sky_top = SKY_TOP_RGB if default else np.array(style.sky_top_rgb)
+        self.ground_rgb = style.ground_rgb or scene.ground_rgb
+        self.window_rgb = style.window_rgb or scene.window_rgb
         w, h = camera.width_px * SS, camera.height_px * SS
         horizon_v = self._horizon_v()
         rows = (np.arange(h) - (SS - 1) / 2) / SS
         frac = np.clip(rows / max(horizon_v, 1.0), 0.0, 1.0)[:, None] ** 0.7
-        col = SKY_TOP_RGB * (1 - frac) + SKY_HORIZON_RGB * frac
+        col = sky_top * (1 - frac) + self.sky_horizon * frac
         column = Image.fromarray(np.ascontiguousarray(col.astype(np.uint8)[:, None, :]), "RGB")
         self.image = column.resize((w, h), Image.NEAREST)
         self.draw = ImageDraw.Draw(self.image)
@@ -119,7 +130,7 @@ class _Canvas:
         lam = ambient + (1.0 - ambient) * max(0.0, float(normal_world @ self.sun_world))
         dist = float(np.linalg.norm(center_world - self.cam_pos_world))
         haze = 1.0 - np.exp(-dist / 700.0)
-        c = np.asarray(color, dtype=np.float64) * lam * (1 - haze) + SKY_HORIZON_RGB * haze
+        c = np.asarray(color, dtype=np.float64) * lam * (1 - haze) + self.sky_horizon * haze
         return tuple(int(v) for v in np.clip(c, 0, 255))
 
     # -- ground -----------------------------------------------------------------------------
@@ -133,7 +144,8 @@ class _Canvas:
             self.polygon(world_SE3_road.transform_points(q), color)
 
         far = cx + 3000.0
-        quad(cx - 5.0, far, -3000.0, 3000.0, self.scene.ground_rgb)
+        ROAD_RGB, SIDEWALK_RGB, MARKING_RGB = self.style.road_rgb, self.style.sidewalk_rgb, self.style.marking_rgb
+        quad(cx - 5.0, far, -3000.0, 3000.0, self.ground_rgb)
         quad(cx - 5.0, far, ROAD_HALF_WIDTH_M, SIDEWALK_OUTER_M, SIDEWALK_RGB)
         quad(cx - 5.0, far, -SIDEWALK_OUTER_M, -ROAD_HALF_WIDTH_M, SIDEWALK_RGB)
         quad(cx - 5.0, far, -ROAD_HALF_WIDTH_M, ROAD_HALF_WIDTH_M, ROAD_RGB)
@@ -170,13 +182,35 @@ class _Canvas:
                     continue
                 ei, ej = axes[:, i] * half[i], axes[:, j] * half[j]
                 corners = np.array([fc + ei + ej, fc + ei - ej, fc - ei - ej, fc - ei + ej])
-                color = HOUSING_RGB if prim.kind == "housing" else prim.color_rgb
+                color = self.housing_rgb(prim) if prim.kind == "housing" else prim.color_rgb
                 if not self.polygon(corners, self.shade(color, n, fc)):
                     continue
                 if prim.kind == "building" and k != 2:
                     self.windows(fc, axes[:, i] if i != 2 else axes[:, j], half[i] if i != 2 else half[j], half[2], n)
                 if prim.kind == "housing" and k == 1 and s > 0:
+                    look = self.style.light(prim.te_index)
+                    if look.backplate is not None:
+                        self.backplate(prim, look, corners, n, fc)
                     self.lamps(prim)
+
+    def housing_rgb(self, prim: Primitive):
+        if self.style is st.DEFAULT_STYLE:
+            return HOUSING_RGB
+        return np.array(self.style.light(prim.te_index).housing_rgb, dtype=np.float64)
+
+    def backplate(self, prim: Primitive, look: st.LightLook, face: np.ndarray, n: np.ndarray, fc: np.ndarray) -> None:
+        """A plate behind the housing face (1.5x its width, 1.15x its height), then the face again."""
+        te = self.scene.tes[prim.te_index]
+        behind = fc - n * 0.01
+        for grow, color in ((1.0, look.backplate_border), (0.88, look.backplate)):
+            if color is None:
+                continue
+            hw, hh = 0.75 * te.width_m * grow, 0.5 * te.height_m * (1.0 + 0.15 * grow)
+            plate = np.array(
+                [behind + s1 * hw * te.right_world + s2 * hh * te.up_world for s1, s2 in ((-1, 1), (1, 1), (1, -1), (-1, -1))]
+            )
+            self.polygon(plate, self.shade(color, n, fc))
+        self.polygon(face, self.shade(self.housing_rgb(prim), n, fc))
 
     def windows(self, face_center: np.ndarray, along: np.ndarray, half_along: float, half_z: float, normal: np.ndarray) -> None:
         """A grid of dark windows on a vertical building face (only when it is fully in front)."""
@@ -214,6 +248,9 @@ class _Canvas:
         face_h = (uv[:, 1].max() - uv[:, 1].min()) * SS
         r_m = LAMP_RADIUS_FRAC * te.width_m
         lit = LIT_LAMP.get(te.class_id, -1)
+        sty = self.style
+        look = sty.light(prim.te_index)
+        housing = self.housing_rgb(prim)
         for idx, off in enumerate(LAMP_OFFSETS_FRAC):
             lc = c + te.up_world * off * te.height_m
             pts = self.to_cam(np.array([lc, lc + te.right_world * r_m, lc + te.up_world * r_m]))
@@ -225,13 +262,35 @@ class _Canvas:
             ry = min(ry, 0.16 * face_h)
             u0, v0 = p2[0]
             if idx == lit:
-                on = np.array(LAMP_ON_RGB[idx], dtype=np.float64)
-                halo = tuple(int(v) for v in 0.55 * on + 0.45 * HOUSING_RGB)
-                hx, hy = min(rx * 1.3, 0.5 * face_w), min(ry * 1.3, 0.17 * face_h)
-                self.draw.ellipse([u0 - hx, v0 - hy, u0 + hx, v0 + hy], fill=halo)
-                self.draw.ellipse([u0 - rx, v0 - ry, u0 + rx, v0 + ry], fill=tuple(int(v) for v in on))
+                on = np.array(sty.lamp_on_rgb[idx], dtype=np.float64)
+                halo = tuple(int(v) for v in sty.glow * on + sty.halo_housing_weight * housing)
+                hs = sty.halo_scale
+                hx, hy = min(rx * hs, 0.5 * face_w), min(ry * hs, 0.17 * face_h)
+                self.lamp(look, u0, v0, hx, hy, halo, plain=True)
+                if look.shape != "circle" and look.shape != "square":
+                    self.draw.ellipse([u0 - rx, v0 - ry, u0 + rx, v0 + ry], fill=sty.lamp_off_rgb)
+                self.lamp(look, u0, v0, rx, ry, tuple(int(v) for v in on))
             else:
-                self.draw.ellipse([u0 - rx, v0 - ry, u0 + rx, v0 + ry], fill=LAMP_OFF_RGB)
+                self.lamp(look, u0, v0, rx, ry, sty.lamp_off_rgb, plain=True)
+
+    def lamp(self, look: st.LightLook, u0: float, v0: float, rx: float, ry: float, fill, plain: bool = False) -> None:
+        """One lamp (supersampled pixels): a circle, a rounded square, or a lit arrow / pedestrian."""
+        if look.shape == "square":
+            self.draw.rounded_rectangle([u0 - rx, v0 - ry, u0 + rx, v0 + ry], radius=0.35 * min(rx, ry), fill=fill)
+        elif plain or look.shape == "circle":
+            self.draw.ellipse([u0 - rx, v0 - ry, u0 + rx, v0 + ry], fill=fill)
+        elif look.shape == "arrow":
+            d = look.arrow_dir
+            pts = [(-0.75, -0.2), (0.1, -0.2), (0.1, -0.6), (0.85, 0.0), (0.1, 0.6), (0.1, 0.2), (-0.75, 0.2)]
+            if d == 0:  # up: rotate (x, y) -> (y, -x)
+                pts = [(y, -x) for x, y in pts]
+            elif d < 0:
+                pts = [(-x, y) for x, y in pts]
+            self.draw.polygon([(u0 + x * rx, v0 + y * ry) for x, y in pts], fill=fill)
+        else:  # pedestrian: a head and a body
+            self.draw.ellipse([u0 - 0.22 * rx, v0 - 0.8 * ry, u0 + 0.22 * rx, v0 - 0.38 * ry], fill=fill)
+            body = [(-0.3, -0.3), (0.3, -0.3), (0.38, 0.3), (0.15, 0.3), (0.25, 0.85), (-0.25, 0.85), (-0.15, 0.3), (-0.38, 0.3)]
+            self.draw.polygon([(u0 + x * rx, v0 + y * ry) for x, y in body], fill=fill)
 
     def disc(self, prim: Primitive) -> None:
         te = self.scene.tes[prim.te_index]
@@ -242,12 +301,13 @@ class _Canvas:
         if n @ (self.cam_pos_world - c) <= 0:
             self.polygon(c + rad * ring, self.shade(SIGN_BACK, -n, c))
             return
-        face = SIGN_FACES[te.class_id]  # retro-reflective faces: bright in any light
+        face = self.style.sign_faces[te.class_id]  # retro-reflective faces: bright in any light
+        wear = self.style.sign(prim.te_index)
         for frac, color in face.discs:
-            self.polygon(c + rad * frac * ring, self.shade(color, n, c, ambient=0.92))
+            self.polygon(c + rad * frac * ring, self.shade(st.worn(color, wear), n, c, ambient=0.92))
         for poly, color in face.polygons:
             pts = c + rad * (poly[:, :1] * r_axis + poly[:, 1:] * u_axis)
-            self.polygon(pts, self.shade(color, n, c, ambient=0.92))
+            self.polygon(pts, self.shade(st.worn(color, wear), n, c, ambient=0.92))
 
 
 def _pieces(x0: float, x1: float, gap: tuple[float, float] | None) -> list[tuple[float, float]]:
@@ -283,10 +343,24 @@ def _clip_near(p: np.ndarray) -> np.ndarray | None:
 
 
 def render_frame(
-    scene: SceneWorld, camera: PinholeCamera, world_SE3_cam: SE3, rng: np.random.Generator, noise_std: float = 2.0
+    scene: SceneWorld,
+    camera: PinholeCamera,
+    world_SE3_cam: SE3,
+    rng: np.random.Generator,
+    noise_std: float = 2.0,
+    *,
+    style: st.SceneStyle = st.DEFAULT_STYLE,
+    look: st.CameraLook | None = None,
+    occlude_boxes: list[tuple[int, int, int, int]] | None = None,
+    style_rng: np.random.Generator | None = None,
 ) -> Image.Image:
-    """The CAM_FRONT image (RGB, camera.width_px x camera.height_px) seen from ``world_SE3_cam``."""
-    cv = _Canvas(scene, camera, world_SE3_cam)
+    """The CAM_FRONT image (RGB, camera.width_px x camera.height_px) seen from ``world_SE3_cam``.
+
+    ``style`` and ``look`` set the scene's look and the camera effects (default: the fixed look,
+    luminance noise of ``noise_std``); ``occlude_boxes`` are the annotated boxes the style's
+    occluders may cover partly (drawn with ``style_rng``).
+    """
+    cv = _Canvas(scene, camera, world_SE3_cam, style)
     cv.ground()
     road_SE3_world = scene.road_SE3_world
     cam_road = road_SE3_world.transform_points(cv.cam_pos_world)
@@ -306,10 +380,7 @@ def render_frame(
             else:
                 cv.disc(prim)
     img = cv.image.reduce(SS)
-    if noise_std > 0:
-        # Sensor noise: mostly luminance (one draw per pixel, shared by the channels).
-        arr = np.asarray(img, dtype=np.float32)
-        arr += (rng.standard_normal(arr.shape[:2], dtype=np.float32) * np.float32(noise_std))[:, :, None]
-        np.clip(arr, 0.0, 255.0, out=arr)
-        img = Image.fromarray(np.rint(arr).astype(np.uint8), "RGB")
-    return img
+    if occlude_boxes and style.occlusion_prob > 0 and style_rng is not None:
+        img = st.draw_occluders(img, occlude_boxes, style.occlusion_prob, style_rng)
+    # Sensor noise: mostly luminance (one draw per pixel, shared by the channels), from ``rng``.
+    return st.apply_camera(img, look if look is not None else st.CameraLook(noise_std=noise_std), rng)

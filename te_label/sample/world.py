@@ -291,10 +291,15 @@ def _place_x(rng: np.random.Generator, d_lo: float, d_hi: float, cam_x: np.ndarr
     return float(cam_x[j] + rng.uniform(d_lo, hi[j])), j
 
 
-def _te_parts(rng: np.random.Generator, class_id: int, cam_x: np.ndarray, x_cap: float) -> Optional[dict]:
-    """One random TE with its support (road frame), or None when no frame can host it."""
+def _te_parts(
+    rng: np.random.Generator, class_id: int, cam_x: np.ndarray, x_cap: float, size_scale: float = 1.0
+) -> Optional[dict]:
+    """One random TE with its support (road frame), or None when no frame can host it.
+
+    ``size_scale`` multiplies the element's size (housing or sign diameter; 1: the nominal size).
+    """
     light = te_class(class_id).kind == LIGHT
-    jitter = rng.uniform(0.95, 1.05, size=3)
+    jitter = rng.uniform(0.95, 1.05, size=3) * size_scale
     if light:
         mount = "arm" if rng.random() < 0.45 else "post"
         y = rng.uniform(-3.0, 3.0) if mount == "arm" else rng.choice([-1.0, 1.0]) * rng.uniform(4.0, 10.0)
@@ -397,12 +402,17 @@ def build_scene(
     te_classes: list[int],
     empty_last_frame: bool,
     element_id_base: int,
+    size_rng: Optional[np.random.Generator] = None,
+    size_range: tuple[float, float] = (1.0, 1.0),
 ) -> tuple[SceneWorld, list[int]]:
     """Lay out one scene. Returns the world and the TE classes that could not be placed.
 
     ``cam_times_us`` are the scene's CAM_FRONT timestamps (one per frame); every TE is placed
     where it is visible from one of those cameras. With ``empty_last_frame`` all TEs stay behind
-    the last frame's camera, so that frame shows no TE.
+    the last frame's camera, so that frame shows no TE. With ``size_rng``, every placement try
+    draws a size factor from ``size_range`` (log-uniform) from that stream, so element sizes vary
+    like real ones (housings of 0.25-0.45 m, signs of 0.5-1.0 m); without it (the default) sizes
+    are the nominal ones and ``rng`` sees the same draws as before.
     """
     motion = EgoMotion(
         start_us=start_us,
@@ -428,7 +438,8 @@ def build_scene(
     te_info = []
     for class_id in te_classes:
         for _ in range(40):
-            te = _te_parts(rng, class_id, cam_x, x_cap)
+            scale = 1.0 if size_rng is None else float(np.exp(size_rng.uniform(*np.log(size_range))))
+            te = _te_parts(rng, class_id, cam_x, x_cap, scale)
             if te is None:
                 break
             if b.fits(_aabb_union(te["parts"]), clearance_m=0.4) and _te_unblocked(te, te_info, b, cam_road):
