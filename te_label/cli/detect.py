@@ -86,6 +86,22 @@ def detect_cmd(
     ),
     tta_fusion: Optional[str] = typer.Option(None, "--tta-fusion", help="How TTA boxes are fused: wbf (default) or nms."),
     tta_iou: Optional[float] = typer.Option(None, "--tta-iou", help="IoU at which TTA boxes fuse (default 0.55)."),
+    tile: Optional[int] = typer.Option(
+        None,
+        "--tile",
+        help="Tiled inference: also run windows of this side (px, e.g. 640) at native resolution, fused with the whole image.",
+    ),
+    tile_overlap: Optional[int] = typer.Option(
+        None, "--tile-overlap", help="Pixels shared by neighbouring windows (default tile/4)."
+    ),
+    tile_zoom: Optional[float] = typer.Option(
+        None, "--tile-zoom", help="Window input = tile * zoom px (default 1: native resolution; 1.5 upsamples)."
+    ),
+    threshold: Optional[str] = typer.Option(
+        None,
+        "--threshold",
+        help="'card': keep each class's boxes at or above the model card's per-class threshold (te-label calibrate-detect).",
+    ),
     batch: Optional[int] = typer.Option(None, "--batch", help="Images per model call (default 1 on CPU, 16 on CUDA)."),
     decode_workers: Optional[int] = typer.Option(
         None,
@@ -131,6 +147,10 @@ def detect_cmd(
                     "tta_iou": tta_iou,
                     "batch": batch,
                     "decode_workers": decode_workers,
+                    "tile": tile,
+                    "tile_overlap": tile_overlap,
+                    "tile_zoom": tile_zoom,
+                    "threshold": threshold,
                 },
             },
         )
@@ -282,6 +302,10 @@ def eval_cmd(
         help="Evaluate only the annotated images the predictions cover "
         "(default: an annotated image without a row counts with no detections, as DET_t needs).",
     ),
+    size_bins: bool = typer.Option(
+        False, "--size-bins", help="Also report recall per box-size bin (sqrt(w*h) < 16, 16-32, >= 32 px) at --size-conf."
+    ),
+    size_conf: float = typer.Option(0.25, "--size-conf", help="Score a detection needs to count for --size-bins."),
 ) -> None:
     """mAP50, mAP50:95, P/R at best F1 (per class and overall) and OpenLane-V2 DET_t."""
 
@@ -290,8 +314,53 @@ def eval_cmd(
 
         report = evaluate(predictions, truth, dataroot, dataset, version, max_det, predicted_only)
         typer.echo(format_report(report))
+        if size_bins:
+            from te_label.consumers.evaluation.calibrate import size_report
+
+            report["recall_by_size"] = size_report(predictions, truth, dataroot, size_conf, predicted_only)
+            typer.echo(
+                f"recall by box size (sqrt(w*h), score >= {size_conf:g}; class-aware / class-agnostic): "
+                + ", ".join(
+                    f"{k} px: {v['recall']:.3f} / {v['recall_agnostic']:.3f} (n={v['gt']})"
+                    for k, v in report["recall_by_size"].items()
+                    if v["gt"]
+                )
+            )
         if json_out:
             write_report(report, json_out)
+        return 0
+
+    guard(go)
+
+
+@app.command("calibrate-detect", rich_help_panel=PANEL_EVALUATE)
+def calibrate_cmd(
+    predictions: Path = typer.Argument(..., help="Boxes file with scores on a validation set (te-label detect output)."),
+    truth: Path = typer.Option(
+        ..., "--truth", help="Its ground truth (the sample's truth.parquet, OpenLane-V2 folder, boxes file)."
+    ),
+    dataroot: Optional[Path] = typer.Option(None, "--dataroot", help="Dataset root (needed with an OpenLane-V2 folder)."),
+    target_precision: float = typer.Option(0.95, "--target-precision", help="Precision each class's threshold aims for."),
+    card: Optional[Path] = typer.Option(
+        None, "--card", help="Model card (MODEL.json) to write class_thresholds into (detect --threshold card reads them)."
+    ),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report as JSON here."),
+) -> None:
+    """Per-class score thresholds for a target precision, chosen on validation detections."""
+
+    def go() -> int:
+        from te_label.consumers.evaluation.calibrate import calibrate, format_calibration
+
+        if not 0.0 < target_precision <= 1.0:
+            from te_label.foundation.errors import ConfigError
+
+            raise ConfigError(f"--target-precision must lie in (0, 1], got {target_precision}")
+        report = calibrate(predictions, truth, dataroot, target_precision, card)
+        typer.echo(format_calibration(report))
+        if card:
+            typer.echo(f"wrote class_thresholds into {card}")
+        if json_out:
+            write_json(json_out, report)
         return 0
 
     guard(go)

@@ -94,6 +94,10 @@ class DetectConfig:
     tta_iou: float = 0.55  # IoU at which boxes of different scales fuse
     batch: Optional[int] = unhashed(None)  # images per model call; None: 1 on CPU, 16 on CUDA
     decode_workers: Optional[int] = unhashed(None)  # threads decoding ahead of the model; None: 1 on CPU, 4 on CUDA
+    tile: Optional[int] = hashed_if_set(None)  # tiled inference: window side in px (e.g. 640); None: off
+    tile_overlap: Optional[int] = hashed_if_set(None)  # px shared by neighbouring windows; None: tile // 4
+    tile_zoom: Optional[float] = hashed_if_set(None)  # window input = tile * zoom px; None: 1 (native resolution)
+    threshold: Optional[str] = hashed_if_set(None)  # "card": the model card's per-class score thresholds
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,12 @@ by scaling the network input size (``imgsz * s``, a multiple of 32), without fli
 boxes of all scales are fused per class: weighted box fusion (ensemble-boxes; coordinates
 score-weighted, score the cluster's maximum, so a TE found at one scale only keeps its score)
 or NMS. This is not Ultralytics' ``augment=True`` (which only shrinks, and flips).
+
+Tiling (``tile``, :mod:`te_label.stages.detect.tiling`): overlapping windows at native resolution
+next to the whole-image pass(es), fused by the same box fusion. Per-class thresholds
+(``threshold="card"``): each class keeps the boxes scoring at least the model card's
+``class_thresholds[name]`` (chosen on validation for a target precision by ``te-label
+calibrate-detect``).
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ import numpy as np
 from te_label.foundation.errors import ConfigError, FrameError
 from te_label.foundation.records import Box2D, Detection2D, Frame
 from te_label.foundation.records.classes import NUM_CLASSES, TE_CLASSES
+from te_label.stages.detect.tiling import Window, tile_windows, uncut
 
 TE_NAMES = tuple(c.name for c in TE_CLASSES)
 # Detectors shipped inside the package, by the name users give as --model.
@@ -157,6 +164,20 @@ def read_model_card(resolved: str | Path) -> dict:
     return card
 
 
+def card_thresholds(card: dict, model_ref: str) -> np.ndarray:
+    """Per TE class id, the score threshold of the model card's ``class_thresholds`` (by class name)."""
+    th = card.get("class_thresholds")
+    if not isinstance(th, dict) or not th:
+        raise ConfigError(
+            f"detect threshold 'card': the model card of {model_ref} has no class_thresholds "
+            "(te-label calibrate-detect writes them)"
+        )
+    missing = [c.name for c in TE_CLASSES if c.name not in th]
+    if missing:
+        raise ConfigError(f"detect threshold 'card': the model card of {model_ref} has no threshold for {missing}")
+    return np.array([float(th[c.name]) for c in TE_CLASSES], dtype=np.float64)
+
+
 def te_model_yaml(base: str, out: str | Path) -> Path:
     """Write an Ultralytics model yaml for the 13 TE classes (``nc: 13`` and ``names:``).
 
@@ -234,6 +255,7 @@ class Letterboxed:
     top_px: int
     width_px: int  # the image's own size
     height_px: int
+    window: Optional[Window] = None  # a tile: the window of the whole image it was cut from
 
     def to_image(self, xyxy: np.ndarray) -> np.ndarray:
         """Boxes in network pixels -> image pixels, clipped to the image."""
@@ -241,6 +263,8 @@ class Letterboxed:
         out /= [self.ratio_x, self.ratio_y, self.ratio_x, self.ratio_y]
         out[:, [0, 2]] = out[:, [0, 2]].clip(0, self.width_px)
         out[:, [1, 3]] = out[:, [1, 3]].clip(0, self.height_px)
+        if self.window is not None:
+            out += [self.window.x0, self.window.y0, self.window.x0, self.window.y0]
         return out
 
 
@@ -402,6 +426,10 @@ class YoloDetector:
         tta_iou: float = 0.55,
         batch: Optional[int] = None,
         decode_workers: Optional[int] = None,
+        tile: Optional[int] = None,
+        tile_overlap: Optional[int] = None,
+        tile_zoom: Optional[float] = None,
+        threshold: Optional[str] = None,
         **_: object,
     ) -> None:
         if imgsz is not None and int(imgsz) < 32:
@@ -417,6 +445,15 @@ class YoloDetector:
             raise ConfigError(f"unknown TTA fusion {tta_fusion!r} (known: {list(TTA_FUSIONS)})")
         if decode_workers is not None and int(decode_workers) < 1:
             raise ConfigError(f"decode_workers must be >= 1, got {decode_workers}")
+        self.tile = int(tile) if tile else None
+        self.tile_overlap = int(tile_overlap) if tile_overlap is not None else (self.tile // 4 if self.tile else 0)
+        self.tile_zoom = float(tile_zoom) if tile_zoom is not None else 1.0
+        if self.tile is not None:
+            tile_windows(self.tile, self.tile, self.tile, self.tile_overlap)  # validates tile and overlap
+            if not 0.25 <= self.tile_zoom <= 4.0:
+                raise ConfigError(f"detect tile_zoom must lie in [0.25, 4], got {tile_zoom}")
+        if threshold not in (None, "card"):
+            raise ConfigError(f"detect threshold must be 'card' (the model card's per-class thresholds), got {threshold!r}")
         from te_label.stages.detect.offline import ultralytics_module
 
         ultralytics_module()  # offline settings before anything imports torch or Ultralytics
@@ -431,6 +468,11 @@ class YoloDetector:
         self.model = load_yolo(model)
         self.class_ids = class_map(self.model.names, model)  # before any image is read
         self.card = read_model_card(resolve_model(model))
+        self.threshold = threshold
+        self.class_conf: Optional[np.ndarray] = None  # per TE class id, with threshold="card"
+        if threshold == "card":
+            self.class_conf = card_thresholds(self.card, self.model_ref)
+            conf = min(float(conf), float(self.class_conf.min()))
         imgsz = imgsz or self.card.get("detect_imgsz") or DEFAULT_IMGSZ
         self._lut = np.full(max(self.class_ids) + 1, -1, dtype=np.int64)
         for idx, te in self.class_ids.items():
@@ -486,6 +528,13 @@ class YoloDetector:
             "tta_scales": list(self.tta_scales) if self.tta_scales else None,
             "tta_fusion": self.tta_fusion if self.tta_scales else None,
             "tta_iou": self.tta_iou if self.tta_scales else None,
+            "tile": self.tile,
+            "tile_overlap": self.tile_overlap if self.tile else None,
+            "tile_zoom": self.tile_zoom if self.tile else None,
+            "threshold": self.threshold,
+            "class_thresholds": None
+            if self.class_conf is None
+            else {c.name: float(self.class_conf[c.class_id]) for c in TE_CLASSES},
             "classes": {int(k): str(v) for k, v in self.model.names.items()},
         }
 
@@ -495,9 +544,22 @@ class YoloDetector:
         """The network input size of each scale the model runs at (one without TTA)."""
         return tuple(scaled_imgsz(self.imgsz, s) for s in self.tta_scales) if self.tta_scales else (self.imgsz,)
 
+    def tile_imgsz(self) -> int:
+        """The network input of a window (its side at ``tile_zoom`` times native resolution)."""
+        assert self.tile is not None
+        return scaled_imgsz(self.tile, self.tile_zoom, self.stride)
+
     def prepare(self, image: np.ndarray) -> list[Letterboxed]:
-        """The image letterboxed for each input size (``detect_frames`` runs this in its decode workers)."""
-        return [letterbox(image, size, self.stride) for size in self.input_sizes()]
+        """The image letterboxed for each input size (``detect_frames`` runs this in its decode workers),
+        then, with tiling, each window letterboxed to the window input size."""
+        out = [letterbox(image, size, self.stride) for size in self.input_sizes()]
+        if self.tile:
+            h, w = image.shape[:2]
+            size = self.tile_imgsz()
+            for win in tile_windows(w, h, self.tile, self.tile_overlap):
+                lb = letterbox(np.ascontiguousarray(image[win.y0 : win.y1, win.x0 : win.x1]), size, self.stride)
+                out.append(Letterboxed(lb.pixels, lb.ratio_x, lb.ratio_y, lb.left_px, lb.top_px, lb.width_px, lb.height_px, win))
+        return out
 
     def _predict(self, boxed: Sequence[Letterboxed], imgsz: int) -> list[RawBoxes]:
         """Boxes in image pixels of letterboxed images of one input size."""
@@ -539,19 +601,43 @@ class YoloDetector:
         if not prepared:
             return []
         sizes = self.input_sizes()
+        n = len(sizes)
         out = []
         for start in range(0, len(prepared), self.batch):
             chunk = prepared[start : start + self.batch]
             per_scale = [self._predict([p[k] for p in chunk], size) for k, size in enumerate(sizes)]
+            tiles: list[list[RawBoxes]] = [[] for _ in chunk]
+            if self.tile:
+                flat = [(i, lb) for i, p in enumerate(chunk) for lb in p[n:]]
+                tsize = self.tile_imgsz()
+                for j in range(0, len(flat), max(self.batch, 8)):
+                    part = flat[j : j + max(self.batch, 8)]
+                    for (i, lb), raw in zip(part, self._predict([lb for _, lb in part], tsize)):
+                        assert lb.window is not None
+                        keep = uncut(raw.xyxy, lb.window, chunk[i][0].width_px, chunk[i][0].height_px)
+                        tiles[i].append(RawBoxes(raw.xyxy[keep], raw.scores[keep], raw.class_ids[keep]))
             for i, p in enumerate(chunk):
                 w, h = p[0].width_px, p[0].height_px
-                raw = (
-                    per_scale[0][i]
-                    if not self.tta_scales
-                    else fuse_boxes(
-                        [per_scale[k][i] for k in range(len(sizes))], w, h, self.tta_fusion, self.tta_iou, self.conf, self.max_det
+                passes = [per_scale[k][i] for k in range(n)]
+                if self.tile:
+                    t = [b for b in tiles[i] if len(b)]
+                    passes.append(
+                        RawBoxes(
+                            np.concatenate([b.xyxy for b in t]),
+                            np.concatenate([b.scores for b in t]),
+                            np.concatenate([b.class_ids for b in t]),
+                        )
+                        if t
+                        else RawBoxes.empty()
                     )
+                raw = (
+                    passes[0]
+                    if len(passes) == 1
+                    else fuse_boxes(passes, w, h, self.tta_fusion, self.tta_iou, self.conf, self.max_det)
                 )
+                if self.class_conf is not None and len(raw):
+                    keep = raw.scores >= self.class_conf[raw.class_ids]
+                    raw = RawBoxes(raw.xyxy[keep], raw.scores[keep], raw.class_ids[keep])
                 out.append(sanitize(raw, w, h))
         return out
 
