@@ -142,3 +142,19 @@ def test_calibrate_writes_the_card_and_detect_uses_it(sample6, tmp_path):
     assert json.loads(summary.read_text())["settings"]["threshold"] == "card"
     ev = run_cli("eval-detect", out, "--truth", sample6 / "truth.parquet", "--predicted-only", check=True)
     assert "all" in ev.stdout
+
+
+def test_copy_paste_puts_small_elements_on_background_windows(sample6, tmp_path):
+    from te_label.training.dataset import build_yolo_dataset, from_sample, read_label
+
+    items = from_sample(sample6)
+    ds = build_yolo_dataset(items, [], tmp_path / "ds", crop=128, background_crops=3, seed=0, copy_paste=2, log=lambda *_: None)
+    assert ds.counts["copy_pasted_instances"] > 10
+    plain = build_yolo_dataset(items, [], tmp_path / "ds0", crop=128, background_crops=3, seed=0, log=lambda *_: None)
+    assert plain.counts["copy_pasted_instances"] == 0
+    sides = []
+    for lbl in sorted((tmp_path / "ds" / "labels" / "train").glob("*_c*.txt")):
+        plain_lbl = tmp_path / "ds0" / "labels" / "train" / lbl.name
+        if plain_lbl.is_file() and not plain_lbl.read_text().strip() and lbl.read_text().strip():
+            sides += [max(b[3] - b[1], b[4] - b[2]) for b in read_label(lbl, 128, 128)]
+    assert sides and min(sides) >= 9 and max(sides) <= 41  # pasted boxes at 10-40 px

@@ -218,6 +218,11 @@ def train_cmd(
         None, "--crop", help="Train on windows of this size around the TEs (scale imgsz/crop; detect at that scale)."
     ),
     background_crops: int = typer.Option(1, "--background-crops", help="With --crop: random background windows per image."),
+    copy_paste: int = typer.Option(
+        0,
+        "--copy-paste",
+        help="With --crop: paste up to N training elements, rescaled to 10-40 px, onto each background window.",
+    ),
     val_fraction: float = typer.Option(0.2, "--val-fraction", help="Segments/scenes held out when the source has no val split."),
     mosaic: float = typer.Option(1.0, "--mosaic", help="Mosaic probability (the recipe keeps it on)."),
     mixup: float = typer.Option(0.15, "--mixup", help="Mixup probability (the recipe keeps it on)."),
@@ -261,6 +266,7 @@ def train_cmd(
             workers=workers,
             crop=crop,
             background_crops=background_crops,
+            copy_paste=copy_paste,
             val_fraction=val_fraction,
             mosaic=mosaic,
             mixup=mixup,

@@ -33,6 +33,7 @@ from typing import Iterable, Optional, Sequence
 from te_label.foundation.errors import ConfigError, DatasetError
 from te_label.foundation.records.classes import NUM_CLASSES, TE_CLASSES, te_class
 from te_label.io.datasets.nuscenes import NuScenesAdapter
+from te_label.training.copy_paste import ElementPool
 
 FRONT_CAMERAS = ("CAM_FRONT", "ring_front_center")  # subset_B, subset_A
 
@@ -224,6 +225,7 @@ class YoloDataset:
     class_factors: dict[int, float] = field(default_factory=dict)
     counts: dict = field(default_factory=dict)
     skipped: list[str] = field(default_factory=list)
+    pasted: int = 0  # elements pasted onto background windows (copy_paste)
 
 
 def _label_lines(boxes: Iterable[tuple], width: int, height: int) -> list[str]:
@@ -325,6 +327,7 @@ def build_yolo_dataset(
     background_crops: int = 1,
     min_visible: float = 0.9,
     log=print,
+    copy_paste: int = 0,
 ) -> YoloDataset:
     """Write ``out_dir/{images,labels}/{train,val}`` and ``out_dir/data.yaml``.
 
@@ -332,6 +335,8 @@ def build_yolo_dataset(
     earlier window, and ``background_crops`` more per image, every other one on an image edge)
     instead of whole images: a small training input then sees the TEs at ``imgsz / crop`` of
     their pixel size, which detection reproduces with ``imgsz = image width * imgsz / crop``.
+    ``copy_paste`` (with ``crop``): paste up to that many training elements, rescaled to 10-40
+    px, onto each background window of the training split (``te_label.training.copy_paste``).
     """
     from PIL import Image, ImageDraw, UnidentifiedImageError
 
@@ -340,6 +345,7 @@ def build_yolo_dataset(
         shutil.rmtree(root)
     ds = YoloDataset(root, root / "data.yaml")
     rng = random.Random(seed)
+    pool = ElementPool(random.Random(seed + 1))
 
     def emit(items: Sequence[LabelledImage], split: str) -> list[LabelledImage]:
         img_dir, lbl_dir = root / "images" / split, root / "labels" / split
@@ -362,6 +368,8 @@ def build_yolo_dataset(
                     continue
                 with Image.open(it.image_path) as im:
                     full = im.convert("RGB")
+                if copy_paste and split == "train":
+                    pool.add_from(full, it.boxes)
                 for j, (window, keep, hide) in enumerate(_crops(it, crop, rng, background_crops, min_visible)):
                     tile = full.crop(window)
                     if hide:
@@ -369,6 +377,9 @@ def build_yolo_dataset(
                         fill = tuple(int(v) for v in tile.resize((1, 1)).getpixel((0, 0)))
                         for _, x1, y1, x2, y2 in hide:
                             draw.rectangle([x1 - 1, y1 - 1, x2 + 1, y2 + 1], fill=fill)
+                    if copy_paste and split == "train" and not keep:
+                        keep = pool.paste(tile, keep, copy_paste)
+                        ds.pasted += len(keep)
                     key = f"{it.key}_c{j:02d}"
                     img = img_dir / f"{key}.jpg"
                     tile.save(img, quality=95)
@@ -407,6 +418,7 @@ def build_yolo_dataset(
         "train_images_before": len(base_train),
         "train_images_after": int(sum(counts)),
         "val_images": len(base_val),
+        "copy_pasted_instances": ds.pasted,
         "instances_before": {TE_CLASSES[c].name: inst_before[c] for c in range(NUM_CLASSES)},
         "instances_after": {TE_CLASSES[c].name: inst_after[c] for c in range(NUM_CLASSES)},
         "val_instances": {

@@ -88,6 +88,7 @@ class TrainSettings:
     workers: int = 4
     crop: Optional[int] = None  # train on windows of this size around the TEs, scaled by imgsz / crop
     background_crops: int = 1
+    copy_paste: int = 0  # with crop: elements pasted (rescaled to 10-40 px) onto each background window
     val_fraction: float = 0.2
     mosaic: float = 1.0
     mixup: float = 0.15
@@ -104,6 +105,8 @@ class TrainSettings:
     def validate(self) -> "TrainSettings":
         if self.epochs < 1 or self.pseudo_epochs < 0:
             raise ConfigError(f"epochs must be >= 1 and pseudo_epochs >= 0, got {self.epochs}, {self.pseudo_epochs}")
+        if self.copy_paste < 0 or (self.copy_paste and self.crop is None):
+            raise ConfigError(f"copy_paste must be >= 0 and needs crop (windows), got {self.copy_paste} with crop {self.crop}")
         if self.imgsz < 32 or (self.crop is not None and self.crop < 32):
             raise ConfigError(f"imgsz and crop must be >= 32, got {self.imgsz}, {self.crop}")
         if not 0.0 <= self.val_fraction < 1.0:
@@ -286,7 +289,15 @@ def train_detector(
     train, val = split_items(items, s.val_fraction)
     log(f"annotations: {len(items)} image(s), {sum(len(i.boxes) for i in items)} TE(s); train {len(train)}, held out {len(val)}")
     ds = build_yolo_dataset(
-        train, val, out / "dataset", crop=s.crop, repeat=s.repeat, seed=s.seed, background_crops=s.background_crops, log=log
+        train,
+        val,
+        out / "dataset",
+        crop=s.crop,
+        repeat=s.repeat,
+        seed=s.seed,
+        background_crops=s.background_crops,
+        log=log,
+        copy_paste=s.copy_paste,
     )
     factors = {TE_CLASSES[c].name: round(f, 4) for c, f in ds.class_factors.items()}
     log("repeat factors (class-balanced resampling): " + ", ".join(f"{k} {v:g}" for k, v in factors.items()))
