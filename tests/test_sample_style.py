@@ -93,3 +93,10 @@ def test_semantic_pairs_differ_only_in_what_distinguishes_them(name):
 def test_default_artwork_is_the_shipped_one():
     faces = st.DEFAULT_STYLE.sign_faces
     assert faces is SIGN_FACES
+
+
+def test_random_off_lamps_stay_neutral():
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+        off = np.array(st.scene_style("random", rng, [0, 1]).lamp_off_rgb)
+        assert off.max() - off.min() <= 6  # a tinted off lamp would read as a lit one (unknown vs green)

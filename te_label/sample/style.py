@@ -159,6 +159,11 @@ def _rgb(rng: np.random.Generator, lo, hi) -> RGB:
     return tuple(int(v) for v in rng.integers(np.asarray(lo), np.asarray(hi) + 1))  # type: ignore[return-value]
 
 
+def _grey(rng: np.random.Generator, lo: int, hi: int) -> RGB:
+    v = int(rng.integers(lo, hi + 1))
+    return (v, v, v)
+
+
 def _jitter(rgb: RGB, rng: np.random.Generator, amp: int) -> RGB:
     return tuple(int(np.clip(c + rng.integers(-amp, amp + 1), 0, 255)) for c in rgb)  # type: ignore[return-value]
 
@@ -222,7 +227,7 @@ def _random_scene(rng: np.random.Generator, te_classes: list[int]) -> SceneStyle
         ground_rgb=_rgb(rng, (80, 95, 60), (150, 150, 120)),
         window_rgb=_rgb(rng, (30, 35, 45), (110, 125, 140)),
         lamp_on_rgb=on,  # type: ignore[arg-type]
-        lamp_off_rgb=_rgb(rng, (30, 30, 28), (75, 75, 70)),
+        lamp_off_rgb=_jitter(_grey(rng, 30, 75), rng, 3),  # neutral: a tinted off lamp would look lit
         glow=float(rng.uniform(0.2, 0.8)),
         halo_scale=float(rng.uniform(1.0, 1.7)),
         sign_faces=glyphs.sign_faces(art),

@@ -411,7 +411,7 @@ def build_scene(
     where it is visible from one of those cameras. With ``empty_last_frame`` all TEs stay behind
     the last frame's camera, so that frame shows no TE. With ``size_rng``, every placement try
     draws a size factor from ``size_range`` (log-uniform) from that stream, so element sizes vary
-    like real ones (housings of 0.25-0.45 m, signs of 0.5-1.0 m); without it (the default) sizes
+    like real ones; without it (the default) sizes
     are the nominal ones and ``rng`` sees the same draws as before.
     """
     motion = EgoMotion(
