@@ -21,6 +21,10 @@ detect:
   tta_iou: 0.55
   batch: null            # images per model call; null: 1 on CPU, 16 on CUDA
   decode_workers: null   # threads decoding images ahead of the model (te-label detect); null: 1 on CPU, 4 on CUDA
+  tile: null             # e.g. 640: tiled inference, windows of this side at native resolution, fused with the image
+  tile_overlap: null     # px shared by neighbouring windows; null: tile / 4
+  tile_zoom: null        # window input = tile * zoom px; null: 1 (native resolution)
+  threshold: null        # card: each class's score threshold from the model card (te-label calibrate-detect)
 depth:
   backend: size-prior
 fusion:

@@ -1,15 +1,23 @@
 """Rebuild the detector shipped with te-label (``--model te-label-sample``), and measure it.
 
-    .venv/bin/python scripts/build_sample_detector.py [--work DIR] [--epochs 30] [--finetune-epochs 30] [--install]
+    .venv/bin/python scripts/build_sample_detector.py [--work DIR] [--epochs 30] [--finetune-epochs 30]
+        [--style random] [--copy-paste 2] [--init WEIGHTS] [--install]
+    .venv/bin/python scripts/build_sample_detector.py --measure WEIGHTS [--work DIR]   # measure only
 
-1. generate a training sample (seed 11, 160 frames, 16 scenes: a world no test or demo uses);
-2. ``te-label train-detector`` on it: yolo26n from random weights, the recipe, 128 px windows
-   around the TEs at native scale (``--crop 128 --imgsz 128``), ``--preset cpu-tiny``; then a
-   second ``train-detector`` from those weights, same recipe (a warm restart of the schedule);
-3. generate a held-out sample (seed 21, 20 frames: another world), ``te-label detect`` on it at
-   the card's input size and ``te-label eval-detect`` against its truth;
+1. generate a training sample (seed 11, 160 frames, 16 scenes: a world no test or demo uses) in
+   ``--style`` (``random``: domain randomisation; ``default``: the fixed look);
+2. ``te-label train-detector`` on it: yolo26n from random weights (or ``--init`` weights), the
+   recipe, 128 px windows around the TEs at native scale (``--crop 128 --imgsz 128``),
+   ``--copy-paste``, ``--preset cpu-tiny``; then a second ``train-detector`` from those weights,
+   same recipe (a warm restart of the schedule);
+3. measure (``te-label detect`` at the card's input size, ``te-label eval-detect``) on
+   - the in-style held-out sample (seed 21, 20 frames, default style: another world),
+   - the held-out style (seed 21, 20 frames, ``--style holdout``: a look training never drew),
+   and choose per-class thresholds for precision 0.95 on a validation sample (seed 31, 20
+   frames, the training style) with ``te-label calibrate-detect``, then report precision and
+   recall at those thresholds on both held-out sets;
 4. with ``--install``: copy the weights to ``te_label/stages/detect/weights/te-yolo26n-sample.pt`` and
-   write its card (``te-yolo26n-sample.json``: input size, training data, the held-out metrics).
+   write its card (``te-yolo26n-sample.json``: input size, training data, thresholds, the figures).
 
 A step whose output is already in ``--work`` is not redone (so a finished training can be
 measured and installed again). About 25 minutes on 2 CPU cores per 30 epochs.
@@ -29,6 +37,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 TRAIN_SEED, TRAIN_FRAMES = 11, 160
 HELD_OUT_SEED, HELD_OUT_FRAMES = 21, 20
+VAL_SEED, VAL_FRAMES = 31, 20
+TARGET_PRECISION = 0.95
 NAME = "te-label-sample"
 NOTE = (
     "Trained only on te-label's generated sample (rendered scenes): it finds generated TEs and nothing else. "
@@ -42,21 +52,115 @@ def te_label(*args: object) -> None:
     subprocess.run(cmd, check=True)
 
 
+def sample(path: Path, frames: int, seed: int, style: str) -> Path:
+    if not (path / "truth.parquet").is_file():
+        te_label("sample", path, "--frames", frames, "--seed", seed, "--style", style, "--overwrite")
+    return path
+
+
+def evaluate(weights: Path, data: Path, out: Path, *extra: object) -> dict:
+    """eval-detect of ``weights`` on the sample ``data`` (detections kept in ``out``.jsonl)."""
+    boxes = out.with_suffix(".jsonl")
+    if not boxes.is_file():
+        te_label("detect", "--dataroot", data / "nuscenes", "--model", weights, "--out", boxes, "--no-progress", *extra)
+    report = out.with_suffix(".eval.json")
+    te_label("eval-detect", boxes, "--truth", data / "truth.parquet", "--json", report, "--size-bins")
+    return json.loads(report.read_text())
+
+
+def figures(report: dict, seed: int, frames: int, style: str, imgsz: int) -> dict:
+    o = report["overall"]
+    return {
+        "sample_seed": seed,
+        "frames": frames,
+        "style": style,
+        "imgsz": imgsz,
+        "conf": 0.25,
+        **{k: o[k] for k in ("gt", "mAP50", "mAP50_95", "precision", "recall", "DET_t") if k in o},
+        "AP50_per_class": {r["class_name"]: r["mAP50"] for r in report["per_class"] if r["mAP50"] is not None},
+        "recall_by_size": report.get("recall_by_size"),
+    }
+
+
+def at_thresholds(card_weights: Path, data: Path, out: Path) -> dict:
+    """Precision and recall with ``--threshold card`` (the calibrated per-class thresholds)."""
+    rep = evaluate(card_weights, data, out, "--threshold", "card")
+    from te_label.consumers.evaluation.calibrate import _load, precision_recall
+
+    truth, preds, images = _load(out.with_suffix(".jsonl"), data / "truth.parquet", None)
+    pr = precision_recall(truth.boxes, preds.boxes, images)
+    return {**pr, "mAP50": rep["overall"]["mAP50"]}
+
+
+def measure(weights: Path, work: Path, card: dict, train_style: str) -> dict:
+    from te_label.stages.detect.yolo import card_path
+
+    imgsz = card["detect_imgsz"]
+    in_style = sample(work / "held-out", HELD_OUT_FRAMES, HELD_OUT_SEED, "default")
+    holdout = sample(work / "held-out-style", HELD_OUT_FRAMES, HELD_OUT_SEED, "holdout")
+    val = sample(work / f"val-{train_style}", VAL_FRAMES, VAL_SEED, train_style)
+    tag = weights.parent.name
+    a = evaluate(weights, in_style, work / f"{tag}-in-style")
+    b = evaluate(weights, holdout, work / f"{tag}-holdout-style")
+    # per-class thresholds on validation detections at a low floor, then P/R at them on the held-out sets
+    vboxes = work / f"{tag}-val.jsonl"
+    if not vboxes.is_file():
+        te_label("detect", "--dataroot", val / "nuscenes", "--model", weights, "--out", vboxes, "--no-progress", "--conf", 0.05)
+    calibrated = work / f"{tag}-calibrated" / "model.pt"
+    calibrated.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(weights, calibrated)
+    card_path(calibrated).write_text(json.dumps(card, indent=2) + "\n")
+    te_label(
+        "calibrate-detect",
+        vboxes,
+        "--truth",
+        val / "truth.parquet",
+        "--target-precision",
+        TARGET_PRECISION,
+        "--card",
+        card_path(calibrated),
+    )
+    cal = json.loads(card_path(calibrated).read_text())
+    return {
+        "held_out": figures(a, HELD_OUT_SEED, HELD_OUT_FRAMES, "default", imgsz),
+        "held_out_style": figures(b, HELD_OUT_SEED, HELD_OUT_FRAMES, "holdout", imgsz),
+        "class_thresholds": cal["class_thresholds"],
+        "class_thresholds_calibration": {
+            **cal["class_thresholds_calibration"],
+            "validation": {"sample_seed": VAL_SEED, "frames": VAL_FRAMES, "style": train_style},
+            "held_out_at_thresholds": at_thresholds(calibrated, in_style, work / f"{tag}-in-style-card"),
+            "held_out_style_at_thresholds": at_thresholds(calibrated, holdout, work / f"{tag}-holdout-style-card"),
+        },
+    }
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=None)
     ap.add_argument("--epochs", type=int, default=30)
     ap.add_argument("--finetune-epochs", type=int, default=30, help="second round from the first weights (0: none)")
+    ap.add_argument("--style", default="random", choices=("random", "default"), help="look of the training sample")
+    ap.add_argument("--copy-paste", type=int, default=2, help="elements pasted onto each background window")
+    ap.add_argument("--init", type=Path, default=None, help="start round 1 from these weights instead of yolo26n.yaml")
+    ap.add_argument("--measure", type=Path, default=None, help="only measure these weights (with their card)")
     ap.add_argument("--install", action="store_true", help="copy the weights and card into te_label/stages/detect/weights/")
     a = ap.parse_args()
 
-    from te_label.stages.detect.yolo import BUILTIN_MODELS, builtin_model_path, card_path
+    from te_label.stages.detect.yolo import BUILTIN_MODELS, builtin_model_path, card_path, read_model_card
     from te_label.training.train import image_width, model_card
 
     work = (a.work or Path(tempfile.mkdtemp(prefix="te-sample-detector-"))).resolve()
-    train, held, det = work / "train", work / "held-out", work / "det"
-    if not (train / "truth.parquet").is_file():
-        te_label("sample", train, "--frames", TRAIN_FRAMES, "--seed", TRAIN_SEED, "--overwrite")
+    if a.measure is not None:
+        weights = a.measure.resolve()
+        card = read_model_card(weights)
+        train_style = card.get("trained_on", {}).get("style", "default")
+        m = measure(weights, work, card, train_style)
+        print(json.dumps({k: v for k, v in m.items() if k != "class_thresholds"}, indent=2))
+        (work / f"{weights.parent.name}-measure.json").write_text(json.dumps(m, indent=2) + "\n")
+        return 0
+
+    train, det = work / "train", work / "det"
+    sample(train, TRAIN_FRAMES, TRAIN_SEED, a.style)
     recipe = [
         "--crop",
         128,
@@ -66,6 +170,8 @@ def main() -> int:
         16,
         "--background-crops",
         3,
+        "--copy-paste",
+        a.copy_paste,
         "--val-fraction",
         0,
         "--mixup",
@@ -77,8 +183,9 @@ def main() -> int:
         "--seed",
         0,
     ]
+    start = a.init.resolve() if a.init else "yolo26n.yaml"
     if not (det / "model.pt").is_file():
-        te_label("train-detector", "--sample", train, "--out", det, "--model", "yolo26n.yaml", "--epochs", a.epochs, *recipe)
+        te_label("train-detector", "--sample", train, "--out", det, "--model", start, "--epochs", a.epochs, *recipe)
     epochs = a.epochs
     if a.finetune_epochs > 0:
         first, det = det, work / "det-finetuned"
@@ -96,34 +203,28 @@ def main() -> int:
                 *recipe,
             )
         epochs += a.finetune_epochs
-    if not (held / "truth.parquet").is_file():
-        te_label("sample", held, "--frames", HELD_OUT_FRAMES, "--seed", HELD_OUT_SEED, "--overwrite")
     report = json.loads((det / "train_report.json").read_text())
     first_image = sorted((train / "nuscenes" / "samples" / "CAM_FRONT").glob("*.jpg"))[0]
     card = model_card(report, image_width(first_image), name=NAME)
     card["epochs"] = epochs
-    card["model"] = "yolo26n.yaml"  # the architecture (random weights), whatever round the weights come from
-    card_path(det / "model.pt").write_text(json.dumps(card, indent=2) + "\n")
-    boxes = work / "held-out-boxes.jsonl"
-    te_label("detect", "--dataroot", held / "nuscenes", "--model", det / "model.pt", "--out", boxes, "--no-progress")
-    te_label("eval-detect", boxes, "--truth", held / "truth.parquet", "--json", work / "held-out-eval.json")
-    overall = json.loads((work / "held-out-eval.json").read_text())["overall"]
+    card["model"] = "yolo26n.yaml"  # the architecture, whatever round the weights come from
     card.update(
         {
             "note": NOTE,
-            "trained_on": {"sample_seed": TRAIN_SEED, "frames": TRAIN_FRAMES, "generator": "te-label sample"},
-            "rounds": {"from_yaml_epochs": a.epochs, "finetune_epochs": a.finetune_epochs},
-            "held_out": {
-                "sample_seed": HELD_OUT_SEED,
-                "frames": HELD_OUT_FRAMES,
-                "imgsz": card["detect_imgsz"],
-                "conf": 0.25,
-                **{k: overall[k] for k in ("gt", "mAP50", "mAP50_95", "precision", "recall", "DET_t") if k in overall},
+            "trained_on": {"sample_seed": TRAIN_SEED, "frames": TRAIN_FRAMES, "generator": "te-label sample", "style": a.style},
+            "rounds": {
+                "from_yaml_epochs": a.epochs,
+                "finetune_epochs": a.finetune_epochs,
+                "init": str(a.init) if a.init else None,
             },
+            "copy_paste": a.copy_paste,
             "rebuild": "python scripts/build_sample_detector.py --install",
         }
     )
-    print(json.dumps(card["held_out"], indent=2))
+    card_path(det / "model.pt").write_text(json.dumps(card, indent=2) + "\n")
+    card.update(measure(det / "model.pt", work, card, a.style))
+    card_path(det / "model.pt").write_text(json.dumps(card, indent=2) + "\n")
+    print(json.dumps({k: card[k] for k in ("held_out", "held_out_style")}, indent=2))
     if a.install:
         target = builtin_model_path(NAME)
         target.parent.mkdir(parents=True, exist_ok=True)

@@ -129,6 +129,34 @@ def class_thresholds(
     }
 
 
+def precision_recall(truth: Sequence[Box], preds: Sequence[Box], images: Sequence[Image]) -> dict:
+    """Precision and recall (IoU >= 0.5, class-aware) of every prediction given, per class and overall."""
+    ims = set(images)
+    _, tps, _ = _matched_at_50(truth, preds, ims)
+    n_gt: dict[int, int] = {}
+    for b in truth:
+        if b.image in ims:
+            n_gt[b.class_id] = n_gt.get(b.class_id, 0) + 1
+    per_class, tp_all, n_all = {}, 0, 0
+    for c in TE_CLASSES:
+        t = tps.get(c.class_id, [])
+        g = n_gt.get(c.class_id, 0)
+        per_class[c.name] = {
+            "gt": g,
+            "kept": len(t),
+            "precision": sum(t) / len(t) if t else None,
+            "recall": sum(t) / g if g else None,
+        }
+        tp_all += sum(t)
+        n_all += len(t)
+    total = sum(n_gt.values())
+    return {
+        "precision": tp_all / n_all if n_all else None,
+        "recall": tp_all / total if total else None,
+        "per_class": per_class,
+    }
+
+
 def _size_bin(xyxy: tuple[float, float, float, float], edges: Sequence[float]) -> int:
     side = float(np.sqrt(max(xyxy[2] - xyxy[0], 0.0) * max(xyxy[3] - xyxy[1], 0.0)))
     return int(np.searchsorted(np.asarray(edges), side, side="right"))
