@@ -64,6 +64,7 @@ def test_holdout_settings_are_never_drawn_by_random():
             assert r.light(k).shape != "square" and r.light(k).housing_rgb != hold.light(k).housing_rgb
             on_r, on_h = np.array(r.lamp_on_rgb[k]), np.array(hold.lamp_on_rgb[k])
             assert np.abs(on_r - on_h).max() > 14
+        assert hold.building_tint == (1.0, 1.0, 1.0) and max(r.building_tint) < 1.2
         assert r.halo_scale < hold.halo_scale
         assert r.sign_faces[5].polygons[0][0].tolist() != hold.sign_faces[5].polygons[0][0].tolist()
     # the held-out artwork lies outside the random ranges

@@ -183,6 +183,8 @@ class _Canvas:
                 ei, ej = axes[:, i] * half[i], axes[:, j] * half[j]
                 corners = np.array([fc + ei + ej, fc + ei - ej, fc - ei - ej, fc - ei + ej])
                 color = self.housing_rgb(prim) if prim.kind == "housing" else prim.color_rgb
+                if prim.kind == "building" and self.style.building_tint != (1.0, 1.0, 1.0):
+                    color = np.clip(np.asarray(color, dtype=np.float64) * self.style.building_tint, 0, 255)
                 if not self.polygon(corners, self.shade(color, n, fc)):
                     continue
                 if prim.kind == "building" and k != 2:

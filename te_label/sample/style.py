@@ -5,7 +5,7 @@
 - ``default``: the look the tests read figures off (the renderer's constants, luminance noise of
   2 grey levels, JPEG quality 90). Choosing it changes nothing in the output.
 - ``random`` (for training data): every scene draws its sky and sun, road, sidewalk, ground and
-  window colours, a road/facade texture, the housing colour of each light (black, yellow or grey
+  window colours, a facade tint, a road/facade texture, the housing colour of each light (black, yellow or grey
   families), backplates (none, black, black with a white or yellow border), the lamp look (on/off
   colours jittered around red/yellow/green, glow strength, shape per light: circles, arrows or
   pedestrian figures) and a sign artwork variant (arrow shaft and head proportions, ring and rim
@@ -118,6 +118,7 @@ class SceneStyle:
     marking_rgb: RGB = MARKING_RGB
     ground_rgb: Optional[RGB] = None  # None: the scene's own
     window_rgb: Optional[RGB] = None
+    building_tint: tuple[float, float, float] = (1.0, 1.0, 1.0)  # per-channel gain on facade colours
     lamp_on_rgb: tuple[RGB, RGB, RGB] = LAMP_ON_RGB
     lamp_off_rgb: RGB = LAMP_OFF_RGB
     glow: float = 0.55  # weight of the lamp colour in its halo (the housing colour: the rest)
@@ -226,6 +227,7 @@ def _random_scene(rng: np.random.Generator, te_classes: list[int]) -> SceneStyle
         marking_rgb=_rgb(rng, (200, 200, 190), (245, 245, 240)),
         ground_rgb=_rgb(rng, (80, 95, 60), (150, 150, 120)),
         window_rgb=_rgb(rng, (30, 35, 45), (110, 125, 140)),
+        building_tint=tuple(float(v) for v in rng.uniform(0.7, 1.2, size=3)),  # type: ignore[arg-type]
         lamp_on_rgb=on,  # type: ignore[arg-type]
         lamp_off_rgb=_jitter(_grey(rng, 30, 75), rng, 3),  # neutral: a tinted off lamp would look lit
         glow=float(rng.uniform(0.2, 0.8)),
