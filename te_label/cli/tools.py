@@ -25,6 +25,12 @@ def sample_cmd(
         help="easy (every element at the size prior's size) or realistic "
         "(real head/sign sizes, backplates, poles, walls close behind, occluders, box jitter).",
     ),
+    style: str = typer.Option(
+        "default",
+        "--style",
+        help="Look of the images: default (fixed), random (domain randomisation, for training data) or holdout "
+        "(a look random never draws, for measuring generalisation).",
+    ),
 ) -> None:
     """Generate the built-in sample: a nuScenes-layout dataset with OpenLane-V2 boxes and exact truth."""
 
@@ -34,8 +40,16 @@ def sample_cmd(
 
         if frames < 1 or frames_per_scene < 1:
             raise ConfigError("--frames and --frames-per-scene must be >= 1")
+        if style not in ("default", "random", "holdout"):
+            raise ConfigError(f"--style must be default, random or holdout, got {style!r}")
         s = generate_sample(
-            out_dir, frames=frames, seed=seed, frames_per_scene=frames_per_scene, overwrite=overwrite, realism=realism
+            out_dir,
+            frames=frames,
+            seed=seed,
+            frames_per_scene=frames_per_scene,
+            overwrite=overwrite,
+            realism=realism,
+            style=style,
         )
         typer.echo(f"wrote {s.frames} frame(s) in {s.scenes} scene(s), {s.tes} TE(s) to {out_dir}")
         return 0
