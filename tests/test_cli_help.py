@@ -11,7 +11,7 @@ from te_label.cli import PANELS, app
 # where each command belongs (a new command must be placed here and in its registration)
 EXPECTED = {
     "Label": {"run", "lift", "detect", "topo", "aggregate"},
-    "Evaluate": {"eval-3d", "eval-depth", "eval-detect"},
+    "Evaluate": {"eval-3d", "eval-depth", "eval-detect", "calibrate-detect"},
     "Inspect": {"inspect", "stats", "render", "report"},
     "Train": {"train-detector"},
     "Tools": {"sample", "schema", "version", "corrupt", "bench2drive-boxes"},
