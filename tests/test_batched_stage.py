@@ -60,6 +60,7 @@ def test_a_missing_image_fails_its_frame_only(sample6_copy, tmp_path):
     assert str(broken) in results[1].error and keys[1].frame_token in results[1].error
 
 
+@pytest.mark.slow  # runs the GPU benchmark end to end on the CPU (about 20 s): make test runs it, test-fast does not
 def test_bench_gpu_smoke_mode_on_the_cpu(tmp_path):
     out = tmp_path / "bench_gpu.json"
     cmd = [sys.executable, str(REPO / "benchmarks" / "bench_gpu.py"), "--device", "cpu", "--frames", "4", "--batches", "1,4"]
