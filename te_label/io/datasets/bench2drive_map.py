@@ -59,7 +59,6 @@ from __future__ import annotations
 
 import functools
 import math
-import pickle
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -68,6 +67,7 @@ from typing import Any, Iterable, Optional, Sequence
 import numpy as np
 
 from te_label.foundation.errors import DatasetError
+from te_label.io.datasets.safe_pickle import RestrictedUnpickler
 
 MAP_STEP_M = 0.5
 RECORDED_STEP_M = 0.05  # gen_hdmap.py get_lanemarkings(precision=0.05)
@@ -88,23 +88,6 @@ _ALLOWED_GLOBALS = frozenset(
         "numpy.dtype",
     }
 )
-
-
-class _MapUnpickler(pickle.Unpickler):
-    def __init__(self, fh: Any, path: Path) -> None:
-        super().__init__(fh)
-        self._path = path
-
-    def find_class(self, module: str, name: str) -> Any:
-        key = f"{module}.{name}"
-        if key not in _ALLOWED_GLOBALS:
-            raise DatasetError(
-                f"Bench2Drive HD map {self._path}: refusing global {key!r} (the map holds only builtins and numpy "
-                "arrays; a file that needs more may execute code)"
-            )
-        if module.startswith("numpy.core") and int(np.__version__.split(".")[0]) >= 2:
-            module = "numpy._core" + module[len("numpy.core") :]
-        return super().find_class(module, name)
 
 
 def read_map_array(path: str | Path) -> np.ndarray:
@@ -132,7 +115,13 @@ def read_map_array(path: str | Path) -> np.ndarray:
                         f"Bench2Drive HD map {path}: 'arr' has dtype {dtype}, expected an object array of (road_id, road) pairs"
                     )
                 try:
-                    value = _MapUnpickler(fh, path).load()
+                    value = RestrictedUnpickler(
+                        fh,
+                        path,
+                        _ALLOWED_GLOBALS,
+                        "Bench2Drive HD map",
+                        "the map holds only builtins and numpy arrays; a file that needs more may execute code",
+                    ).load()
                 except DatasetError:
                     raise
                 except Exception as exc:  # noqa: BLE001 - truncated/garbled pickles raise many kinds

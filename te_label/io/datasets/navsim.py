@@ -66,12 +66,10 @@ frame's dict when it is labelled (``te_label.io.datasets.navsim_index``); a warm
 
 from __future__ import annotations
 
-import collections
 import functools
 import importlib
 import importlib.util
 import os
-import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
@@ -83,6 +81,7 @@ from te_label.foundation.geometry import SE3, GeometryError, PinholeCamera, quat
 from te_label.foundation.records import CameraView, Frame, FrameKey, LidarSweep
 from te_label.io.datasets.lidar_io import check_points
 from te_label.io.datasets.navsim_index import LogFrames, default_cache_dir, index_log
+from te_label.io.datasets.safe_pickle import RestrictedUnpickler
 
 NAVSIM_CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 DEFAULT_CAMERAS = ("CAM_F0",)
@@ -120,25 +119,6 @@ _ALLOWED_GLOBALS = frozenset(
 )
 
 
-class _FramePickleUnpickler(pickle.Unpickler):
-    def __init__(self, fh: Any, path: Path) -> None:
-        super().__init__(fh)
-        self._path = path
-
-    def find_class(self, module: str, name: str) -> Any:
-        key = f"{module}.{name}"
-        if key not in _ALLOWED_GLOBALS:
-            raise DatasetError(
-                f"NAVSIM pickle {self._path}: refusing global {key!r} (te-label resolves only numpy array/scalar "
-                "reconstruction and OrderedDict in frame pickles; a pickle that needs more may execute code)"
-            )
-        if module.startswith("numpy.core") and int(np.__version__.split(".")[0]) >= 2:
-            module = "numpy._core" + module[len("numpy.core") :]
-        if module == "collections":
-            return getattr(collections, name)
-        return getattr(importlib.import_module(module), name)
-
-
 def load_frame_pickle(path: Path, dataroot: Path) -> list[dict]:
     """The frame dicts of one log pickle; refuses a pickle outside ``dataroot`` before opening it."""
     root = Path(dataroot).resolve()
@@ -151,7 +131,14 @@ def load_frame_pickle(path: Path, dataroot: Path) -> list[dict]:
         )
     try:
         with resolved.open("rb") as fh:
-            frames = _FramePickleUnpickler(fh, resolved).load()
+            frames = RestrictedUnpickler(
+                fh,
+                resolved,
+                _ALLOWED_GLOBALS,
+                "NAVSIM pickle",
+                "te-label resolves only numpy array/scalar reconstruction and OrderedDict in frame pickles; "
+                "a pickle that needs more may execute code",
+            ).load()
     except DatasetError:
         raise
     except FileNotFoundError:
