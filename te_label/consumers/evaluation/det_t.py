@@ -68,10 +68,10 @@ def _heapsort(v: list, idx: list, lo: int, n: int, less: Callable[[float, float]
     def put(k: int, val: int) -> None:
         idx[lo + k - 1] = val
 
-    for start in range(n >> 1, 0, -1):
-        tmp, i, j = get(start), start, start << 1
-        while j <= n:
-            if j < n and less(v[get(j)], v[get(j + 1)]):
+    def sift_down(tmp: int, i: int, size: int) -> None:  # tmp enters the heap at position i
+        j = i << 1
+        while j <= size:
+            if j < size and less(v[get(j)], v[get(j + 1)]):
                 j += 1
             if less(v[tmp], v[get(j)]):
                 put(i, get(j))
@@ -79,20 +79,14 @@ def _heapsort(v: list, idx: list, lo: int, n: int, less: Callable[[float, float]
             else:
                 break
         put(i, tmp)
+
+    for start in range(n >> 1, 0, -1):
+        sift_down(get(start), start, n)
     while n > 1:
         tmp = get(n)
         put(n, get(1))
         n -= 1
-        i, j = 1, 2
-        while j <= n:
-            if j < n and less(v[get(j)], v[get(j + 1)]):
-                j += 1
-            if less(v[tmp], v[get(j)]):
-                put(i, get(j))
-                i, j = j, j + j
-            else:
-                break
-        put(i, tmp)
+        sift_down(tmp, 1, n)
 
 
 def legacy_argsort(values: np.ndarray) -> np.ndarray:
