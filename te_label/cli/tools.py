@@ -150,9 +150,9 @@ def eval3d_cmd(
 
 def _aggregated_errors(run_dir: Path, truth: Path) -> Optional[dict]:
     """Single-frame vs aggregated errors when the run has aggregate tables, else None."""
-    from te_label.runs.aggregate.records import AGGREGATE_DIR
+    from te_label.pipeline.run_folder import AGGREGATE_DIR, RunFolder
 
-    if not any((Path(run_dir) / AGGREGATE_DIR).glob("*.parquet")):
+    if not RunFolder(run_dir).table_files(AGGREGATE_DIR):
         return None
     from te_label.consumers.evaluation.aggregate import evaluate_aggregate
 

@@ -144,6 +144,11 @@ class RunFolder:
             raise OutputError(f"no frames shards in {self.shards_dir} (label the dataset first: te-label run)")
         return files
 
+    def table_files(self, name: str) -> list[Path]:
+        """The files of a side table (``topology``, ``navsim``, ``aggregate``), sorted (``[]`` when none)."""
+        folder = self.table_dir(name)
+        return sorted(p for p in folder.glob("*.parquet") if not p.name.startswith(".")) if folder.is_dir() else []
+
     # -- the dataset ----------------------------------------------------------------------------
     def open_dataset(self, **selection: Any) -> DatasetAdapter:
         """The run's dataset, opened as the run opened it (dataset, dataroot, version, cameras, scenes, NAVSIM

@@ -60,7 +60,7 @@ def run_topology(
         raise ConfigError(f"OpenLane-V2 folder does not exist: {olv2}")
     comp = TopologyComponent(options=values, openlanev2=olv2)
     adapter = _open_adapter(folder, log)
-    out_dir = run_dir / TOPOLOGY_DIR
+    out_dir = folder.table_dir(TOPOLOGY_DIR)
     out_dir.mkdir(parents=True, exist_ok=True)
     for tmp in out_dir.glob(f".*{TMP_SUFFIX}"):
         tmp.unlink()

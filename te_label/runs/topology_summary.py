@@ -9,7 +9,8 @@ from typing import Optional, Sequence
 
 import pyarrow.parquet as pq
 
-TOPOLOGY_DIR = "topology"
+from te_label.pipeline.run_folder import TOPOLOGY_DIR, RunFolder
+
 _COLUMNS = [
     "status",
     "error",
@@ -96,11 +97,8 @@ class TopologySummary:
 
 def topology_dir(run_dir: Path) -> Optional[Path]:
     """The topology folder of a run folder (or of its shards/ folder), if there is one."""
-    run_dir = Path(run_dir)
-    for cand in (run_dir / TOPOLOGY_DIR, run_dir.parent / TOPOLOGY_DIR):
-        if cand.is_dir() and any(cand.glob("*.parquet")):
-            return cand
-    return None
+    folder = RunFolder(run_dir)
+    return folder.table_dir(TOPOLOGY_DIR) if folder.table_files(TOPOLOGY_DIR) else None
 
 
 def summarize_topology(files: Sequence[Path], max_examples: int = 3) -> TopologySummary:

@@ -27,7 +27,7 @@ import pyarrow.parquet as pq
 from te_label.consumers.evaluation.lift3d import _truth_support, assign_truth, read_truth
 from te_label.foundation.errors import OutputError
 from te_label.io.shards.reader import run_folder_shards
-from te_label.runs.aggregate.records import AGGREGATE_DIR
+from te_label.pipeline.run_folder import AGGREGATE_DIR, RunFolder
 
 RANGE_BINS_M = ((0.0, 15.0), (15.0, 30.0), (30.0, 60.0), (60.0, float("inf")))
 
@@ -86,7 +86,7 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
         ("frame_token", "te_id", "center_ego_m"),
         ("element_id", "num_lidar_hits", "num_points_in_box", "num_other_points_in_box"),
     )
-    files = sorted((run_dir / AGGREGATE_DIR).glob("*.parquet"))
+    files = RunFolder(run_dir).table_files(AGGREGATE_DIR)
     if not files:
         raise OutputError(f"no aggregate tables in {run_dir / AGGREGATE_DIR} (run te-label aggregate first)")
     truth, _ = assign_truth(run_folder_shards(run_dir)[1], rows)

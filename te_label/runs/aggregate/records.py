@@ -20,8 +20,8 @@ from typing import Optional
 
 from te_label.foundation.records.arrow import schema_of, schema_to_json
 from te_label.foundation.records.te3d import Vec3
+from te_label.pipeline.run_folder import AGGREGATE_DIR  # noqa: F401 (the folder name, owned by RunFolder; re-exported)
 
-AGGREGATE_DIR = "aggregate"
 AGGREGATE_TABLE = "aggregate"
 AGGREGATE_SCHEMA_VERSION = "2"  # 2: elements gained error_bound_90_m and quality
 AGGREGATE_SCHEMA_FILE = f"{AGGREGATE_TABLE}.v{AGGREGATE_SCHEMA_VERSION}.json"

@@ -114,7 +114,7 @@ class TopologyComponent:
     and Bench2Drive adapters) and embeds with the default encoder.
     """
 
-    name = "topology"  # the table: OUT/topology/<shard_id>.parquet
+    name = "topology"  # the table: OUT/topology/<shard_id>.parquet (pipeline.run_folder.TOPOLOGY_DIR)
     schema_version = TOPO_SCHEMA_VERSION
     schema_record_type = topology_record_type()  # the checked-in schema (default encoder's 384-d)
 
