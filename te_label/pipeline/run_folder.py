@@ -97,7 +97,9 @@ class RunFolder:
 
     def config(self) -> RunConfig:
         """The run's configuration as a typed, validated ``RunConfig``."""
-        values = dict(self.config_values() or self.config_document().get("config") or {})
+        if not self.has_config():
+            self.config_document()  # raises the OutputError that names the missing file
+        values = dict(self.config_values())
         values.setdefault("out", str(self.path))
         try:
             return load_config(None, values)
