@@ -89,9 +89,9 @@ def _pct(x: float | None) -> str:
 
 
 def _summarize_file(s: ShardSummary, f: Path, scenes: set, labelled_scenes: set, te_scenes: set) -> None:
-    meta = pq.read_schema(f).metadata or {}
-    s.config_hashes.add(meta.get(b"te_label.config_hash", b"").decode())
-    has_lidar_status = "lidar_status" in pq.read_schema(f).names  # shards written before it have none
+    schema = pq.read_schema(f)
+    s.config_hashes.add((schema.metadata or {}).get(b"te_label.config_hash", b"").decode())
+    has_lidar_status = "lidar_status" in schema.names  # shards written before it have none
     columns = ["dataset", "scene_token", "status", "error", "num_tes", "tes"] + (["lidar_status"] if has_lidar_status else [])
     t = pq.read_table(f, columns=columns)
     if has_lidar_status:
