@@ -277,7 +277,10 @@ def test_bad_sensor_files_are_frame_errors(fixture_copy):
     k = a.frame_keys()[0]
     pcd = a.load_frame(k).lidar.path
     pcd.write_bytes(pcd.read_bytes()[:300])
-    with pytest.raises(FrameError, match=f"frame {k.frame_token}: LiDAR file cannot be read as PCD.*{pcd.name}"):
+    with pytest.raises(
+        FrameError,
+        match=f"frame {k.frame_token}: LiDAR (file cannot be read as PCD|.pcd holds fewer points than its header says).*{pcd.name}",
+    ):
         a.load_frame(k).lidar.load()
     pcd.unlink()
     with pytest.raises(FrameError, match="LiDAR file is missing"):

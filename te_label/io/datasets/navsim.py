@@ -82,6 +82,7 @@ from te_label.foundation.records import CameraView, Frame, FrameKey, LidarSweep
 from te_label.io.datasets.lidar_io import check_points
 from te_label.io.datasets.navsim_index import LogFrames, default_cache_dir, index_log
 from te_label.io.datasets.safe_pickle import RestrictedUnpickler
+from te_label.io.datasets.values import MAX_LIDAR_BYTES, regular_file
 
 NAVSIM_CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 DEFAULT_CAMERAS = ("CAM_F0",)
@@ -168,17 +169,98 @@ def read_token_file(path: str | Path) -> tuple[str, ...]:
 # -- LiDAR -----------------------------------------------------------------------------------
 
 
+def _pcd_header(data: bytes) -> tuple[list[str], int]:
+    """The header lines of a .pcd (comments and blank lines skipped, as pypcd4 does) and the offset of its body."""
+    lines: list[str] = []
+    pos = 0
+    while pos < len(data) and len(lines) < 16:
+        nl = data.find(b"\n", pos)
+        end = len(data) if nl < 0 else nl + 1
+        line = data[pos:end].decode("utf-8", errors="replace").strip()
+        pos = end
+        if line and not line.startswith("#"):
+            lines.append(line)
+            if line.startswith("DATA"):
+                break
+    return lines, pos
+
+
+def _check_pcd_counts(meta: Any, body_bytes: int, rows: Optional[int], frame_token: str, path: Path) -> None:
+    """FrameError unless the body holds the points the header declares (see ``load_merged_pcd``).
+
+    ``rows``: the rows an ascii body parsed to (None before the body is parsed, and for binary).
+    """
+    declared, width, height = int(meta.points), int(meta.width), int(meta.height)
+    if declared != width * height:
+        raise FrameError(
+            frame_token,
+            f"LiDAR .pcd header is inconsistent: POINTS {declared} but WIDTH x HEIGHT = {width} x {height} = {width * height}",
+            path,
+            "lidar",
+        )
+    encoding = getattr(meta.data, "value", meta.data)
+    if encoding == "binary":
+        record = meta.build_dtype().itemsize
+        need = declared * record
+        if body_bytes < need:
+            raise FrameError(
+                frame_token,
+                f"LiDAR .pcd holds fewer points than its header says: POINTS {declared} ({need} B of {record} B "
+                f"records) but the body has {body_bytes} B ({body_bytes // record} whole points)",
+                path,
+                "lidar",
+            )
+        # more bytes than POINTS records: ignored, as nuPlan's reader does (pointcloud.py L143, see load_merged_pcd)
+    elif encoding == "ascii" and rows is not None and rows != declared:
+        raise FrameError(
+            frame_token,
+            f"LiDAR .pcd holds {'fewer' if rows < declared else 'more'} points than its header says: "
+            f"POINTS {declared} but its ascii body has {rows} rows",
+            path,
+            "lidar",
+        )
+
+
 def load_merged_pcd(path: Path, frame_token: str) -> np.ndarray:
-    """A NAVSIM ``MergedPointCloud`` .pcd as (N, >=3) float64: x, y, z, then its other fields."""
-    from pypcd4 import PointCloud
+    """A NAVSIM ``MergedPointCloud`` .pcd as (N, >=3) float64: x, y, z, then its other fields.
+
+    The header's point count is checked against the body, as nuPlan's reader (which NAVSIM's
+    ``LidarPointCloud.from_buffer(..., "pcd")`` calls) does for binary files: it reads exactly
+    ``POINTS`` records and fails on fewer ("Incomplete pointcloud stream", motional/nuplan-devkit
+    nuplan/database/utils/pointclouds/pointcloud.py L144-148), while bytes after them are ignored
+    ("There is garbage data at the end of the stream, usually all b'\\x00'", L143). pypcd4 alone
+    would return fewer points from a short body, i.e. an ``ok`` row lifted from part of the cloud.
+    So: a binary body shorter than ``POINTS`` records is this frame's error (naming the counts);
+    trailing bytes after them are accepted and ignored, as the official reader does. nuPlan reads
+    ascii .pcd only in ``pcd_to_numpy`` (lidar.py L20-56), which takes every body line and never
+    reads ``POINTS``; here an ascii body with another row count than ``POINTS`` is an error both
+    ways (a cut file, or rows the header does not count: no benign cause is known). ``POINTS``
+    must equal ``WIDTH * HEIGHT`` (the PCD format's definition). binary_compressed: pypcd4 checks
+    the decompressed size against the one the file states.
+    """
+    import io
+
+    from pypcd4 import MetaData, PointCloud
 
     path = Path(path)
+    regular_file(path, frame_token, "lidar", "LiDAR file", MAX_LIDAR_BYTES)  # a FIFO would block, a huge file is refused
     try:
-        pc = PointCloud.from_path(path)
+        data = path.read_bytes()
     except FileNotFoundError:
         raise FrameError(frame_token, "LiDAR file is missing", path, "lidar") from None
+    except OSError as exc:
+        raise FrameError(frame_token, f"LiDAR file cannot be read: {exc}", path, "lidar") from None
+    try:
+        lines, body_at = _pcd_header(data)
+        meta = MetaData.parse_header(lines)
+    except Exception as exc:  # noqa: BLE001 - pypcd4's header model raises ValueError / pydantic errors
+        raise FrameError(frame_token, f"LiDAR file has no valid PCD header: {type(exc).__name__}: {exc}", path, "lidar") from None
+    _check_pcd_counts(meta, len(data) - body_at, None, frame_token, path)  # before pypcd4 slices a short body
+    try:
+        pc = PointCloud.from_fileobj(io.BytesIO(data))  # type: ignore[arg-type]
     except Exception as exc:  # noqa: BLE001 - pypcd4 raises ValueError, struct/lzf errors, ... on bad files
         raise FrameError(frame_token, f"LiDAR file cannot be read as PCD: {type(exc).__name__}: {exc}", path, "lidar") from None
+    _check_pcd_counts(meta, len(data) - body_at, len(pc.pc_data), frame_token, path)
     fields = tuple(pc.fields)
     missing = [f for f in ("x", "y", "z") if f not in fields]
     if missing:

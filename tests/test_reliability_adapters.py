@@ -1,0 +1,123 @@
+"""Reliability of the dataset adapters (issue 19): .pcd bodies that disagree with their header, duplicate tokens.
+
+NAVSIM .pcd files are written here as the fixture writes them (pypcd4, binary and ascii); the duplicate
+token cases edit a fixture written in each dataset's official layout.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import navsim_fixture as nf
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from conftest import need, run_cli
+
+from te_label.foundation.errors import FrameError
+from te_label.io.datasets.navsim import NavsimAdapter, load_merged_pcd
+from te_label.io.shards.reader import shard_files
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _pcd_bytes(n: int, encoding: str) -> tuple[bytes, np.ndarray]:
+    from pypcd4 import Encoding, PointCloud
+
+    cloud = np.random.default_rng(n).uniform(-20, 20, (n, 6)).astype(np.float32)
+    buf = io.BytesIO()
+    PointCloud.from_points(cloud, nf.PCD_FIELDS, (np.float32,) * 6).save(buf, encoding=Encoding(encoding))
+    return buf.getvalue(), cloud
+
+
+@pytest.fixture
+def pcd_case(tmp_path):
+    need("pypcd4", extra="pointcloud")
+    return tmp_path / "MergedPointCloud" / "tok.pcd"
+
+
+def _write(path, data: bytes):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
+    return path
+
+
+def test_whole_pcd_reads_every_point(pcd_case):
+    for enc in ("binary", "ascii", "binary_compressed"):
+        data, cloud = _pcd_bytes(50, enc)
+        pts = load_merged_pcd(_write(pcd_case, data), "f0")
+        assert pts.shape == (50, 6) and np.allclose(pts[:, :3], cloud[:, :3], atol=1e-4), enc
+
+
+@pytest.mark.parametrize("cut_points", [10.0, 10.5])  # a whole number of records (pypcd4 alone reads 40), or mid-record
+def test_binary_pcd_with_fewer_points_than_its_header_is_a_frame_error(pcd_case, cut_points):
+    data, _ = _pcd_bytes(50, "binary")
+    record = 6 * 4
+    path = _write(pcd_case, data[: len(data) - int(cut_points * record)])
+    with pytest.raises(FrameError) as info:
+        load_merged_pcd(path, "f0")
+    msg = str(info.value)
+    assert "frame f0" in msg and str(path) in msg and "fewer points than its header says" in msg, msg
+    assert "POINTS 50 (1200 B of 24 B records)" in msg and f"({50 - int(np.ceil(cut_points))} whole points)" in msg, msg
+
+
+def test_binary_pcd_trailing_bytes_are_ignored_as_nuplans_reader_does(pcd_case):
+    data, cloud = _pcd_bytes(50, "binary")
+    pts = load_merged_pcd(_write(pcd_case, data + b"\x00" * 100), "f0")
+    assert pts.shape == (50, 6) and np.allclose(pts[:, :3], cloud[:, :3])
+
+
+@pytest.mark.parametrize("rows, word", [(45, "fewer"), (53, "more")])
+def test_ascii_pcd_with_another_row_count_than_its_header_is_a_frame_error(pcd_case, rows, word):
+    data, _ = _pcd_bytes(50, "ascii")
+    head, body = data.split(b"DATA ascii\n")
+    lines = body.splitlines(keepends=True)
+    lines = lines[:rows] if rows < 50 else lines + lines[: rows - 50]
+    path = _write(pcd_case, head + b"DATA ascii\n" + b"".join(lines))
+    with pytest.raises(
+        FrameError,
+        match=f"frame f0: LiDAR .pcd holds {word} points than its header says: POINTS 50 but its ascii body has {rows} rows",
+    ):
+        load_merged_pcd(path, "f0")
+
+
+def test_pcd_points_must_equal_width_times_height(pcd_case):
+    data, _ = _pcd_bytes(50, "binary")
+    path = _write(pcd_case, data.replace(b"WIDTH 50\n", b"WIDTH 40\n", 1))
+    with pytest.raises(FrameError, match=r"POINTS 50 but WIDTH x HEIGHT = 40 x 1 = 40"):
+        load_merged_pcd(path, "f0")
+
+
+def test_a_short_pcd_in_a_run_is_that_frames_error_row(tmp_path, monkeypatch):
+    need("pypcd4", extra="pointcloud")
+    monkeypatch.setenv("TE_LABEL_CACHE_DIR", str(tmp_path / "cache"))
+    fx = nf.write_navsim_fixture(tmp_path / "openscene")
+    a = NavsimAdapter(fx.root)
+    keys = a.frame_keys()
+    victim = keys[2]
+    pcd = a.load_frame(victim).lidar.path
+    data = pcd.read_bytes()
+    pcd.write_bytes(data[: len(data) - 24 * 7])  # 7 whole points fewer than POINTS
+    out = tmp_path / "run"
+    boxes = fx.write_boxes(tmp_path / "boxes.jsonl")
+    run_cli(
+        "run",
+        "--pipeline",
+        REPO / "pipelines" / "navsim.yaml",
+        "--dataroot",
+        fx.root,
+        "--boxes",
+        boxes,
+        "--out",
+        out,
+        "--no-progress",
+        "--no-aggregate",
+        check=True,
+    )
+    rows = {r["frame_token"]: r for f in shard_files(out) for r in pq.read_table(f).to_pylist()}
+    bad = rows[victim.frame_token]
+    assert bad["status"] == "error", bad
+    assert victim.frame_token in bad["error"] and str(pcd) in bad["error"] and "fewer points than its header says" in bad["error"]
+    assert all(r["status"] in ("ok", "no_annotation") for t, r in rows.items() if t != victim.frame_token), rows
+    assert len(rows) == len(keys)
