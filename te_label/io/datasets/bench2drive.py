@@ -8,7 +8,10 @@ any folder up to three levels above it: ``<clip>``, ``v1/<clip>``, ``v1/<Scenari
 Frames are the annotation files, at 10 Hz: ``timestamp_us = index * 100000`` from the route's
 start (the files carry no clock). A route is keyed by its path relative to the dataroot (its
 name when it is the dataroot): frame tokens are ``<key>/<index:05d>``, so two clips of the same
-name under different parents stay apart; recorded image and LiDAR paths are relative to the
+name under different parents stay apart; two anno files of one index in a route (``00012.json.gz``
+beside ``12.json.gz``; the collector writes ``f"{frame:05}.json.gz"``, ``tools/data_collect.py`` L820)
+are a dataset error naming both, and two light/sign boxes of one actor ``id`` in a frame (CARLA
+actor ids are unique) are that frame's error; recorded image and LiDAR paths are relative to the
 dataroot. The town's HD map ``<Town>_HD_map.npz`` (town from the clip name) is found in the
 nearest ``maps/`` folder among the route's parents, or in the folder the adapter's ``maps``
 option names; without one the adapter works as before (see "Facing" and "Topology").
@@ -106,6 +109,7 @@ from te_label.foundation.records import LIGHT, SIGN, Box2D, CameraView, Detectio
 from te_label.io.datasets.bench2drive_map import DEFAULT_RANGE_M, bev_angle_deg, load_town_map
 from te_label.io.datasets.bench2drive_visibility import read_depth_png, visible_fraction
 from te_label.io.datasets.metadata import META_B2D_EGO_LANE, META_B2D_MAP_GRAPH, META_B2D_TES
+from te_label.io.datasets.values import duplicate_token
 
 CAMERA_FOLDERS = {
     "CAM_FRONT": "rgb_front",
@@ -322,6 +326,8 @@ class Bench2DriveAdapter:
                     continue
                 idx = int(m.group(1))
                 token = f"{rkey}/{idx:05d}"
+                if token in self._files:  # data_collect.py L820 writes f"{frame:05}.json.gz": one file per frame
+                    raise duplicate_token(p, "frame", token, self._files[token][0], "remove one of the anno files")
                 self._files[token] = (p, idx)
                 keys.append(FrameKey(self.name, rkey, rkey, rkey, token, idx * FRAME_INTERVAL_US))
         if not keys:
@@ -464,6 +470,7 @@ class Bench2DriveAdapter:
     ) -> tuple[list[NativeTE], list[str]]:
         ego_SE3_world = world_SE3_ego.inverse()
         tes, unmapped = [], []
+        actor_at: dict[str, int] = {}  # actor id -> its box's index (a light's or sign's id is unique in a frame)
         for i, b in enumerate(boxes):
             if not isinstance(b, dict):
                 continue
@@ -474,6 +481,17 @@ class Bench2DriveAdapter:
             if not (is_light or is_sign):
                 continue
             actor_id = str(b.get("id", i))
+            # the id is the CARLA actor's (npc_id = str(npc.id), data_collect.py L1439 and L1456 for lights, L1516
+            # for signs), unique in a world: a second box of one id would give two elements of one te_id
+            first = actor_at.setdefault(actor_id, i) if "id" in b else i
+            if first != i:
+                raise FrameError(
+                    token,
+                    f"bounding_boxes[{i}] ({cls}) has actor id {actor_id}, the id of bounding_boxes[{first}] "
+                    "(an actor id appears more than once in the frame)",
+                    path,
+                    "load",
+                )
             # heads: the actor's light boxes where the anno carries them (``light_boxes``), else the one
             # box Bench2Drive matched to the actor (tools/data_collect.py L1428-1438: the nearest
             # level box of CityObjectLabel.TrafficLight within 20 m, removed from the pool)

@@ -82,7 +82,7 @@ from te_label.foundation.records import CameraView, Frame, FrameKey, LidarSweep
 from te_label.io.datasets.lidar_io import check_points
 from te_label.io.datasets.navsim_index import LogFrames, default_cache_dir, index_log
 from te_label.io.datasets.safe_pickle import RestrictedUnpickler
-from te_label.io.datasets.values import MAX_LIDAR_BYTES, regular_file
+from te_label.io.datasets.values import MAX_LIDAR_BYTES, duplicate_token, regular_file
 
 NAVSIM_CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 DEFAULT_CAMERAS = ("CAM_F0",)
@@ -429,7 +429,9 @@ class NavsimAdapter:
         for info in infos:
             other = seen.get(info.key.frame_token)
             if other is not None:
-                raise DatasetError(f"NAVSIM frame token {info.key.frame_token} appears twice (in {other} and {info.pickle_path})")
+                # a frame's token is nuPlan's lidar_pc token (the lidar_pc table's primary key), one frame dict per
+                # lidar_pc (OpenScene DriveEngine/process_data/create_openscene_metadata.py L86 and L130)
+                raise duplicate_token(info.pickle_path, "frame token", info.key.frame_token, other, "remove one of the frames")
             seen[info.key.frame_token] = info.pickle_path
 
         if entries:

@@ -10,6 +10,12 @@ and, beside it, ``<timestamp>-ls.json`` (the "Map Element Bucket" download, read
 Rules decided here:
 
 - a frame is a ``<timestamp>.json``; its ``-ls.json`` twin is the same frame, not another one.
+- a frame is identified by ``(split, segment_id, timestamp)``: the devkit keys its collection by that
+  triple (``openlanev2/centerline/preprocessing/collect.py`` L50-58, ``meta[(split, segment_id,
+  timestamp)]``). Two info files of one kind for one triple (the same split and segment twice under
+  the dataroot, e.g. a second copy of the download, or ``0315.json`` beside ``315.json``) are a
+  dataset error naming both files: te-label would otherwise label the frame twice or keep one at
+  random.
   A frame with only the ``-ls.json`` (a Map-Element-Bucket-only download, as the 2024 challenge
   users fetch it) is read from that file.
 - ``annotation`` absent (the test split): the frame is not annotated (``annotation_of`` gives
@@ -31,6 +37,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Optional
+
+from te_label.io.datasets.values import duplicate_token
 
 LS_SUFFIX = "-ls"
 SUBSET_RANGES = {
@@ -78,12 +86,17 @@ def _stem(path: Path) -> tuple[Optional[int], bool]:
 def info_files(root: Path) -> Iterator[InfoFile]:
     """The frames under ``root`` (any depth above the split folders), one per timestamp and segment."""
     found: dict[tuple[Path, int], tuple[Path, bool]] = {}
-    for path in root.rglob("info/*.json"):
+    seen: dict[tuple[str, str, int, bool], Path] = {}  # (split, segment, timestamp, is -ls) -> its file
+    for path in sorted(root.rglob("info/*.json")):
         if len(path.relative_to(root).parts) < 4:
             continue
         ts, ls = _stem(path)
         if ts is None:
             continue
+        ident = (path.parts[-4], path.parts[-3], ts, ls)
+        other = seen.setdefault(ident, path)
+        if other != path:
+            raise duplicate_token(path, "frame", f"{ident[0]}/{ident[1]}/{ts}", other, "remove one of the info files")
         key = (path.parent, ts)
         if key not in found or found[key][1]:  # the <ts>.json wins over its -ls.json twin
             found[key] = (path, ls)

@@ -101,6 +101,17 @@ def regular_file(path: Path, frame_token: str, stage: str, kind: str, max_bytes:
     return st.st_size
 
 
+def duplicate_token(
+    where: Path | str, key: str, token: Any, also: Path | str | None = None, fix: str = "fix the table"
+) -> DatasetError:
+    """The error of a token that a dataset's format makes unique but that appears twice (every adapter's wording).
+
+    ``where``: the table or file holding the second occurrence; ``also``: the file of the first, when it is another.
+    """
+    other = f" (also in {also})" if also is not None and str(also) != str(where) else ""
+    return DatasetError(f"{where}: {key} {token} appears more than once{other} (a dataset error: {fix})")
+
+
 def unique_tokens(rows: list, table: Path, key: str = "token") -> None:
     """A table's tokens must be unique (a duplicated row would label a frame twice or let the last row win)."""
     seen: set = set()
@@ -109,5 +120,5 @@ def unique_tokens(rows: list, table: Path, key: str = "token") -> None:
         if token is None:
             raise DatasetError(f"{table}: a row has no {key!r} ({str(row)[:120]})")
         if token in seen:
-            raise DatasetError(f"{table}: {key} {token} appears more than once (a dataset error: fix the table)")
+            raise duplicate_token(table, key, token)
         seen.add(token)
