@@ -18,7 +18,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.te-label-installed$(if $(filter core,$(PROFILE)),-core,)
 PYTEST_ARGS ?=
 
-.PHONY: test test-fast lint typecheck demo env schemas clean bench bench-run bench-lift bench-detect bench-cluster bench-gpu
+.PHONY: test test-fast lint typecheck demo env schemas clean bench bench-run bench-lift bench-detect bench-cluster bench-gpu bench-aggregate
 
 $(STAMP): pyproject.toml constraints.txt scripts/setup_env.sh
 	TE_LABEL_PROFILE=$(PROFILE) bash scripts/setup_env.sh $(VENV)
@@ -60,6 +60,10 @@ bench-detect: $(STAMP)
 .PHONY: test-reliability
 test-reliability: $(STAMP)
 	$(PY) -m pytest -q -ra tests/test_reliability.py
+
+# aggregation of one scene of 1,000,000 elements: time and peak RSS of the association; JSON in bench_out/
+bench-aggregate: $(STAMP)
+	$(PY) benchmarks/bench_aggregate.py --elements 1000000 --json bench_out/bench_aggregate.json
 
 # lidar-cluster's DBSCAN: the own (scipy) one vs open3d's cluster_dbscan, same clusters and speed; JSON in bench_out/
 bench-cluster: $(STAMP)

@@ -94,3 +94,79 @@ def test_sparse_assignment_equals_the_dense_one():
         dense = {int(c): int(r) for r, c in zip(rr, cc) if cost[r, c] < 1e12}
         assert sum(cost[r, c] for c, r in sparse.items()) == pytest.approx(sum(cost[r, c] for c, r in dense.items()))
         assert len(sparse) == len(dense)
+
+
+def _merge_one_at_a_time(tracks, cfg):
+    """The merge as it was: a fresh k-d tree search over every track per merge (the reference)."""
+    from te_label.runs.aggregate.estimate import estimate_track
+    from te_label.runs.aggregate.gating import gated_self_pairs
+    from te_label.runs.aggregate.scene import _mahalanobis2
+
+    floor = np.eye(3) * cfg.assoc_floor_m**2
+    tracks = [list(t) for t in tracks]  # [obs, steps]
+    est = [estimate_track(t[0], cfg) for t in tracks]
+    while len(tracks) > 1:
+        x = np.array([e.position_world_m for e in est])
+        c = np.array([e.cov_m2 for e in est])
+        a_idx, b_idx = gated_self_pairs(x, c, float(np.trace(floor)), cfg.merge_chi2)
+        kinds = np.array([t[0][0].kind for t in tracks])
+        keep = kinds[a_idx] == kinds[b_idx]
+        a_idx, b_idx = a_idx[keep], b_idx[keep]
+        if a_idx.size == 0:
+            break
+        m2 = _mahalanobis2(x[a_idx] - x[b_idx], c[a_idx] + c[b_idx] + floor[None])
+        best = None
+        for k in np.argsort(m2):
+            if m2[k] >= cfg.merge_chi2:
+                break
+            if not tracks[a_idx[k]][1] & tracks[b_idx[k]][1]:
+                best = (int(a_idx[k]), int(b_idx[k]))
+                break
+        if best is None:
+            break
+        a, b = best
+        obs = sorted(tracks[a][0] + tracks[b][0], key=lambda o: o.index)
+        tracks[a] = [obs, tracks[a][1] | tracks[b][1]]
+        est[a] = estimate_track(obs, cfg)
+        del tracks[b], est[b]
+    return [tuple(o.index for o in t[0]) for t in tracks]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_heap_merge_equals_the_one_at_a_time_merge(seed):
+    """Tracks that the association left apart (each seen once, in its own step, 0.3 m noise on a 2 m grid):
+    the heap-ordered merge makes exactly the merges of the old search-per-merge loop, in the same order."""
+    from te_label.runs.aggregate.scene import _merge, _Track, _TrackTable
+
+    cfg = AggregateConfig()
+    obs = _observations(150, steps=4, seed=seed)
+    rng = np.random.default_rng(seed)
+    for o in obs:
+        o.p_world = o.p_world + rng.normal(0, 0.3, 3)  # noisier than the gate's floor: some merge, some not
+    rng.shuffle(obs)
+    for k, o in enumerate(obs):
+        o.step = k  # every observation its own step: none is excluded from merging by sharing one
+    table = _TrackTable(len(obs))
+    codes: dict[str, int] = {}
+    for o in obs:
+        table.add(_Track(o.kind, [o], {o.step}, None), o.p_world, o.cov(o.sigma_along_m), codes.setdefault(o.kind, len(codes)))
+    stats = AggregateStats()
+    got = [tuple(o.index for o in t.obs) for t in _merge(table, cfg, stats)]
+    want = _merge_one_at_a_time([([o], {o.step}) for o in obs], cfg)
+    assert stats.merges > 50 and got == want
+
+
+@pytest.mark.slow
+def test_a_hundred_thousand_elements_in_a_frame_bounded_time_and_memory():
+    """100,000 elements in one frame (the 1,000,000 of the probe run in ``make bench-aggregate``):
+    the association's own allocations stay under 250 MB (1.3 KB per element) and it takes seconds."""
+    obs = _observations(100_000, steps=1)
+    tracemalloc.start()
+    t0 = time.process_time()
+    tracks = _associate(obs, AggregateConfig(), AggregateStats())
+    cpu_s = time.process_time() - t0
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert len(tracks) == 100_000
+    assert peak < 250 * 2**20, f"{peak / 2**20:.0f} MiB"
+    assert cpu_s < 30.0, f"{cpu_s:.1f} s CPU (traced)"

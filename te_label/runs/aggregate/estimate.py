@@ -76,7 +76,7 @@ def _range_bin(range_m: float) -> int:
     return sum(range_m >= e for e in RANGE_BINS_M)
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, slots=True)  # slots: a scene may hold a million of them
 class Observation:
     """One element of one frame, in the world frame."""
 
@@ -112,6 +112,23 @@ class Observation:
             out += ddt / along_sigma_m**2
         if use_ray:
             out += (np.eye(3) - ddt) / self.sigma_perp_m**2
+        return out
+
+    @staticmethod
+    def covs(obs: Sequence["Observation"], along_sigma_m: np.ndarray) -> np.ndarray:
+        """``cov`` of many observations at once, (n, 3, 3), with their along-ray sigmas (n,)."""
+        n = len(obs)
+        out = np.empty((n, 3, 3))
+        along2 = np.asarray(along_sigma_m, dtype=np.float64) ** 2
+        has_ray = np.fromiter((o.dir_world is not None for o in obs), dtype=bool, count=n)
+        eye = np.eye(3)
+        out[~has_ray] = eye * along2[~has_ray, None, None]
+        if has_ray.any():
+            idx = np.flatnonzero(has_ray)
+            d = np.array([obs[i].dir_world for i in idx], dtype=np.float64).reshape(-1, 3)
+            perp2 = np.array([obs[i].sigma_perp_m for i in idx], dtype=np.float64) ** 2
+            ddt = d[:, :, None] * d[:, None, :]
+            out[idx] = ddt * along2[idx, None, None] + (eye - ddt) * perp2[:, None, None]
         return out
 
     def cov(self, along_sigma_m: float) -> np.ndarray:
@@ -274,7 +291,11 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
     if len(obs) == 1:
         o = obs[0]
         cov = o.cov(o.sigma_along_m)
-        bound = Z90 * _sigma_max(cov) * BOUND_CALIBRATION[(METHOD_SINGLE, _range_bin(o.range_m))]
+        # the eigenvalues of a single observation's covariance are sigma_along^2 (along the ray) and
+        # sigma_perp^2 (twice, across it), or sigma_along^2 thrice without a ray: no eigvalsh needed
+        # (it was most of the cost of a scene of single-frame elements)
+        sigma = o.sigma_along_m if o.dir_world is None else max(o.sigma_along_m, o.sigma_perp_m)
+        bound = Z90 * sigma * BOUND_CALIBRATION[(METHOD_SINGLE, _range_bin(o.range_m))]
         return Estimate(
             o.p_world.copy(),
             cov,
@@ -282,7 +303,7 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
             (o.index,),
             (),
             int(o.is_lidar),
-            _sigma_max(cov),
+            sigma,
             None,
             None,
             None,

@@ -15,11 +15,13 @@ track's position is estimated (``estimate.estimate_track``), light states are sm
 
 from __future__ import annotations
 
+import heapq
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from te_label.foundation.geometry import SE3
 from te_label.foundation.records.classes import LIGHT
@@ -43,6 +45,7 @@ from te_label.runs.aggregate.records import (
 )
 
 _BIG = 1e12
+_SINGLE_CFG = AggregateConfig()
 
 
 @dataclass
@@ -92,12 +95,18 @@ class AggregateStats:
         }
 
 
-@dataclass(eq=False)
+@dataclass(eq=False, slots=True)
 class _Track:
     kind: str
     obs: list[Observation]
     steps: set[int]
-    estimate: Estimate
+    est: Optional[Estimate]  # None for a track of one observation: made when read (cheap, and not held)
+
+    @property
+    def estimate(self) -> Estimate:
+        if self.est is not None:
+            return self.est
+        return estimate_track(self.obs, _SINGLE_CFG)  # one observation: the config is not used
 
 
 def _vec(a: Any) -> tuple[float, float, float]:
@@ -194,69 +203,139 @@ def _mahalanobis2(r: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.einsum("ni,ni->n", r, np.linalg.solve(s, r[..., None])[..., 0])
 
 
+class _TrackTable:
+    """The scene's tracks and, beside them, their positions, covariances and kinds as arrays.
+
+    The arrays are updated in place when a track is created or re-estimated, so a step costs its own
+    elements plus the k-d tree over the positions (in C), not a Python pass over every track (which
+    made a scene of many steps quadratic in its tracks).
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.tracks: list[Optional[_Track]] = []
+        self.x = np.empty((capacity, 3))
+        self.c = np.empty((capacity, 3, 3))
+        self.kind = np.empty(capacity, dtype=np.int8)
+
+    def __len__(self) -> int:
+        return len(self.tracks)
+
+    def add(self, track: _Track, x: np.ndarray, c: np.ndarray, kind: int) -> None:
+        t = len(self.tracks)
+        self.tracks.append(track)
+        self.x[t], self.c[t], self.kind[t] = x, c, kind
+
+    def set(self, t: int, track: _Track) -> None:
+        self.tracks[t] = track
+        self.x[t], self.c[t] = track.estimate.position_world_m, track.estimate.cov_m2
+
+
+def _kind_codes(kinds: Sequence[str], codes: dict[str, int]) -> np.ndarray:
+    return np.fromiter((codes.setdefault(k, len(codes)) for k in kinds), dtype=np.int8, count=len(kinds))
+
+
 def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
     by_step: dict[int, list[Observation]] = {}
     for o in observations:
         by_step.setdefault(o.step, []).append(o)
-    tracks: list[_Track] = []
+    table = _TrackTable(len(observations))
+    codes: dict[str, int] = {}
     floor = np.eye(3) * cfg.assoc_floor_m**2
     for step in sorted(by_step):
         obs = by_step[step]
+        n_tracks = len(table)
+        x_obs = np.array([o.p_world for o in obs], dtype=np.float64).reshape(-1, 3)
+        kind_obs = _kind_codes([o.kind for o in obs], codes)
         matched: dict[int, int] = {}
-        if tracks:
-            x = np.array([t.estimate.position_world_m for t in tracks])
-            c = np.array([t.estimate.cov_m2 for t in tracks])
-            kinds = np.array([t.kind for t in tracks])
+        if n_tracks:
+            x, c = table.x[:n_tracks], table.c[:n_tracks]
             # only the pairs a k-d tree finds within the gate's reach are tested (gating.py: none is lost)
-            x_obs = np.array([o.p_world for o in obs])
-            c_obs = np.array([o.cov(o.sigma_assoc_along_m) for o in obs])
+            c_obs = Observation.covs(obs, np.array([o.sigma_assoc_along_m for o in obs]))
             ti, oj = gated_pairs(x, c, x_obs, c_obs, float(np.trace(floor)), cfg.gate_chi2)
-            same = kinds[ti] == np.array([o.kind for o in obs])[oj]
+            same = table.kind[ti] == kind_obs[oj]
             ti, oj = ti[same], oj[same]
             m2 = _mahalanobis2(x_obs[oj] - x[ti], c[ti] + c_obs[oj] + floor[None])
             ok = m2 < cfg.gate_chi2
-            matched = assign_sparse(ti[ok], oj[ok], m2[ok], len(tracks), len(obs), _BIG)
-        for j, o in enumerate(obs):
-            if j in matched:
-                t = tracks[matched[j]]
-                t.obs.append(o)
-                t.steps.add(step)
-                t.estimate = estimate_track(t.obs, cfg)
-            else:
-                tracks.append(_Track(o.kind, [o], {step}, estimate_track([o], cfg)))
-    return _merge(tracks, cfg, stats)
+            matched = assign_sparse(ti[ok], oj[ok], m2[ok], n_tracks, len(obs), _BIG)
+        new = [j for j in range(len(obs)) if j not in matched]
+        c_new = Observation.covs([obs[j] for j in new], np.array([obs[j].sigma_along_m for j in new]))
+        for j, t_idx in matched.items():
+            t = table.tracks[t_idx]
+            assert t is not None
+            o = obs[j]
+            t.obs.append(o)
+            t.steps.add(step)
+            t.est = estimate_track(t.obs, cfg)
+            table.set(t_idx, t)
+        for k, j in enumerate(new):
+            o = obs[j]
+            # a track of one observation: its estimate is made when it is read (estimate_track's single path)
+            table.add(_Track(o.kind, [o], {step}, None), o.p_world, c_new[k], int(kind_obs[j]))
+    return _merge(table, cfg, stats)
 
 
-def _merge(tracks: list[_Track], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
-    """Merge tracks of one kind never seen in the same step whose positions agree, best pair first."""
+def _merge(table: _TrackTable, cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
+    """Merge tracks of one kind never seen in the same step whose positions agree, best pair first.
+
+    The candidate pairs (k-d tree gating, then the exact test) are kept in a heap by their distance;
+    after a merge only the merged track's pairs are new (its partner's and its own old ones are
+    dropped as they are popped), so the pass costs its candidate pairs, not a fresh search over every
+    track per merge. The merged track keeps the lower position of the two in the track order.
+    """
     floor = np.eye(3) * cfg.assoc_floor_m**2
-    while len(tracks) > 1:
-        x = np.array([t.estimate.position_world_m for t in tracks])
-        c = np.array([t.estimate.cov_m2 for t in tracks])
-        a_idx, b_idx = gated_self_pairs(x, c, float(np.trace(floor)), cfg.merge_chi2)  # k-d tree, not all pairs
-        kinds = np.array([t.kind for t in tracks])
-        keep = kinds[a_idx] == kinds[b_idx]
+    floor_trace = float(np.trace(floor))
+    n = len(table)
+    if n < 2:
+        return [t for t in table.tracks if t is not None]
+    x, c, kind = table.x[:n], table.c[:n], table.kind[:n]
+    version = np.zeros(n, dtype=np.int64)
+    max_trace = float(np.einsum("nii->n", c).max())
+    heap: list[tuple[float, int, int, int, int]] = []
+
+    def push(a_idx: np.ndarray, b_idx: np.ndarray) -> None:
+        keep = kind[a_idx] == kind[b_idx]
         a_idx, b_idx = a_idx[keep], b_idx[keep]
         if a_idx.size == 0:
-            break
+            return
         m2 = _mahalanobis2(x[a_idx] - x[b_idx], c[a_idx] + c[b_idx] + floor[None])
-        best = None
-        for k in np.argsort(m2):
-            if m2[k] >= cfg.merge_chi2:
-                break
-            ta, tb = tracks[a_idx[k]], tracks[b_idx[k]]
-            if not ta.steps & tb.steps:
-                best = (int(a_idx[k]), int(b_idx[k]))
-                break
-        if best is None:
-            break
-        a, b = best
-        ta, tb = tracks[a], tracks[b]
+        for k in np.flatnonzero(m2 < cfg.merge_chi2):
+            a, b = int(a_idx[k]), int(b_idx[k])
+            heapq.heappush(heap, (float(m2[k]), a, b, int(version[a]), int(version[b])))
+
+    a0, b0 = gated_self_pairs(x, c, floor_trace, cfg.merge_chi2)  # k-d tree, not all pairs
+    push(a0, b0)
+    tree = cKDTree(x) if heap else None  # the positions before any merge; merged tracks are searched apart
+    moved: list[int] = []  # tracks whose position changed by a merge (not where the tree has them)
+    while heap:
+        _, a, b, va, vb = heapq.heappop(heap)
+        ta, tb = table.tracks[a], table.tracks[b]
+        if ta is None or tb is None or version[a] != va or version[b] != vb or ta.steps & tb.steps:
+            continue
+        keep_at, gone = min(a, b), max(a, b)
         obs = sorted(ta.obs + tb.obs, key=lambda o: o.index)
-        tracks[a] = _Track(ta.kind, obs, ta.steps | tb.steps, estimate_track(obs, cfg))
-        del tracks[b]
+        merged = _Track(ta.kind, obs, ta.steps | tb.steps, estimate_track(obs, cfg))
+        table.tracks[gone] = None
+        table.set(keep_at, merged)
+        version[keep_at] += 1
+        version[gone] += 1
         stats.merges += 1
-    return tracks
+        max_trace = max(max_trace, float(np.trace(c[keep_at])))
+        # the merged track's candidates: tracks near its new position (the tree for those that never moved,
+        # the moved ones directly), within the gate's reach
+        radius = float(np.sqrt(cfg.merge_chi2 * (max_trace + float(np.trace(c[keep_at])) + floor_trace)))
+        assert tree is not None
+        near = np.asarray(tree.query_ball_point(x[keep_at], r=radius), dtype=np.int64)
+        if moved:
+            mv = np.asarray(moved, dtype=np.int64)
+            near = np.union1d(near, mv[np.linalg.norm(x[mv] - x[keep_at], axis=1) < radius])
+        moved.append(keep_at)
+        if len(moved) > max(256, n // 8):  # keep the direct search short: a fresh tree over the current positions
+            tree, moved = cKDTree(x), []
+        near = near[(near != keep_at) & np.fromiter((table.tracks[i] is not None for i in near), dtype=bool, count=len(near))]
+        if near.size:
+            lo, hi = np.minimum(near, keep_at), np.maximum(near, keep_at)
+            push(lo, hi)
+    return [t for t in table.tracks if t is not None]
 
 
 def _smooth(track: _Track, cfg: AggregateConfig) -> dict[int, int]:
