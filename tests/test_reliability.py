@@ -410,9 +410,10 @@ def test_png_cut_to_a_third_fails_the_image_check(tmp_path):
     view = CameraView(PinholeCamera.from_K("CAM", K, 160, 90, SE3.identity()), path, "cam.png", 0, SE3.identity())
     check_image(view, "f0", decode=True)  # whole: passes
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
-    check_image(view, "f0")  # the header alone still parses: the cheap check cannot see it
-    with pytest.raises(FrameError, match="cannot be decoded"):
-        check_image(view, "f0", decode=True)
+    # the header alone still parses; the structural check (the default) sees the cut chunk, as the decode does
+    for decode in (False, True):
+        with pytest.raises(FrameError, match="cannot be decoded"):
+            check_image(view, "f0", decode=decode)
 
 
 def test_inspect_names_a_garbled_shard_instead_of_a_raw_pyarrow_error(sample, tmp_path):

@@ -88,6 +88,11 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
             "--require-lidar",
             help="A frame whose LiDAR file is missing is an error (default: lift it from the image alone, flagged lidar_status missing).",
         ),
+        strict_images: bool = typer.Option(
+            False,
+            "--strict-images",
+            help="Decode every image in the image check (default: JPEG marker / PNG CRC structure check, ~13x cheaper).",
+        ),
         strict: bool = typer.Option(False, "--strict", help="Fail (exit 5) at the first frame error."),
         force: bool = typer.Option(False, "--force", help="Redo everything: remove this folder's shards first."),
         prune: bool = typer.Option(
@@ -138,6 +143,7 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                 "retries": retries,
                 "aggregate": None if aggregate else False,
                 "require_lidar": require_lidar or None,
+                "strict_images": strict_images or None,
                 "strict": strict or None,
                 "force": force or None,
                 "prune": prune or None,

@@ -166,6 +166,9 @@ class RunConfig:
     # a frame whose LiDAR file is missing: lifted from the image alone and flagged (lidar_status missing), or
     # with require_lidar an error row as before
     require_lidar: bool = hashed_unless_default(False)
+    # the image check of images no model decodes: a structural check (JPEG markers, PNG chunk CRCs), or with
+    # strict_images a full decode of every image as well (te_label/io/datasets/images.py)
+    strict_images: bool = hashed_unless_default(False)
     # execution (none of it changes what is written)
     workers: int = unhashed(1)  # processes for the CPU stages (local) or actors (ray)
     device: Optional[str] = unhashed(None)  # model stages: cpu, cuda:0, or cuda:0,cuda:1 (one worker per GPU)

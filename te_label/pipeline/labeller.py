@@ -62,9 +62,11 @@ class FrameLabeller:
         fusion: FusionParams,
         timers: StageTimers,
         require_lidar: bool = False,
+        strict_images: bool = False,
     ) -> None:
         self.adapter, self.boxes, self.depth, self.fusion, self.timers = adapter, boxes, depth, fusion, timers
         self.require_lidar = require_lidar  # True: a frame whose LiDAR file is missing is an error (else mono-only)
+        self.strict_images = strict_images  # True: every image is decoded (else the structural check, images.py)
 
     def __call__(self, key: FrameKey) -> FrameRecord:
         return self.label(key)[0]
@@ -93,7 +95,8 @@ class FrameLabeller:
                     if view.name in boxed and self.depth.needs_image(frame, view):  # type: ignore[attr-defined]
                         images.bgr(view)  # the depth network's input, decoded once here (checked as it decodes)
                     else:
-                        check_image(view, key.frame_token, decode=True)  # a cut PNG / garbled JPEG has a valid header
+                        # a cut PNG / garbled JPEG has a valid header: the structure is checked (or decoded, strict)
+                        check_image(view, key.frame_token, decode=self.strict_images)
             points = None
             lidar_status = LIDAR_MISSING
             if frame.lidar is not None:
@@ -194,7 +197,9 @@ class Worker:
         cfg = with_device(cfg, device)
         adapter, boxes, depth = open_sources(cfg)
         self.components = open_components(cfg)
-        self.labeller = FrameLabeller(adapter, boxes, depth, FusionParams(**vars(cfg.fusion)), StageTimers(), cfg.require_lidar)
+        self.labeller = FrameLabeller(
+            adapter, boxes, depth, FusionParams(**vars(cfg.fusion)), StageTimers(), cfg.require_lidar, cfg.strict_images
+        )
 
     def label(self, key: FrameKey) -> FrameResult:
         timers = StageTimers()

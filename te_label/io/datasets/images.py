@@ -9,7 +9,7 @@ reads each of its images once.
 from __future__ import annotations
 
 import io
-import os
+import zlib
 from pathlib import Path
 from typing import Optional
 
@@ -21,6 +21,7 @@ from te_label.foundation.records import CameraView
 from te_label.io.datasets.values import MAX_IMAGE_BYTES, regular_file
 
 _JPEG_EOI = b"\xff\xd9"
+_JPEG_SOI = b"\xff\xd8"
 # bytes that may follow 0xFF inside a JPEG's scans: stuffing (00), fill (FF), restart markers (D0-D7), end of
 # image (D9), and between the scans of a progressive JPEG: DHT (C4), SOS (DA), DRI (DD), APPn/COM are never there
 _JPEG_SCAN_OK = np.zeros(256, dtype=bool)
@@ -49,27 +50,28 @@ def jpeg_scan_problem(data: bytes) -> str | None:
 
 
 def check_image(view: CameraView, frame_token: str, decode: bool = False) -> None:
-    """Raise FrameError unless the image exists, is readable, and has the calibrated size.
+    """Raise FrameError unless the image exists, is readable, is whole and has the calibrated size.
 
-    By default the header is parsed and a JPEG must end with its end-of-image marker (which
-    catches truncated files) — cheap, since stages that need pixels decode the image anyway.
-    ``decode=True`` decodes the whole image (JPEGs in draft mode, 1/8 scale).
+    By default (the cheap check) the header gives the size and ``structure_problem`` checks a JPEG's
+    or PNG's structure without decoding it (a cut file, a block of garbage, a changed PNG byte);
+    other formats are decoded. ``decode=True`` (``--strict-images``) decodes every image as well
+    (JPEGs in draft mode, 1/8 scale) and runs the structure check too.
     """
     path = view.image_path
     regular_file(path, frame_token, "image", f"{view.name} image", MAX_IMAGE_BYTES)  # a FIFO would block open()
     try:
-        with open(path, "rb") as fh:  # one open for the header, the pixels and the JPEG checks
-            data = fh.read() if decode else None
-            with Image.open(io.BytesIO(data) if data is not None else fh) as im:
-                size, fmt = im.size, im.format
-                if decode:
+        with open(path, "rb") as fh:  # one read for the header, the structure and the pixels
+            data = fh.read()
+        problem = structure_problem(data)
+        with Image.open(io.BytesIO(data)) as im:
+            size, fmt = im.size, im.format
+            if decode or fmt not in ("JPEG", "PNG"):  # a format the structure check does not know: decode it
+                if fmt == "JPEG":
                     im.draft("RGB", (max(1, size[0] // 8), max(1, size[1] // 8)))
-                    im.load()
-            if fmt == "JPEG" and data is None:
-                fh.seek(max(0, os.fstat(fh.fileno()).st_size - 64))
-                if _JPEG_EOI not in fh.read():
-                    raise OSError("JPEG is truncated (no end-of-image marker)")
-        if fmt == "JPEG" and data is not None:
+                im.load()
+        if problem:
+            raise OSError(f"{fmt} data is damaged ({problem})")
+        if fmt == "JPEG" and decode:
             if _JPEG_EOI not in data[-64:]:
                 raise OSError("JPEG is truncated (no end-of-image marker)")
             problem = jpeg_scan_problem(data)
@@ -93,7 +95,124 @@ def check_image(view: CameraView, frame_token: str, decode: bool = False) -> Non
         )
 
 
-_JPEG_SOI = b"\xff\xd8"
+# -- the cheap structural check (the default): JPEG marker walk, PNG chunk CRCs -----------------------
+#
+# Why our own walk and not a decoder: decoding a 1600x900 JPEG costs ~6 ms (libjpeg, even at 1/8 scale
+# most of it is the Huffman decoding), about twice the lift of a frame; the walk below reads the bytes
+# once with numpy. What it checks (ITU-T T.81 Annex B, the JPEG interchange format; PNG: ISO/IEC 15948
+# sections 5.3-5.6):
+# - JPEG: SOI first; every marker segment's length inside the file; a frame header (SOFn) before the
+#   first scan; after each SOS header, the entropy-coded data may hold 0xFF only as 0xFF00 (stuffing),
+#   RST0-7 (in their cyclic order 0, 1, ..., 7, 0, starting at RST0 in each scan) or fill 0xFF before
+#   the marker that ends the scan; between scans only table / misc segments (DHT, DQT, DAC, DRI, COM,
+#   APPn, DNL) or another SOS; EOI last (only NUL padding may follow it).
+# - PNG: the signature; every chunk's length inside the file and its CRC-32 (zlib.crc32, over type and
+#   data) right; IHDR first, at least one IDAT, IEND present (bytes after IEND are ignored, as decoders do).
+# Measured on the probe (benchmarks/bench_image_check.py, a nuScenes CAM_FRONT JPEG 1600x900, 20 copies
+# each): a PNG cut to a third, a JPEG cut in half, 1 KB of random bytes in a JPEG's middle, 3 XOR-flipped
+# PNG bytes: 20/20 refused by this check and by the decode alike; 3 XOR-flipped JPEG bytes: 0/20 by both.
+# Cost per image in one run: JPEG 0.56 ms vs 7.5 ms decoding (13x), PNG 0.79 ms vs 92 ms.
+# What neither sees: a changed byte inside JPEG entropy-coded data that still reads as valid codes and
+# markers decodes silently with any decoder (JPEG has no checksum; docs/cli.md, bad input); the PNG
+# CRCs leave no such gap.
+
+_JPEG_STANDALONE = {0x01, *range(0xD0, 0xD8)}  # TEM, RST0-7 (no length); SOI/EOI handled apart
+_JPEG_SOF = {*range(0xC0, 0xC4), *range(0xC5, 0xC8), *range(0xC9, 0xCC), *range(0xCD, 0xD0)}
+_JPEG_BETWEEN_SCANS = {0xC4, 0xCC, 0xDB, 0xDD, 0xDC, 0xFE, *range(0xE0, 0xF0)}  # DHT DAC DQT DRI DNL COM APPn
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def jpeg_structure_problem(data: bytes) -> str | None:
+    """What is wrong with a JPEG's structure (see above), or None; ``data`` starts with SOI."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    n = len(buf)
+    if n < 4 or data[:2] != _JPEG_SOI:
+        return "no start-of-image marker"
+    pos, seen_sof, scans = 2, False, 0
+    while True:
+        if pos >= n:
+            return f"ends at byte {n} inside its headers (no end-of-image marker)"
+        if buf[pos] != 0xFF:
+            return f"no marker at byte {pos} where one must start"
+        while pos < n and buf[pos] == 0xFF:  # fill bytes before a marker
+            pos += 1
+        if pos >= n:
+            return "ends inside a marker (no end-of-image marker)"
+        marker = int(buf[pos])
+        pos += 1
+        if marker == 0xD9:  # EOI
+            tail = buf[pos:]
+            if tail.size and tail.any():
+                return f"{tail.size} byte(s) of data after the end-of-image marker at byte {pos - 2}"
+            return None if scans else "no scan before the end-of-image marker"
+        if marker in _JPEG_STANDALONE or marker in (0x00, 0xD8):
+            return f"marker 0xFF{marker:02X} at byte {pos - 2} is not allowed outside the scan data"
+        if pos + 2 > n:
+            return f"segment 0xFF{marker:02X} at byte {pos - 2} is cut (no length)"
+        seg_len = int(buf[pos]) << 8 | int(buf[pos + 1])
+        if seg_len < 2 or pos + seg_len > n:
+            return f"segment 0xFF{marker:02X} at byte {pos - 2} has length {seg_len}, past the end of the file ({n} B)"
+        if marker in _JPEG_SOF:
+            seen_sof = True
+        elif marker == 0xDA:  # SOS: its header, then the entropy-coded data up to the next marker
+            if not seen_sof:
+                return f"scan at byte {pos - 2} before any frame header (SOFn)"
+            scans += 1
+            start = pos + seg_len
+            scan = buf[start:]
+            ff = np.flatnonzero(scan[:-1] == 0xFF)
+            nxt = scan[ff + 1]
+            is_rst = (nxt >= 0xD0) & (nxt <= 0xD7)
+            ends = ff[(nxt != 0x00) & ~is_rst & (nxt != 0xFF)]
+            if ends.size == 0:
+                return f"scan {scans} at byte {pos - 2} runs to the end of the file (the file is cut: no end-of-image marker)"
+            end = int(ends[0])  # the 0xFF of the marker after the scan (after any fill bytes)
+            rst = nxt[is_rst & (ff < end)].astype(np.int64) - 0xD0
+            if rst.size and np.any(rst != np.arange(rst.size) % 8):
+                k = int(np.flatnonzero(rst != np.arange(rst.size) % 8)[0])
+                return f"restart markers of scan {scans} out of order (RST{int(rst[k])} where RST{k % 8} belongs)"
+            # the marker ending the scan: EOI, another scan or a table (progressive JPEGs), else garbage
+            after = int(scan[end + 1])
+            if after != 0xD9 and after != 0xDA and after not in _JPEG_BETWEEN_SCANS:
+                return f"impossible marker 0xFF{after:02X} at byte {start + end} inside the image data"
+            pos = start + end
+            continue
+        pos += seg_len
+
+
+def png_structure_problem(data: bytes) -> str | None:
+    """What is wrong with a PNG's chunks (see above), or None; ``data`` starts with the PNG signature."""
+    if data[:8] != _PNG_SIGNATURE:
+        return "no PNG signature"
+    pos, n, first, idat = 8, len(data), True, False
+    view = memoryview(data)
+    while True:
+        if pos + 12 > n:
+            return f"cut at byte {n}: no IEND chunk"
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        ctype = bytes(data[pos + 4 : pos + 8])
+        end = pos + 12 + length
+        if length > 0x7FFFFFFF or end > n:
+            return f"chunk {ctype!r} at byte {pos} has length {length}, past the end of the file ({n} B): the file is cut"
+        crc = int.from_bytes(data[end - 4 : end], "big")
+        if zlib.crc32(view[pos + 4 : end - 4]) != crc:
+            return f"chunk {ctype!r} at byte {pos} fails its CRC (the bytes changed)"
+        if first and ctype != b"IHDR":
+            return f"first chunk is {ctype!r}, not IHDR"
+        first = False
+        idat = idat or ctype == b"IDAT"
+        if ctype == b"IEND":
+            return None if idat else "no IDAT chunk before IEND"
+        pos = end
+
+
+def structure_problem(data: bytes) -> str | None:
+    """The cheap check of an encoded image: JPEG and PNG structure; None for other formats (decode those)."""
+    if data[:2] == _JPEG_SOI:
+        return jpeg_structure_problem(data)
+    if data[:8] == _PNG_SIGNATURE:
+        return png_structure_problem(data)
+    return None
 
 
 def decode_image_bytes(data: bytes) -> Optional[np.ndarray]:
