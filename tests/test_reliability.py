@@ -126,6 +126,36 @@ def test_retry_errors_relabels_only_the_error_frames(sample, tmp_path):
     assert sum(o != n for o, n in zip(old_rows, new_rows)) == 1
 
 
+@pytest.mark.slow  # starts a Ray cluster
+def test_retry_errors_with_the_ray_executor_relabels_only_the_error_frame(sample, tmp_path):
+    ray = pytest.importorskip("ray", reason="Ray is an optional extra (te-label[ray])")
+    out = tmp_path / "run"
+    images = sorted((sample / "nuscenes" / "samples" / "CAM_FRONT").glob("*.jpg"))
+    victim = images[7]
+    good = victim.read_bytes()
+    victim.write_bytes(good[: len(good) // 2])  # cut in half
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        run_job(_cfg(sample, out, executor="ray", workers=2), **QUIET)
+        assert _counts(out, 20) == {"kept": 19, "flagged": 1, "lost": 0}
+        before = shard_tables(out)
+        bad = [r for t in before.values() for r in t.to_pylist() if r["status"] == "error"]
+        assert len(bad) == 1 and str(victim) in bad[0]["error"], bad
+        victim.write_bytes(good)  # repaired
+        summary = run_job(_cfg(sample, out, executor="ray", workers=2, retry_errors=True), **QUIET)
+    finally:
+        ray.shutdown()
+    assert summary.frames_labelled == 1
+    assert _counts(out, 20) == {"kept": 20, "flagged": 0, "lost": 0}
+    after = shard_tables(out)
+    changed = [n for n in after if not after[n].equals(before[n])]
+    assert len(changed) == 1  # only the unit holding the repaired frame was rewritten
+    old_rows, new_rows = before[changed[0]].to_pylist(), after[changed[0]].to_pylist()
+    assert [r["frame_token"] for r in old_rows] == [r["frame_token"] for r in new_rows]
+    diff = [(o, n) for o, n in zip(old_rows, new_rows) if o != n]
+    assert len(diff) == 1 and diff[0][0]["frame_token"] == bad[0]["frame_token"] and diff[0][1]["status"] == "ok"
+
+
 # -- item 3: one run at a time -------------------------------------------------------------------
 def test_a_second_run_on_a_locked_folder_is_refused(sample, tmp_path):
     out = tmp_path / "run"
