@@ -131,6 +131,23 @@ class Observation:
             out[idx] = ddt * along2[idx, None, None] + (eye - ddt) * perp2[:, None, None]
         return out
 
+    @staticmethod
+    def infos(obs: Sequence["Observation"], along_sigma_m: np.ndarray) -> np.ndarray:
+        """``info`` (ray and prior terms) of many observations at once, (n, 3, 3)."""
+        n = len(obs)
+        out = np.empty((n, 3, 3))
+        along2 = np.asarray(along_sigma_m, dtype=np.float64) ** 2
+        has_ray = np.fromiter((o.dir_world is not None for o in obs), dtype=bool, count=n)
+        eye = np.eye(3)
+        out[~has_ray] = eye / along2[~has_ray, None, None]
+        if has_ray.any():
+            idx = np.flatnonzero(has_ray)
+            d = np.array([obs[i].dir_world for i in idx], dtype=np.float64).reshape(-1, 3)
+            perp2 = np.array([obs[i].sigma_perp_m for i in idx], dtype=np.float64) ** 2
+            ddt = d[:, :, None] * d[:, None, :]
+            out[idx] = ddt / along2[idx, None, None] + (eye - ddt) / perp2[:, None, None]
+        return out
+
     def cov(self, along_sigma_m: float) -> np.ndarray:
         if self.dir_world is None:
             return np.eye(3) * along_sigma_m**2
@@ -176,7 +193,7 @@ def _fit_lidar(obs: Sequence[Observation], cfg: AggregateConfig) -> Optional[tup
     if not lid:
         return None
     pts = np.array([o.p_world for o in lid])
-    covs = np.array([o.cov(o.sigma_consensus_m or o.sigma_along_m) for o in lid])
+    covs = Observation.covs(lid, np.array([o.sigma_consensus_m or o.sigma_along_m for o in lid]))
     floor = np.eye(3) * cfg.assoc_floor_m**2 * 0.25
     # consensus: the observation with the most votes of mutually consistent observations (one per LiDAR
     # observation, MONO_VOTE per agreeing monocular depth), their precision breaking ties only
@@ -192,8 +209,9 @@ def _fit_lidar(obs: Sequence[Observation], cfg: AggregateConfig) -> Optional[tup
     support = votes + 1e-9 * (agree @ w) / max(float(w.sum()), 1e-300)
     seed = int(np.argmax(support))
     keep = list(np.nonzero(agree[seed])[0])
+    info_all = Observation.infos(lid, np.array([o.sigma_along_m for o in lid]))  # once, not per robust iteration
     for _ in range(cfg.max_robust_iterations):
-        info = np.array([lid[k].info(lid[k].sigma_along_m) for k in keep])
+        info = info_all[keep]
         x, cov = _solve(info, pts[keep])
         r = pts[keep] - x
         m2_own = np.einsum("ni,nij,nj->n", r, info, r)
