@@ -112,3 +112,16 @@ def test_check_image_default_and_strict(tmp_path, jpeg):
     for decode in (False, True):
         with pytest.raises(FrameError, match=f"frame f0: CAM image cannot be decoded.*{path.name}"):
             check_image(view, "f0", decode=decode)
+
+
+def test_strict_images_reaches_the_labeller_and_only_then_changes_the_hash(sample20, tmp_path):
+    from conftest import run_cli, sample_config
+
+    from te_label.pipeline.labeller import Worker
+
+    plain = sample_config(sample20, tmp_path / "a", frames_per_shard=5)
+    strict = sample_config(sample20, tmp_path / "b", frames_per_shard=5, strict_images=True)
+    assert plain.config_hash() == sample_config(sample20, tmp_path / "c", frames_per_shard=5, strict_images=False).config_hash()
+    assert plain.config_hash() != strict.config_hash()  # it decides which frames are error rows
+    assert Worker(strict).labeller.strict_images and not Worker(plain).labeller.strict_images
+    assert "--strict-images" in run_cli("run", "--help").stdout
