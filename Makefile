@@ -61,9 +61,10 @@ bench-detect: $(STAMP)
 test-reliability: $(STAMP)
 	$(PY) -m pytest -q -ra tests/test_reliability.py
 
-# aggregation of one scene of 1,000,000 elements: time and peak RSS of the association; JSON in bench_out/
+# aggregation of one scene of 1,000,000 elements (in one frame; over 2,000 steps): time and peak RSS; JSON in bench_out/
 bench-aggregate: $(STAMP)
 	$(PY) benchmarks/bench_aggregate.py --elements 1000000 --json bench_out/bench_aggregate.json
+	$(PY) benchmarks/bench_aggregate.py --elements 500 --steps 2000 --long-log --json bench_out/bench_aggregate_long_log.json
 
 # lidar-cluster's DBSCAN: the own (scipy) one vs open3d's cluster_dbscan, same clusters and speed; JSON in bench_out/
 bench-cluster: $(STAMP)

@@ -12,7 +12,9 @@ the per-track estimates, the merge pass), which is what grew with the elements o
 reports the process's peak resident memory (``ru_maxrss``) before and after it: the observations
 themselves (the input, one Python object each) are the ``rss_before`` part, the association's
 own is the difference. It checks the result: every element is one track of its own ``--steps``
-observations.
+observations. ``--long-log`` instead places each step's elements 30 m further (new elements every
+step, as along a long drive): ``--elements`` per step, one track per observation, so the tracks
+grow to elements x steps (``--elements 500 --steps 2000 --long-log``: 1,000,000 tracks).
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
 
 
-def observations(n: int, steps: int, seed: int = 0) -> list[Observation]:
+def observations(n: int, steps: int, seed: int = 0, long_log: bool = False) -> list[Observation]:
     rng = np.random.default_rng(seed)
     side = int(np.ceil(np.sqrt(n)))
     grid = np.stack(np.meshgrid(np.arange(side) * 2.0, np.arange(side) * 2.0), -1).reshape(-1, 2)[:n]
@@ -53,7 +55,7 @@ def observations(n: int, steps: int, seed: int = 0) -> list[Observation]:
     out: list[Observation] = []
     for step in range(steps):
         origin = np.array([step * 1.0, 0.0, 1.5])
-        seen = truth + rng.normal(0, 0.05, truth.shape)
+        seen = truth + rng.normal(0, 0.05, truth.shape) + (np.array([0.0, 0.0, 30.0 * step]) if long_log else 0.0)
         ray = seen - origin
         r = np.linalg.norm(ray, axis=1)
         d = ray / r[:, None]
@@ -76,10 +78,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--elements", type=int, default=1_000_000)
     ap.add_argument("--steps", type=int, default=1)
+    ap.add_argument("--long-log", action="store_true", help="new elements every step (tracks grow with the steps)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     t0 = time.perf_counter()
-    obs = observations(args.elements, args.steps)
+    obs = observations(args.elements, args.steps, long_log=args.long_log)
     gen_s = time.perf_counter() - t0
     rss_before = _rss_mib()
     peak_before = _peak_rss_mib()
@@ -88,11 +91,15 @@ def main() -> None:
     tracks = _associate(obs, AggregateConfig(), stats)
     wall_s, cpu_s = time.perf_counter() - t0, time.process_time() - c0
     peak = _peak_rss_mib()
-    ok = len(tracks) == args.elements and all(len(t.obs) == args.steps for t in tracks)
+    if args.long_log:
+        ok = len(tracks) == len(obs) and all(len(t.obs) == 1 for t in tracks)
+    else:
+        ok = len(tracks) == args.elements and all(len(t.obs) == args.steps for t in tracks)
     result = {
         "benchmark": "aggregate",
         "elements": args.elements,
         "steps": args.steps,
+        "long_log": args.long_log,
         "observations": len(obs),
         "tracks": len(tracks),
         "merges": stats.merges,

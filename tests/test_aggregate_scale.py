@@ -170,3 +170,35 @@ def test_a_hundred_thousand_elements_in_a_frame_bounded_time_and_memory():
     assert len(tracks) == 100_000
     assert peak < 250 * 2**20, f"{peak / 2**20:.0f} MiB"
     assert cpu_s < 30.0, f"{cpu_s:.1f} s CPU (traced)"
+
+
+def test_track_index_gives_every_pair_the_dense_gate_accepts_as_tracks_change():
+    """The incremental search (a snapshot tree plus the changed tracks) against the dense gate, over
+    steps that add tracks and move some: no pair the gate accepts is ever missing."""
+    from te_label.runs.aggregate.gating import TrackIndex
+
+    rng = np.random.default_rng(5)
+    floor, chi2 = np.eye(3) * 0.04, 16.27
+    index = TrackIndex()
+    x = np.empty((0, 3))
+    c = np.empty((0, 3, 3))
+    for step in range(60):
+        new = rng.uniform(0, 30, (rng.integers(5, 60), 3))
+        m = rng.normal(0, 0.3, (len(new), 3, 3))
+        new_c = m @ m.transpose(0, 2, 1) + 0.01 * np.eye(3)
+        if len(x):
+            x_b, c_b = rng.uniform(0, 30, (40, 3)), new_c[:1].repeat(40, 0)
+            i, j = index.pairs(x, x_b, c_b, float(np.trace(floor)), chi2)
+            s = c[:, None] + c_b[None] + floor
+            r = x_b[None] - x[:, None]
+            m2 = np.einsum("abi,abi->ab", r, np.linalg.solve(s, r[..., None])[..., 0])
+            dense = set(zip(*np.nonzero(m2 < chi2)))
+            got = list(zip(i.tolist(), j.tolist()))
+            assert dense <= set(got) and len(got) == len(set(got)), step  # a superset, no pair twice
+            moved = rng.choice(len(x), min(len(x), 30), replace=False)
+            x[moved] += rng.normal(0, 2.0, (len(moved), 3))  # re-estimated tracks move
+            for t in moved:
+                index.changed(int(t), c[t])
+        for k in range(len(new)):
+            index.changed(len(x) + k, new_c[k])
+        x, c = np.concatenate([x, new]), np.concatenate([c, new_c])

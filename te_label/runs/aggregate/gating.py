@@ -39,6 +39,59 @@ def gated_pairs(
     return i, j.astype(np.int64)
 
 
+class TrackIndex:
+    """Radius search over the tracks of a scene, whose set grows and whose positions change step by step.
+
+    A k-d tree over a snapshot of the positions serves the tracks that did not change since it was
+    built; the tracks created or re-estimated since (``changed``) are searched apart, from a small tree
+    over the step's elements. The snapshot is rebuilt when those exceed ``max(1024, 8 sqrt(n))``, so a
+    step costs its elements times log n plus its changed tracks, not a new tree over every track (which
+    made a long log quadratic in its tracks). The pairs are the same superset as ``gated_pairs``
+    gives (the radius uses the largest track trace seen, an upper bound), so the gate keeps exactly
+    the same pairs.
+    """
+
+    def __init__(self) -> None:
+        self._tree: cKDTree | None = None
+        self._n_tree = 0
+        self._changed: set[int] = set()
+        self.max_trace = 0.0
+
+    def changed(self, t: int, cov: np.ndarray) -> None:
+        """Track ``t`` was created or moved; ``cov`` its covariance now."""
+        self.max_trace = max(self.max_trace, float(np.trace(cov)))
+        if t < self._n_tree:
+            self._changed.add(t)
+
+    def pairs(
+        self, x: np.ndarray, x_b: np.ndarray, cov_b: np.ndarray, floor_trace: float, chi2: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Pairs (i into the tracks ``x``, j into the elements) that can pass the gate (see ``gated_pairs``)."""
+        n = len(x)
+        if n == 0 or len(x_b) == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        if self._tree is None or len(self._changed) + n - self._n_tree > max(1024, 8 * int(np.sqrt(n))):
+            self._tree, self._n_tree = cKDTree(x, copy_data=True), n  # x is updated in place later
+            self._changed.clear()
+        trace_b = _trace(cov_b)
+        radius = np.sqrt(chi2 * (self.max_trace + trace_b + floor_trace))
+        hits = self._tree.query_ball_point(x_b, r=radius)
+        stale = self._changed
+        j = np.repeat(np.arange(len(x_b)), [len(h) for h in hits])
+        i = np.fromiter((k for h in hits for k in h), dtype=np.int64, count=len(j))
+        if stale:  # their snapshot positions are old: drop those hits, search them where they are now
+            keep = ~np.isin(i, np.fromiter(stale, dtype=np.int64, count=len(stale)))
+            i, j = i[keep], j[keep]
+        moved = np.array(sorted(stale) + list(range(self._n_tree, n)), dtype=np.int64)
+        if moved.size:
+            r_max = float(np.sqrt(chi2 * (self.max_trace + float(trace_b.max()) + floor_trace)))
+            near = cKDTree(x_b).query_ball_point(x[moved], r=r_max)
+            mi = np.repeat(moved, [len(h) for h in near])
+            mj = np.fromiter((k for h in near for k in h), dtype=np.int64, count=len(mi))
+            i, j = np.concatenate([i, mi]), np.concatenate([j, mj])
+        return i, j.astype(np.int64)
+
+
 def gated_self_pairs(x: np.ndarray, cov: np.ndarray, floor_trace: float, chi2: float) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (a < b) of one set whose distance can pass the gate for S = C_a + C_b + floor."""
     if len(x) < 2:

@@ -28,7 +28,7 @@ from te_label.foundation.records.classes import LIGHT
 from te_label.runs.aggregate.calib import AdapterCalibration, CameraPose, SceneFit, pose_from_row
 from te_label.runs.aggregate.config import AggregateConfig
 from te_label.runs.aggregate.estimate import Estimate, Observation, estimate_track
-from te_label.runs.aggregate.gating import assign_sparse, gated_pairs, gated_self_pairs
+from te_label.runs.aggregate.gating import TrackIndex, assign_sparse, gated_self_pairs
 from te_label.runs.aggregate.records import (
     CALIB_NONE,
     FALLBACK_NO_POSE,
@@ -206,9 +206,10 @@ def _mahalanobis2(r: np.ndarray, s: np.ndarray) -> np.ndarray:
 class _TrackTable:
     """The scene's tracks and, beside them, their positions, covariances and kinds as arrays.
 
-    The arrays are updated in place when a track is created or re-estimated, so a step costs its own
-    elements plus the k-d tree over the positions (in C), not a Python pass over every track (which
-    made a scene of many steps quadratic in its tracks).
+    The arrays are updated in place when a track is created or re-estimated, and ``gating.TrackIndex``
+    searches them with a k-d tree rebuilt only now and then, so a step costs its own elements (and
+    the tracks that changed), not a Python pass and a new tree over every track (which made a long
+    scene quadratic in its tracks).
     """
 
     def __init__(self, capacity: int) -> None:
@@ -216,6 +217,7 @@ class _TrackTable:
         self.x = np.empty((capacity, 3))
         self.c = np.empty((capacity, 3, 3))
         self.kind = np.empty(capacity, dtype=np.int8)
+        self.index = TrackIndex()  # the radius search of the association over these positions
 
     def __len__(self) -> int:
         return len(self.tracks)
@@ -224,10 +226,12 @@ class _TrackTable:
         t = len(self.tracks)
         self.tracks.append(track)
         self.x[t], self.c[t], self.kind[t] = x, c, kind
+        self.index.changed(t, c)
 
     def set(self, t: int, track: _Track) -> None:
         self.tracks[t] = track
         self.x[t], self.c[t] = track.estimate.position_world_m, track.estimate.cov_m2
+        self.index.changed(t, self.c[t])
 
 
 def _kind_codes(kinds: Sequence[str], codes: dict[str, int]) -> np.ndarray:
@@ -251,7 +255,7 @@ def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats:
             x, c = table.x[:n_tracks], table.c[:n_tracks]
             # only the pairs a k-d tree finds within the gate's reach are tested (gating.py: none is lost)
             c_obs = Observation.covs(obs, np.array([o.sigma_assoc_along_m for o in obs]))
-            ti, oj = gated_pairs(x, c, x_obs, c_obs, float(np.trace(floor)), cfg.gate_chi2)
+            ti, oj = table.index.pairs(x, x_obs, c_obs, float(np.trace(floor)), cfg.gate_chi2)
             same = table.kind[ti] == kind_obs[oj]
             ti, oj = ti[same], oj[same]
             m2 = _mahalanobis2(x_obs[oj] - x[ti], c[ti] + c_obs[oj] + floor[None])
@@ -304,7 +308,7 @@ def _merge(table: _TrackTable, cfg: AggregateConfig, stats: AggregateStats) -> l
 
     a0, b0 = gated_self_pairs(x, c, floor_trace, cfg.merge_chi2)  # k-d tree, not all pairs
     push(a0, b0)
-    tree = cKDTree(x) if heap else None  # the positions before any merge; merged tracks are searched apart
+    tree = cKDTree(x, copy_data=True) if heap else None  # positions before any merge (x changes in place)
     moved: list[int] = []  # tracks whose position changed by a merge (not where the tree has them)
     while heap:
         _, a, b, va, vb = heapq.heappop(heap)
@@ -330,7 +334,7 @@ def _merge(table: _TrackTable, cfg: AggregateConfig, stats: AggregateStats) -> l
             near = np.union1d(near, mv[np.linalg.norm(x[mv] - x[keep_at], axis=1) < radius])
         moved.append(keep_at)
         if len(moved) > max(256, n // 8):  # keep the direct search short: a fresh tree over the current positions
-            tree, moved = cKDTree(x), []
+            tree, moved = cKDTree(x, copy_data=True), []
         near = near[(near != keep_at) & np.fromiter((table.tracks[i] is not None for i in near), dtype=bool, count=len(near))]
         if near.size:
             lo, hi = np.minimum(near, keep_at), np.maximum(near, keep_at)
