@@ -224,16 +224,19 @@ def _check_pcd_counts(meta: Any, body_bytes: int, rows: Optional[int], frame_tok
 def load_merged_pcd(path: Path, frame_token: str) -> np.ndarray:
     """A NAVSIM ``MergedPointCloud`` .pcd as (N, >=3) float64: x, y, z, then its other fields.
 
-    The header's point count is checked against the body, as nuPlan's reader (which NAVSIM's
-    ``LidarPointCloud.from_buffer(..., "pcd")`` calls) does for binary files: it reads exactly
-    ``POINTS`` records and fails on fewer ("Incomplete pointcloud stream", motional/nuplan-devkit
-    nuplan/database/utils/pointclouds/pointcloud.py L144-148), while bytes after them are ignored
-    ("There is garbage data at the end of the stream, usually all b'\\x00'", L143). pypcd4 alone
+    The header's point count is checked against the body, as nuPlan's reader does for binary files
+    (NAVSIM loads the cloud with ``LidarPointCloud.from_buffer(..., "pcd")``, autonomousvision/navsim
+    navsim/common/dataclasses.py L132 at 0a380a9, which is ``PointCloud.parse`` via
+    nuplan/database/utils/pointclouds/lidar.py L106-115): it reads exactly ``POINTS`` records and
+    fails on fewer ("Incomplete pointcloud stream", motional/nuplan-devkit
+    nuplan/database/utils/pointclouds/pointcloud.py L144-148 at e924167), while bytes after them are
+    ignored ("There is garbage data at the end of the stream, usually all b'\\x00'", L143). pypcd4 alone
     would return fewer points from a short body, i.e. an ``ok`` row lifted from part of the cloud.
     So: a binary body shorter than ``POINTS`` records is this frame's error (naming the counts);
-    trailing bytes after them are accepted and ignored, as the official reader does. nuPlan reads
-    ascii .pcd only in ``pcd_to_numpy`` (lidar.py L20-56), which takes every body line and never
-    reads ``POINTS``; here an ascii body with another row count than ``POINTS`` is an error both
+    trailing bytes after them are accepted and ignored, as the official reader does. That reader
+    refuses any ``DATA`` but binary (pointcloud.py L140-141); nuPlan reads ascii .pcd only in
+    ``pcd_to_numpy`` (lidar.py L20-56), which takes every body line and never reads ``POINTS``. te-label
+    reads ascii too (pypcd4); here an ascii body with another row count than ``POINTS`` is an error both
     ways (a cut file, or rows the header does not count: no benign cause is known). ``POINTS``
     must equal ``WIDTH * HEIGHT`` (the PCD format's definition). binary_compressed: pypcd4 checks
     the decompressed size against the one the file states.
