@@ -132,11 +132,17 @@ def _merge_one_at_a_time(tracks, cfg):
     return [tuple(o.index for o in t[0]) for t in tracks]
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_heap_merge_equals_the_one_at_a_time_merge(seed):
+@pytest.mark.parametrize("seed,budget", [(0, None), (1, None), (2, None), (3, None), (0, 64), (1, 64)])
+def test_heap_merge_equals_the_one_at_a_time_merge(seed, budget, monkeypatch):
     """Tracks that the association left apart (each seen once, in its own step, 0.3 m noise on a 2 m grid):
-    the heap-ordered merge makes exactly the merges of the old search-per-merge loop, in the same order."""
+    the heap-ordered merge makes exactly the merges of the old search-per-merge loop, in the same order;
+    also where its first candidate pairs are formed in chunks of 16 tracks (``budget`` 64, not the
+    default ``_PAIR_BUDGET``)."""
+    from te_label.runs.aggregate import scene
     from te_label.runs.aggregate.scene import _merge, _Track, _TrackTable
+
+    if budget is not None:
+        monkeypatch.setattr(scene, "_PAIR_BUDGET", budget)
 
     cfg = AggregateConfig()
     obs = _observations(150, steps=4, seed=seed)
@@ -202,3 +208,26 @@ def test_track_index_gives_every_pair_the_dense_gate_accepts_as_tracks_change():
         for k in range(len(new)):
             index.changed(len(x) + k, new_c[k])
         x, c = np.concatenate([x, new]), np.concatenate([c, new_c])
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_association_in_chunks_gives_the_same_tracks(seed, monkeypatch):
+    """The association forms its candidate pairs in chunks of at most ``_PAIR_BUDGET`` (memory): with a
+    budget of a few pairs (chunks of 16 elements) the tracks and their observations are those of one
+    chunk. The scene is a dense one whose gate reaches far (the association's along-ray sigma at 30 %
+    of the range, as a monocular depth gives it), seen in 3 steps with 0.3 m noise."""
+    from te_label.runs.aggregate import scene
+
+    obs = _observations(400, steps=3, seed=seed)
+    rng = np.random.default_rng(seed)
+    for o in obs:
+        o.sigma_assoc_along_m = 0.3 * o.range_m
+        o.p_world = o.p_world + rng.normal(0, 0.3, 3)
+
+    def run(budget: int) -> list[tuple[int, ...]]:
+        monkeypatch.setattr(scene, "_PAIR_BUDGET", budget)
+        return sorted(tuple(o.index for o in t.obs) for t in _associate(obs, AggregateConfig(), AggregateStats()))
+
+    whole = run(1 << 40)
+    assert run(64) == whole
+    assert len(whole) < len(obs) and max(len(t) for t in whole) > 1  # associations that could go wrong

@@ -28,7 +28,7 @@ from te_label.foundation.records.classes import LIGHT
 from te_label.runs.aggregate.calib import AdapterCalibration, CameraPose, SceneFit, pose_from_row
 from te_label.runs.aggregate.config import AggregateConfig
 from te_label.runs.aggregate.estimate import Estimate, Observation, estimate_track
-from te_label.runs.aggregate.gating import TrackIndex, assign_sparse, gated_self_pairs
+from te_label.runs.aggregate.gating import TrackIndex, assign_sparse
 from te_label.runs.aggregate.records import (
     CALIB_NONE,
     FALLBACK_NO_POSE,
@@ -46,6 +46,7 @@ from te_label.runs.aggregate.records import (
 
 _BIG = 1e12
 _SINGLE_CFG = AggregateConfig()
+_PAIR_BUDGET = 1 << 19  # candidate pairs formed at once by the association and the merge (memory, not results)
 
 
 @dataclass
@@ -255,12 +256,22 @@ def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats:
             x, c = table.x[:n_tracks], table.c[:n_tracks]
             # only the pairs a k-d tree finds within the gate's reach are tested (gating.py: none is lost)
             c_obs = Observation.covs(obs, np.array([o.sigma_assoc_along_m for o in obs]))
-            ti, oj = table.index.pairs(x, x_obs, c_obs, float(np.trace(floor)), cfg.gate_chi2)
-            same = table.kind[ti] == kind_obs[oj]
-            ti, oj = ti[same], oj[same]
-            m2 = _mahalanobis2(x_obs[oj] - x[ti], c[ti] + c_obs[oj] + floor[None])
-            ok = m2 < cfg.gate_chi2
-            matched = assign_sparse(ti[ok], oj[ok], m2[ok], n_tracks, len(obs), _BIG)
+            # in chunks of elements, each at most _PAIR_BUDGET candidates, only the pairs that pass are kept:
+            # where the association's along-ray sigma is large (30 % of the range) the gate's ball reaches far,
+            # and a dense scene's candidates would not fit in memory at once
+            kept: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+            chunk = max(16, _PAIR_BUDGET // n_tracks)
+            for lo in range(0, len(obs), chunk):
+                hi = min(len(obs), lo + chunk)
+                ti, oj = table.index.pairs(x, x_obs[lo:hi], c_obs[lo:hi], float(np.trace(floor)), cfg.gate_chi2)
+                oj = oj + lo
+                same = table.kind[ti] == kind_obs[oj]
+                ti, oj = ti[same], oj[same]
+                m2 = _mahalanobis2(x_obs[oj] - x[ti], c[ti] + c_obs[oj] + floor[None])
+                ok = m2 < cfg.gate_chi2
+                kept.append((ti[ok], oj[ok], m2[ok]))
+            ti, oj, m2 = (np.concatenate(parts) for parts in zip(*kept))
+            matched = assign_sparse(ti, oj, m2, n_tracks, len(obs), _BIG)
         new = [j for j in range(len(obs)) if j not in matched]
         c_new = Observation.covs([obs[j] for j in new], np.array([obs[j].sigma_along_m for j in new]))
         for j, t_idx in matched.items():
@@ -306,9 +317,17 @@ def _merge(table: _TrackTable, cfg: AggregateConfig, stats: AggregateStats) -> l
             a, b = int(a_idx[k]), int(b_idx[k])
             heapq.heappush(heap, (float(m2[k]), a, b, int(version[a]), int(version[b])))
 
-    a0, b0 = gated_self_pairs(x, c, floor_trace, cfg.merge_chi2)  # k-d tree, not all pairs
-    push(a0, b0)
-    tree = cKDTree(x, copy_data=True) if heap else None  # positions before any merge (x changes in place)
+    # the pairs (a < b) within the gate's reach, as gating.gated_self_pairs finds them, in chunks of tracks
+    # (at most _PAIR_BUDGET candidates each; only the pairs that pass enter the heap)
+    tree = cKDTree(x, copy_data=True)  # the positions before any merge (x changes in place)
+    radius0 = float(np.sqrt(cfg.merge_chi2 * (2.0 * max_trace + floor_trace)))
+    chunk = max(16, _PAIR_BUDGET // n)
+    for lo in range(0, n, chunk):
+        hits = tree.query_ball_point(x[lo : lo + chunk], r=radius0)
+        a0 = np.repeat(np.arange(lo, lo + len(hits)), [len(h) for h in hits])
+        b0 = np.fromiter((k for h in hits for k in h), dtype=np.int64, count=len(a0))
+        later = b0 > a0
+        push(a0[later], b0[later])
     moved: list[int] = []  # tracks whose position changed by a merge (not where the tree has them)
     while heap:
         _, a, b, va, vb = heapq.heappop(heap)
@@ -327,7 +346,6 @@ def _merge(table: _TrackTable, cfg: AggregateConfig, stats: AggregateStats) -> l
         # the merged track's candidates: tracks near its new position (the tree for those that never moved,
         # the moved ones directly), within the gate's reach
         radius = float(np.sqrt(cfg.merge_chi2 * (max_trace + float(np.trace(c[keep_at])) + floor_trace)))
-        assert tree is not None
         near = np.asarray(tree.query_ball_point(x[keep_at], r=radius), dtype=np.int64)
         if moved:
             mv = np.asarray(moved, dtype=np.int64)
