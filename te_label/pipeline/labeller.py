@@ -43,7 +43,7 @@ def _skipped(det: Detection2D) -> UnliftedTE:
         camera=det.camera,
         class_id=c.class_id,
         class_name=c.name,
-        kind=c.kind,
+        kind=det.element_kind,
         score=float(det.score),
         box=det.box,
         num_lidar_points=0,

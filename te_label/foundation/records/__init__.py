@@ -2,6 +2,8 @@
 
 from te_label.foundation.records.boxes import Box2D, BoxError, Detection2D
 from te_label.foundation.records.classes import (
+    KIND_OF_CATEGORY,
+    KINDS,
     LIGHT,
     NUM_CLASSES,
     SIGN,
@@ -28,6 +30,8 @@ __all__ = [
     "Box2D",
     "BoxError",
     "Detection2D",
+    "KIND_OF_CATEGORY",
+    "KINDS",
     "LIGHT",
     "SIGN",
     "NUM_CLASSES",

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
+from te_label.foundation.records.classes import KINDS, te_class
+
 
 class BoxError(ValueError):
     pass
@@ -65,3 +67,16 @@ class Detection2D:
     # set by a box source for an annotated box kept as given but not to be lifted (e.g. box_zero_area,
     # box_outside_image): the labeller lists it under the frame's ``unlifted`` with this reason
     skip_reason: Optional[str] = None
+    # the element's kind (traffic_light | road_sign) where its source says it, e.g. OpenLane-V2's per-element
+    # ``category``; None: the class's kind (``te_class(class_id).kind``). A detector sets none: it only knows
+    # the class, so its ``unknown`` (class 0) is a light.
+    kind: Optional[str] = None
+
+    def __post_init__(self) -> None:
+        if self.kind is not None and self.kind not in KINDS:
+            raise ValueError(f"detection kind {self.kind!r} is not one of {KINDS}")
+
+    @property
+    def element_kind(self) -> str:
+        """The kind the lift uses (size prior, robust depth rule) and the row records: ``kind``, else the class's."""
+        return self.kind if self.kind is not None else te_class(self.class_id).kind

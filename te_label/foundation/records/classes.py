@@ -6,6 +6,10 @@ from dataclasses import dataclass
 
 LIGHT = "traffic_light"
 SIGN = "road_sign"
+KINDS = (LIGHT, SIGN)
+# OpenLane-V2's ``category`` of a traffic element (its ``data/README.md``, "Annotations": 1 traffic_light,
+# 2 road_sign) and the kind it names
+KIND_OF_CATEGORY = {1: LIGHT, 2: SIGN}
 
 
 @dataclass(frozen=True)

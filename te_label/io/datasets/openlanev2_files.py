@@ -21,6 +21,14 @@ Rules decided here:
   gives them the same form: adjacency among lane segments, and lane segments x traffic
   elements). Lane lines, their types and ``area`` (crossings, road boundaries) are not read, nor
   is ``sdmap.json``.
+- a traffic element's kind is its ``category`` where the file has one: ``data/README.md`` lines
+  152-154 (and 213-215 for the Map Element Bucket) give each ``traffic_element`` an ``'category':
+  <int> -- 1: 'traffic_light', 2: 'road_sign'`` beside its ``attribute``, and
+  ``openlanev2/centerline/dataset/frame.py`` line 184 returns elements as ``{'id', 'category',
+  'attribute', 'points'}``. So an ``attribute`` 0 (``unknown``) element can be either; without
+  ``category`` (files that lack it, predictions: the devkit's ``check.py`` does not require it) the
+  kind is the attribute's (0-3 lights, 4-12 signs). ``category`` is taken as given for every
+  attribute; a value other than 1 or 2 is malformed (``element_kind``).
 - subsets: both share ``train``/``val``/``test``; the devkit's ``data_dict_subset_A.json`` and
   ``data_dict_subset_B.json`` hold segments 00000-00699 / 10000-10149 / 20000-20149 (subset_A,
   Argoverse 2) and 01000-01699 / 11000-11149 / 21000-21149 (subset_B, nuScenes).
@@ -31,6 +39,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Optional
+
+from te_label.foundation.records import KIND_OF_CATEGORY
 
 LS_SUFFIX = "-ls"
 SUBSET_RANGES = {
@@ -120,3 +130,20 @@ def annotation_of(info: Mapping[str, Any], path: Path | str) -> Optional[dict]:
         "topology_lclc": ann.get("topology_lsls"),
         "topology_lcte": ann.get("topology_lste"),
     }
+
+
+class CategoryError(ValueError):
+    pass
+
+
+def element_kind(te: Mapping[str, Any]) -> Optional[str]:
+    """A traffic element's kind from its ``category`` (1 traffic_light, 2 road_sign); None when it has none.
+
+    CategoryError for a ``category`` that is not 1 or 2 (a bool, a string, 0, 3).
+    """
+    category = te.get("category")
+    if category is None:
+        return None
+    if isinstance(category, bool) or not isinstance(category, (int, float)) or category not in KIND_OF_CATEGORY:
+        raise CategoryError(f"category {category!r} is not 1 (traffic_light) or 2 (road_sign)")
+    return KIND_OF_CATEGORY[int(category)]

@@ -1,4 +1,7 @@
-"""Size-prior depth: ``z = f * L / l_px`` from a physical size per class kind.
+"""Size-prior depth: ``z = f * L / l_px`` from a physical size per element kind.
+
+The kind is the detection's (``Detection2D.element_kind``): the box source's where it gives one
+(OpenLane-V2's per-element ``category``), else the class's, so an ``unknown`` detector box is a light.
 
 ``L`` is the long side of the element's face (metres) and ``l_px`` the long side of its box
 (pixels), with the focal length of that axis. The long side is used because a housing can be
@@ -21,7 +24,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from te_label.foundation.records import LIGHT, CameraView, Detection2D, Frame, te_class
+from te_label.foundation.records import LIGHT, CameraView, Detection2D, Frame
 from te_label.stages.depth import BoxDepth
 
 if TYPE_CHECKING:
@@ -48,7 +51,7 @@ class SizePriorDepth:
         self.sign_long_side_m = float(sign_long_side_m)
 
     def depth_of(self, det: Detection2D, fx_px: float, fy_px: float) -> float:
-        size_m = self.light_long_side_m if te_class(det.class_id).kind == LIGHT else self.sign_long_side_m
+        size_m = self.light_long_side_m if det.element_kind == LIGHT else self.sign_long_side_m
         w, h = det.box.width_px, det.box.height_px
         return fy_px * size_m / h if h >= w else fx_px * size_m / w
 
@@ -59,7 +62,7 @@ class SizePriorDepth:
         return [BoxDepth(self._depth_undistorted(d, cam)) for d in detections]
 
     def _depth_undistorted(self, det: Detection2D, cam: "PinholeCamera") -> float:
-        size_m = self.light_long_side_m if te_class(det.class_id).kind == LIGHT else self.sign_long_side_m
+        size_m = self.light_long_side_m if det.element_kind == LIGHT else self.sign_long_side_m
         b = det.box
         x_left, y_top, x_right, y_bottom = ideal_face_rect(cam, (b.x_min_px, b.y_min_px, b.x_max_px, b.y_max_px))
         side = (y_bottom - y_top) if b.height_px >= b.width_px else (x_right - x_left)

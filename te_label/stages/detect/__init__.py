@@ -6,6 +6,7 @@ it has no entry for the frame ("no annotation", which is not the same as "no TE"
 
 from __future__ import annotations
 
+import dataclasses
 from typing import TYPE_CHECKING, Optional, Protocol
 
 from te_label.foundation.errors import ConfigError, FrameError
@@ -37,7 +38,7 @@ def validated(frame: "Frame", detections: list["Detection2D"], path: object, whe
             box = det.box.validated(view.camera.width_px, view.camera.height_px)
         except BoxError as exc:
             raise FrameError(frame.key.frame_token, f"{w}: {det.camera} {exc}", path, "boxes") from None
-        out.append(Detection2D(det.camera, box, det.class_id, det.score, det.te_id))
+        out.append(dataclasses.replace(det, box=box))  # every other field (kind, skip_reason) as the source gave it
     return out
 
 

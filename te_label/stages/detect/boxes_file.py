@@ -2,7 +2,11 @@
 
 Formats: JSON lines (``.jsonl``), a JSON list (``.json``) or Parquet (``.parquet``); one row per
 box with ``frame_token``, ``camera`` (default CAM_FRONT), ``x_min, y_min, x_max, y_max`` (pixels),
-``class_id`` (0-12) or ``class_name``, optional ``score`` (default 1.0) and ``te_id``.
+``class_id`` (0-12) or ``class_name``, optional ``score`` (default 1.0), ``te_id`` and ``kind``
+(``traffic_light`` or ``road_sign``: the element's kind where it is known apart from its class, e.g.
+an OpenLane-V2 ``category``; the lift then uses that kind's size prior and depth rules; absent or null:
+the class's kind, so class 0 ``unknown`` is a light). ``te-label detect`` writes no ``kind``: a
+detector only knows the class.
 A row whose box fields are null marks a frame that was looked at and has no TE. Frames with no
 row at all are "no annotation". A row with a non-empty ``error`` (``te-label detect`` writes one
 when a frame's image is missing or cannot be decoded) marks a frame that could not be looked at:
@@ -19,7 +23,7 @@ from pathlib import Path
 from typing import Optional
 
 from te_label.foundation.errors import ConfigError, DatasetError, FrameError
-from te_label.foundation.records import Box2D, Detection2D, Frame, UnknownClassError, te_class, te_class_by_name
+from te_label.foundation.records import KINDS, Box2D, Detection2D, Frame, UnknownClassError, te_class, te_class_by_name
 from te_label.stages.detect import validated
 
 BOX_FIELDS = ("x_min", "y_min", "x_max", "y_max")
@@ -114,6 +118,11 @@ class BoxesFile:
             if score is not None and not (_is_number(score) and math.isfinite(score)):
                 raise FrameError(token, f"{where_row}: score {score!r} is not a finite number", self.path, "boxes")
             te_id = row.get("te_id")
+            kind = row.get("kind")
+            if isinstance(kind, float) and math.isnan(kind):
+                kind = None  # NaN: a missing value as pandas writes it (as for the box fields)
+            if kind is not None and kind not in KINDS:
+                raise FrameError(token, f"{where_row}: kind {kind!r} is not one of {', '.join(KINDS)}", self.path, "boxes")
             out.append(
                 Detection2D(
                     camera=str(row.get("camera") or "CAM_FRONT"),
@@ -121,6 +130,7 @@ class BoxesFile:
                     class_id=cls.class_id,
                     score=1.0 if score is None else float(score),
                     te_id=None if te_id is None else str(te_id),
+                    kind=kind,
                 )
             )
             where.append(where_row)

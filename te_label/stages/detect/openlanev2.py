@@ -3,7 +3,10 @@
 Layout: ``{root}/{split}/{segment_id}/info/{timestamp}.json`` where ``timestamp`` is the
 CAM_FRONT timestamp in microseconds (subset_B). A frame is joined by that timestamp and
 checked against ``meta_data.source_id`` (the nuScenes scene token). ``points`` are
-``[[x1, y1], [x2, y2]]`` in front-image pixels; ``attribute`` is the TE class id.
+``[[x1, y1], [x2, y2]]`` in front-image pixels; ``attribute`` is the TE class id; ``category``
+(1 traffic_light, 2 road_sign), where an element has it, is its kind (``Detection2D.kind``): an
+``unknown`` (attribute 0) sign is lifted as a sign. Without ``category`` the kind is the class's
+(``te_label.io.datasets.openlanev2_files``, ``element_kind``).
 
 An info file without ``annotation`` (the test split) gives None: the frame is ``no_annotation``,
 not a frame without TEs. ``<timestamp>-ls.json`` (Map Element Bucket) files are the same frames
@@ -23,7 +26,7 @@ from typing import Optional
 
 from te_label.foundation.errors import DatasetError, FrameError
 from te_label.foundation.records import Box2D, BoxError, Detection2D, Frame, UnknownClassError, te_class
-from te_label.io.datasets.openlanev2_files import annotation_of, info_files
+from te_label.io.datasets.openlanev2_files import CategoryError, annotation_of, element_kind, info_files
 from te_label.io.datasets.openlanev2_info import read_info as read_info_json
 
 
@@ -83,8 +86,9 @@ class OpenLaneV2Boxes:
                 (x1, y1), (x2, y2) = te["points"]
                 class_id = te["attribute"]
                 te_class(class_id)
+                kind = element_kind(te)
                 x1, y1, x2, y2 = float(x1), float(y1), float(x2), float(y2)
-            except UnknownClassError as exc:
+            except (UnknownClassError, CategoryError) as exc:
                 raise FrameError(token, f"{where}: {exc}", path, "boxes") from None
             except (KeyError, TypeError, ValueError):
                 raise FrameError(token, f"{where} is malformed: {te!r}", path, "boxes") from None
@@ -94,7 +98,7 @@ class OpenLaneV2Boxes:
                 box, reason = raw.validated(width, height), None
             except BoxError as exc:
                 box, reason = raw, _reason(str(exc))
-            out.append(Detection2D(self.camera, box, int(class_id), 1.0, te_id, reason))
+            out.append(Detection2D(self.camera, box, int(class_id), 1.0, te_id, skip_reason=reason, kind=kind))
         return out
 
     def truth_for(self, frame: Frame) -> Optional[list[tuple[int, tuple[float, float, float, float], str]]]:

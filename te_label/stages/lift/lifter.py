@@ -115,9 +115,8 @@ def lift_frame(
                 te_class(det.class_id)
             except (BoxError, ValueError) as exc:
                 raise FrameError(token, f"{cam_name} box {i} (te_id {det.te_id!r}): {exc}", view.image_path, "boxes") from None
-            dets.append(
-                Detection2D(det.camera, box, det.class_id, det.score, det.te_id if det.te_id is not None else f"{cam_name}:{i}")
-            )
+            te_id = det.te_id if det.te_id is not None else f"{cam_name}:{i}"
+            dets.append(Detection2D(det.camera, box, det.class_id, det.score, te_id, kind=det.kind))
         items.append((view, dets))
 
     refs_per_camera = _references(frame, backend, items, images)
@@ -169,7 +168,7 @@ def lift_frame(
                     projected.uv_px[inside] if projected is not None and inside is not None else np.zeros((0, 2)),
                     cam.fx_px,
                     cam.fy_px,
-                    te_class(det.class_id).kind,
+                    det.element_kind,  # the source's kind (OpenLane-V2 category), else the class's
                     reference_sigma_log(backend),
                     1.0 / float(rays_z[j]),
                 )
@@ -192,7 +191,7 @@ def lift_frame(
                     camera=cam_name,
                     class_id=cls.class_id,
                     class_name=cls.name,
-                    kind=cls.kind,
+                    kind=det.element_kind,
                     score=float(det.score),
                     box=det.box,
                     num_lidar_points=int(n_points),
@@ -205,7 +204,7 @@ def lift_frame(
                 camera=cam_name,
                 class_id=cls.class_id,
                 class_name=cls.name,
-                kind=cls.kind,
+                kind=det.element_kind,
                 score=float(det.score),
                 box=det.box,
                 center_u_px=float(centers_uv[j, 0]),
