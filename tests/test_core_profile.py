@@ -2,6 +2,7 @@
 open3d, which load only when a stage, backend or executor that needs them runs."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -35,3 +36,40 @@ def test_every_module_imports_without_the_heavy_optional_packages():
     assert proc.returncode == 0, proc.stderr[-3000:]
     got = json.loads(proc.stdout.splitlines()[-1])
     assert got["modules"] > 50 and got["pulled"] == {}, got["pulled"]
+
+
+# A core install, simulated in a fresh interpreter: an import hook (sitecustomize) makes `import ultralytics`
+# fail as it does when the package is absent. Nothing of te-label is replaced.
+MISSING_ULTRALYTICS = """
+import sys
+
+
+class _Absent:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] == "ultralytics":
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return None
+
+
+sys.meta_path.insert(0, _Absent())
+"""
+
+
+def test_detect_without_the_models_extra_says_how_to_install_it(tmp_path):
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(MISSING_ULTRALYTICS)
+    out = tmp_path / "boxes.jsonl"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    proc = subprocess.run(
+        [sys.executable, "-c", "from te_label.cli import main; main()", "detect", "--dataroot", str(tmp_path), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert proc.returncode == 2, proc.stderr[-3000:]  # ConfigError, as docs/cli.md lists it
+    assert "error: the YOLO detector needs Ultralytics and torch" in proc.stderr
+    assert "pip install 'te-label[models]'" in proc.stderr and "No module named 'ultralytics'" in proc.stderr
+    assert "Traceback" not in proc.stderr and "ModuleNotFoundError" not in proc.stderr
+    assert not out.exists() and not out.with_name(out.name + ".partial").exists()

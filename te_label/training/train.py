@@ -306,7 +306,7 @@ def train_detector(
         json.dumps({"factors": factors, "settings": asdict(s.repeat), **ds.counts}, indent=2) + "\n"
     )
 
-    ultralytics_module()
+    ultralytics_module("train-detector")
     ref = resolve_model(s.model)
     if ref.lower().endswith((".yaml", ".yml")):
         model_yaml = te_model_yaml(s.model, out)

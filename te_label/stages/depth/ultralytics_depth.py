@@ -66,7 +66,7 @@ class UltralyticsDepth(DenseDepthBackend):
 
             from te_label.stages.detect.offline import ultralytics_module
 
-            YOLO = ultralytics_module().YOLO  # offline settings before Ultralytics' first import
+            YOLO = ultralytics_module(f"depth backend {self.name}").YOLO  # offline settings before Ultralytics' first import
         except ImportError as exc:
             raise ConfigError(
                 f"depth backend {self.name} needs ultralytics and torch (pip install 'te-label[models]'): {exc}"

@@ -14,6 +14,10 @@ before anything imports it). It sets, before the first import:
 Two more download paths are closed when Ultralytics is imported here: the AMP check of CUDA
 training (it fetches ``yolo26n.pt`` to compare FP16 with FP32) is replaced by a local decision,
 and experiment-tracking integrations are switched off in the in-memory settings.
+
+Ultralytics and torch come with the ``models`` extra: in a core install ``ultralytics_module``
+raises ``ConfigError`` (exit 2) saying ``pip install 'te-label[models]'``, not a bare
+ModuleNotFoundError.
 """
 
 from __future__ import annotations
@@ -25,7 +29,11 @@ import tempfile
 from pathlib import Path
 from types import ModuleType
 
+from te_label.foundation.errors import ConfigError
+
 FONT_NAMES = ("Arial.ttf", "Arial.Unicode.ttf")
+MODELS_EXTRA = "pip install 'te-label[models]'"
+_MODELS_PACKAGES = ("ultralytics", "torch", "torchvision")  # importing Ultralytics imports torch
 _INTEGRATIONS = ("clearml", "comet", "dvc", "mlflow", "raytune", "tensorboard", "wandb", "hub", "sync")
 _done = False
 
@@ -107,10 +115,21 @@ def _patch(ultralytics: ModuleType) -> None:
     trainer.check_amp = _local_check_amp
 
 
-def ultralytics_module() -> ModuleType:
-    """``import ultralytics`` after :func:`ensure_offline`, with the download paths closed."""
+def ultralytics_module(purpose: str = "the YOLO detector") -> ModuleType:
+    """``import ultralytics`` after :func:`ensure_offline`, with the download paths closed.
+
+    ConfigError naming ``purpose`` and the ``models`` extra when Ultralytics or torch is not installed.
+    """
     ensure_offline()
-    import ultralytics
+    try:
+        import ultralytics
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] not in _MODELS_PACKAGES:
+            raise  # another missing module: a broken install, shown as it is
+        raise ConfigError(
+            f"{purpose} needs Ultralytics and torch, which this install lacks (they come with the models extra): "
+            f"{MODELS_EXTRA} ({exc})"
+        ) from None
 
     _patch(ultralytics)
     return ultralytics
