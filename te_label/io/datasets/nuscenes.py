@@ -34,7 +34,9 @@ def find_version(dataroot: Path, version: str | None) -> str:
             "(expected <dataroot>/v1.0-trainval/, v1.0-mini/ or v1.0-test/)"
         )
     if len(candidates) > 1:
-        raise DatasetError(f"{dataroot} holds several versions {candidates}; name one with --version")
+        raise DatasetError(
+            f"{dataroot} holds several versions {candidates}; name one with --dataset-version (pipeline key version)"
+        )
     return candidates[0]
 
 
