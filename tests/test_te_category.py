@@ -210,3 +210,38 @@ def test_the_robust_rule_uses_the_detection_kind():
     # the kind, not the class id, decides: each is lifted exactly like the class of its kind
     for a, b in zip(by_kind, by_class):
         assert dataclasses.replace(a, class_id=b.class_id, class_name=b.class_name) == b
+
+
+@pytest.mark.parametrize("with_category", [True, False])
+def test_topology_describes_an_unknown_sign_as_a_sign(tmp_path, with_category):
+    """The topo stage reads the same ``category``: the governing element's kind and its sentence phrase agree with
+    the frames table; without ``category`` both say traffic_light, as before."""
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "olv2"
+    frames = olv2_fixture.build(root, "B")
+    f = frames[0]
+    path = _info_path(root, f)
+    info = json.loads(path.read_text())
+    ann = info["annotation"]
+    ann["traffic_element"] = ann["traffic_element"][:1] + _unknowns(1600, 900, (2 if with_category else None,))
+    if not with_category:
+        for te in ann["traffic_element"]:
+            te.pop("category", None)
+    ann["topology_lcte"] = [[1, 1], [0, 0], [0, 0]]  # both govern the ego lane
+    path.write_text(json.dumps(info))
+    rows = _run(root, tmp_path / "run", stages=["lift", "topo"], topo={"encoder": "none"})
+    topo = {
+        r["frame_token"]: r
+        for p in sorted((tmp_path / "run" / "topology").glob("*.parquet"))
+        for r in pq.read_table(p).to_pylist()
+    }
+    row = topo[f["token"]]
+    assert row["status"] == "ok", row["error"]
+    kind = "road_sign" if with_category else "traffic_light"
+    assert [(g["te_id"], g["class_name"], g["kind"], g["lifted"]) for g in row["governing"]] == [
+        (str(ann["traffic_element"][0]["id"]), "red", "traffic_light", True),
+        ("u0", "unknown", kind, True),
+    ]
+    assert row["sentence"].startswith(f"There are a red traffic_light, a unknown {kind} ahead controlling the current ego-lane")
+    assert {t["te_id"]: t["kind"] for t in rows[f["token"]]["tes"]}["u0"] == kind  # the frames table agrees

@@ -223,7 +223,7 @@ class TopologyComponent:
             used, used_source = annotated_edges, EDGE_ANNOTATION
         # TEs known to the frame: the annotation's, plus lifted ones it does not list (detector boxes)
         known = {t.te_id for t in graph.tes}
-        more = tuple(TEInfo(te_id, te.class_id) for te_id, te in lifted.items() if te_id not in known)
+        more = tuple(TEInfo(te_id, te.class_id, te.kind) for te_id, te in lifted.items() if te_id not in known)
         if more:
             graph = LaneGraph(graph.lanes, graph.lclc, graph.tes + more, graph.lcte, graph.lane_graph_known, graph.ego_lane_hint)
         sub = extract(graph, used, opts.max_depth, opts.straight_threshold_deg)
@@ -239,7 +239,7 @@ class TopologyComponent:
                 g.te_id,
                 g.class_id,
                 te_class(g.class_id).name,
-                te_class(g.class_id).kind,
+                g.kind or te_class(g.class_id).kind,
                 g.lane_id,
                 g.edge_source,
                 g.te_id in lifted,

@@ -80,6 +80,7 @@ class Lane:
 class TEInfo:
     te_id: str
     class_id: int
+    kind: Optional[str] = None  # traffic_light | road_sign where the source says (OpenLane-V2 category); None: the class's
 
 
 @dataclass(frozen=True)
@@ -129,6 +130,7 @@ class Governing:
     class_id: int
     lane_id: str
     edge_source: str
+    kind: Optional[str] = None  # the TE's own kind (TEInfo.kind); None: the class's
 
 
 @dataclass(frozen=True)
@@ -266,14 +268,15 @@ def extract(
             prev = first_lane.get(e.te_id)
             if prev is None or rank[e.lane_id] < prev[0]:
                 first_lane[e.te_id] = (rank[e.lane_id], e)
-    classes = {t.te_id: t.class_id for t in graph.tes}
+    infos = {t.te_id: t for t in graph.tes}
     order = {t.te_id: i for i, t in enumerate(graph.tes)}
     governing = []
     for te_id in sorted(first_lane, key=lambda t: (order.get(t, len(order)), t)):
-        if te_id not in classes:
+        info = infos.get(te_id)
+        if info is None:
             continue  # an edge to a TE the frame does not list (nothing to describe it with)
         _, e = first_lane[te_id]
-        governing.append(Governing(te_id, classes[te_id], e.lane_id, e.source))
+        governing.append(Governing(te_id, info.class_id, e.lane_id, e.source, info.kind))
     d_out = None if ego_d != ego_d else ego_d  # NaN: the hinted lane has no geometry
     return EgoSubgraph(
         bool(graph.lanes) or graph.ego_lane_hint is not None,

@@ -13,7 +13,8 @@ which connects 1 straight centerline.`` (Where the template is quoted with its s
 code, the backticks mark the slots and are not part of the sentence.)
 
 - A TE phrase is ``a {class name} {kind}``: ``a red traffic_light``, ``a no_right_turn road_sign``
-  (always ``a``, as in the template); phrases are joined by ``", "`` in the frame's TE order.
+  (always ``a``, as in the template); the kind is the TE's own where its source gives one
+  (OpenLane-V2 ``category``: ``a unknown road_sign``), else its class's; phrases are joined by ``", "`` in the frame's TE order.
 - ``{N}`` is the number of connected centerlines; ``{directions}`` their distinct direction words
   in the order straight, left, right, joined as an English list: ``straight``,
   ``straight and left``, ``straight, left and right``. ``centerline`` stays singular (template
@@ -30,7 +31,7 @@ Defined wording for the cases the template does not cover:
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 from te_label.foundation.records.classes import te_class
 from te_label.stages.topo.graph import DIRECTION_ORDER, EgoSubgraph
@@ -43,9 +44,9 @@ TAIL_GRAPH_UNKNOWN = "."
 NO_LANE = "There is no lane centerline around the ego vehicle."
 
 
-def te_phrase(class_id: int) -> str:
+def te_phrase(class_id: int, kind: Optional[str] = None) -> str:
     c = te_class(class_id)
-    return f"a {c.name} {c.kind}"
+    return f"a {c.name} {kind or c.kind}"
 
 
 def english_list(words: Sequence[str]) -> str:
@@ -63,7 +64,7 @@ def topology_sentence(sub: EgoSubgraph) -> str:
     if not sub.has_lanes or sub.ego_lane_id is None:
         return NO_LANE
     if sub.governing:
-        head = HEAD_TES.format(tes=", ".join(te_phrase(g.class_id) for g in sub.governing))
+        head = HEAD_TES.format(tes=", ".join(te_phrase(g.class_id, g.kind) for g in sub.governing))
     else:
         head = HEAD_NO_TE
     if not sub.lane_graph_known:

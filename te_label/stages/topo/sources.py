@@ -2,7 +2,8 @@
 
 OpenLane-V2 (``annotation`` of a per-frame info JSON ``{split}/{segment_id}/info/{timestamp}.json``): ``lane_centerline``
 (``id``, ``points`` (n, 3) in the ego frame, optional ``is_intersection_or_connector``),
-``traffic_element`` (``id``, ``attribute``), ``topology_lclc`` (M x M) and ``topology_lcte``
+``traffic_element`` (``id``, ``attribute``, ``category`` as the kind where present: an ``unknown`` of
+category 2 is a road_sign, see ``te_label.io.datasets.openlanev2_files``), ``topology_lclc`` (M x M) and ``topology_lcte``
 (M x N), rows and columns in list order. ``topology_lclc[i][j] = 1`` reads "lane i continues
 into lane j" (row = predecessor); ``topology_lcte[i][k] = 1`` reads "TE k governs lane i". Values
 of at least 0.5 count as edges (ground truth holds 0/1; predictions hold confidences). A frame
@@ -48,6 +49,7 @@ from te_label.io.datasets.metadata import (  # noqa: F401
     META_OLV2_ANNOTATION,
     META_OLV2_INFO_PATH,
 )
+from te_label.io.datasets.openlanev2_files import CategoryError, element_kind
 from te_label.io.datasets.openlanev2_info import read_info  # noqa: E402,F401
 from te_label.stages.topo.graph import Lane, LaneGraph, LCTEEdge, TEInfo
 from te_label.stages.topo.records import EDGE_ANNOTATION
@@ -109,9 +111,10 @@ def graph_from_openlanev2(annotation: Mapping[str, Any], frame_token: str, path:
         try:
             class_id = int(te["attribute"])
             te_class(class_id)
-        except (KeyError, TypeError, ValueError, UnknownClassError) as exc:
+            kind = element_kind(te)
+        except (KeyError, TypeError, ValueError, UnknownClassError, CategoryError) as exc:
             raise FrameError(frame_token, f"traffic_element {k} is malformed: {exc}", path, "topo") from None
-        tes.append(TEInfo(str(te.get("id", k)), class_id))
+        tes.append(TEInfo(str(te.get("id", k)), class_id, kind))
     try:
         graph_lanes = tuple(lanes)
         m, n = len(lanes), len(tes)
