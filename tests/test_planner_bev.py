@@ -139,3 +139,23 @@ def test_the_pipeline_yaml_bev_section_is_accepted_by_the_run_config():
         values = {"out": "/tmp/x", "dataroot": "/tmp/d", "boxes": "b.jsonl", "box_source": "boxes", "stages": ["lift"]}
         cfg = load_config(REPO / "pipelines" / name, values)
         assert tuple(cfg.bev.lateral_range_m) == bev_grid(REPO / "pipelines" / name).lateral_range_m
+
+
+def test_kind_aware_channels_follow_the_annotated_category():
+    """An OpenLane-V2 ``unknown`` (class 0, a light class) annotated as a road sign is drawn in the
+    sign channel of the ``grouped`` and ``kind`` maps; ``per-class`` stays by class."""
+    centers = np.array([[10.0, 0.0, 0.0], [20.0, 5.0, 0.0], [5.0, -5.0, 0.0]])
+    classes = np.array([0, 0, 4])  # unknown, unknown, go_straight (a sign class)
+    kinds = ["traffic_light", "road_sign", "road_sign"]
+    for channels, sign_channel, light_channel in (("grouped", 4, 0), ("kind", 1, 0)):
+        grid = BevGrid(channels=channels)
+        by_class = grid.targets(centers, classes)
+        by_kind = grid.targets(centers, classes, kinds)
+        assert by_class.channels.tolist() == [light_channel, light_channel, sign_channel]
+        assert by_kind.channels.tolist() == [light_channel, sign_channel, sign_channel]
+        i, j = by_kind.cells[1]
+        assert by_kind.heatmap[sign_channel, i, j] == 1.0 and by_kind.heatmap[light_channel, i, j] == 0.0
+    per_class = BevGrid(channels="per-class").targets(centers, classes, kinds)
+    assert per_class.channels.tolist() == [0, 0, 4]
+    with pytest.raises(ValueError, match="kinds"):
+        BevGrid(channels="kind").targets(centers, classes, kinds[:2])

@@ -306,7 +306,7 @@ class FrameRenderer:
         c, h, w = grid.shape
         centers = np.array([t["center_ego_m"] for t in tes], dtype=np.float64).reshape(-1, 3)
         classes = np.array([t["class_id"] for t in tes], dtype=np.int64)
-        heat = grid.heatmap(centers, classes)
+        heat = grid.heatmap(centers, classes, [t.get("kind") for t in tes])
         # channel colours: the colour of the first class drawn into each channel
         ch_color = np.zeros((c, 3))
         for cid, ch in enumerate(grid.channels.class_to_channel):

@@ -13,7 +13,7 @@ TE fields (``te_fields``) come out as:
 - numbers (``class_id``, ``score``, ``depth_m``, ...): int64 / float64 (N,), a null float is NaN;
 - strings (``te_id``, ``camera``, ``class_name``, ``depth_source``, ...): object (N,).
 
-``class_id``, ``score``, ``depth_source`` and ``center_ego_m`` are always present (the filters
+``class_id``, ``kind``, ``score``, ``depth_source`` and ``center_ego_m`` are always present (the filters
 use them). Centers are in metres in the ego frame of the frame's first camera time: x forward,
 y left, z up (nuScenes: rear axle projected to the ground; NAVSIM: rear axle).
 """
@@ -34,7 +34,7 @@ from te_label.foundation.records import STATUS_OK, FrameKey, te_class, te_class_
 from te_label.io.shards.reader import SHARD_DIR, shard_files
 
 KEY_COLUMNS = ("dataset", "log", "scene", "scene_token", "frame_token", "timestamp_us")
-BASE_TE_FIELDS = ("class_id", "score", "depth_source", "center_ego_m")
+BASE_TE_FIELDS = ("class_id", "kind", "score", "depth_source", "center_ego_m")
 DEFAULT_TE_FIELDS = ("te_id", "camera", *BASE_TE_FIELDS)
 BOX_FIELDS = ("x_min_px", "y_min_px", "x_max_px", "y_max_px")
 
@@ -59,6 +59,11 @@ class FrameTEs:
     @property
     def class_ids(self) -> np.ndarray:
         return self.tes["class_id"]
+
+    @property
+    def kinds(self) -> np.ndarray:
+        """``traffic_light`` / ``road_sign`` per TE (OpenLane-V2 ``category`` where annotated, else the class's)."""
+        return self.tes["kind"]
 
     @property
     def scores(self) -> np.ndarray:

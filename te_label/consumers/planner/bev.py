@@ -41,7 +41,7 @@ from typing import Any, Mapping, Optional, Sequence, Union
 import numpy as np
 
 from te_label.foundation.errors import ConfigError, OutputError
-from te_label.foundation.records import LIGHT, NUM_CLASSES, TE_CLASSES, te_class, te_class_by_name
+from te_label.foundation.records import LIGHT, NUM_CLASSES, SIGN, TE_CLASSES, te_class, te_class_by_name
 from te_label.pipeline.config import read_pipeline_yaml
 from te_label.pipeline.run_folder import RunFolder
 
@@ -53,6 +53,9 @@ class ChannelMap:
     name: str
     channel_names: tuple[str, ...]
     class_to_channel: tuple[int, ...]  # indexed by class id (13 entries)
+    # Kind-aware maps: the channel of an element whose kind (OpenLane-V2 ``category``) is not its
+    # class's kind, e.g. an ``unknown`` element annotated as a road sign. Empty: by class only.
+    kind_to_channel: tuple[tuple[str, int], ...] = ()
 
     @property
     def num_channels(self) -> int:
@@ -64,8 +67,14 @@ GROUPED = ChannelMap(
     "grouped",
     ("light_unknown", "light_red", "light_green", "light_yellow", "sign"),
     tuple(c.class_id if c.kind == LIGHT else 4 for c in TE_CLASSES),
+    kind_to_channel=((LIGHT, 0), (SIGN, 4)),  # a light of a sign class: light_unknown
 )
-KIND = ChannelMap("kind", ("traffic_light", "road_sign"), tuple(0 if c.kind == LIGHT else 1 for c in TE_CLASSES))
+KIND = ChannelMap(
+    "kind",
+    ("traffic_light", "road_sign"),
+    tuple(0 if c.kind == LIGHT else 1 for c in TE_CLASSES),
+    kind_to_channel=((LIGHT, 0), (SIGN, 1)),
+)
 CHANNEL_PRESETS = {m.name: m for m in (PER_CLASS, GROUPED, KIND)}
 
 
@@ -174,7 +183,14 @@ class BevGrid:
         g[g < np.finfo(np.float64).eps * g.max()] = 0.0
         return g
 
-    def targets(self, centers_ego_m: np.ndarray, class_ids: np.ndarray) -> BevTargets:
+    def targets(self, centers_ego_m: np.ndarray, class_ids: np.ndarray, kinds: Optional[Sequence[str]] = None) -> BevTargets:
+        """Heatmap of TEs at ``centers_ego_m`` (N, 3) of ``class_ids`` (N,).
+
+        ``kinds`` (N,), optional: each element's kind (``traffic_light`` / ``road_sign``, the
+        shards' ``kind`` field). With the ``grouped`` and ``kind`` channels, an element whose kind
+        is not its class's (an OpenLane-V2 ``unknown`` annotated as a sign) is drawn in its kind's
+        channel; ``per-class`` and custom maps go by class only.
+        """
         c, h, w = self.shape
         heat = np.zeros((c, h, w), dtype=np.float32)
         cells, inside = self.cells_of(centers_ego_m)
@@ -184,6 +200,13 @@ class BevGrid:
         lut = np.asarray(self.channels.class_to_channel, dtype=np.int64)
         valid_id = (ids >= 0) & (ids < NUM_CLASSES)
         chans = np.where(valid_id, lut[np.clip(ids, 0, NUM_CLASSES - 1)], -1)
+        if kinds is not None and self.channels.kind_to_channel:
+            kind_arr = np.asarray(kinds, dtype=object).reshape(-1)
+            if len(kind_arr) != len(ids):
+                raise ValueError(f"{len(ids)} class ids but {len(kind_arr)} kinds")
+            class_kind = np.array([TE_CLASSES[int(i)].kind if 0 <= i < NUM_CLASSES else None for i in ids], dtype=object)
+            for kind, channel in self.channels.kind_to_channel:
+                chans = np.where(valid_id & (kind_arr == kind) & (class_kind != kind), channel, chans)
         drawn = inside & (chans >= 0)
         g = self.gaussian().astype(np.float32)
         r = self.radius_cells
@@ -196,8 +219,8 @@ class BevGrid:
         cells = np.where(drawn[:, None], cells, -1)
         return BevTargets(heat, cells, np.where(drawn, chans, -1), drawn)
 
-    def heatmap(self, centers_ego_m: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
-        return self.targets(centers_ego_m, class_ids).heatmap
+    def heatmap(self, centers_ego_m: np.ndarray, class_ids: np.ndarray, kinds: Optional[Sequence[str]] = None) -> np.ndarray:
+        return self.targets(centers_ego_m, class_ids, kinds).heatmap
 
     def as_dict(self) -> dict[str, Any]:
         ch = self.channels

@@ -54,7 +54,7 @@ class TEDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         f = self.frames[index]
-        t = self.grid.targets(f.centers_ego_m, f.class_ids)
+        t = self.grid.targets(f.centers_ego_m, f.class_ids, f.kinds)
         topo = self.topology.get(f.key.frame_token) or {}
         emb = topo.get("embedding")
         return {
