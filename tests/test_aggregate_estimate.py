@@ -78,7 +78,7 @@ def test_a_degenerate_baseline_is_mono_fused_not_triangulated():
     assert abs(np.linalg.norm(e.position_world_m - origin) - np.linalg.norm(TARGET - origin)) < 3.0
 
 
-def test_lidar_fusion_rejects_a_wrong_surface_and_ignores_mono():
+def test_lidar_fusion_rejects_a_wrong_surface_and_uses_the_mono_ray_not_its_depth():
     obs = [
         _obs(0, [70, 0, 1.5], depth_along_m=35.0),  # mono, far off
         _obs(1, [75, 0, 1.5], lidar=True),
@@ -87,7 +87,7 @@ def test_lidar_fusion_rejects_a_wrong_surface_and_ignores_mono():
     ]  # building behind
     e = estimate_track(obs, CFG)
     assert e.method == METHOD_LIDAR
-    assert set(e.supporting) == {1, 2} and e.outliers == (3,)
+    assert set(e.supporting) == {0, 1, 2} and e.outliers == (3,)  # 0: its ray (its depth is 65 m off)
     assert np.linalg.norm(e.position_world_m - TARGET) < 0.01
     assert e.num_lidar_supporting == 2 and e.uncertainty_m < 0.1
 

@@ -31,8 +31,15 @@ def test_a_precise_wrong_surface_does_not_outvote_agreeing_frames():
     assert e.error_bound_90_m > np.linalg.norm(e.position_world_m - TARGET)
 
 
+def _straight_at_target(n):
+    """Camera centres on the line to TARGET: every ray is the same line (no parallax), nothing but depths decides."""
+    start = np.array([30.0, 0.0, 1.5])
+    u = (TARGET - start) / np.linalg.norm(TARGET - start)
+    return [start + 4.0 * k * u for k in range(n)]
+
+
 def test_monocular_depths_break_a_tie_and_a_tie_is_flagged():
-    org = _origins(6)
+    org = _straight_at_target(6)  # with parallax the rays would settle it (test_aggregate_rays.py)
     wall = [_lidar(k, org[k], _range(org[k]) + 8.0, sigma_m=0.02) for k in (0, 1)]
     own = [_lidar(k, org[k], sigma_m=0.08) for k in (2, 3)]
     # a good network's reference (5%): near the element, not the wall

@@ -24,7 +24,14 @@ from typing import Optional
 import numpy as np
 import pyarrow.parquet as pq
 
-from te_label.consumers.evaluation.lift3d import _truth_support, assign_truth, read_truth
+from te_label.consumers.evaluation.lift3d import (
+    Matched,
+    _truth_support,
+    assign_truth,
+    bound_calibration,
+    format_bound_calibration,
+    read_truth,
+)
 from te_label.foundation.errors import OutputError
 from te_label.io.shards.reader import run_folder_shards
 from te_label.pipeline.run_folder import AGGREGATE_DIR, RunFolder
@@ -97,6 +104,8 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
     flagged: set[tuple] = set()
     lidar_supported: tuple[list, list] = ([], [])
     within: dict[str, list[bool]] = {_bin_name(lo, hi): [] for lo, hi in RANGE_BINS_M}
+    calibration: list[Matched] = []  # per observation: its track's method as the group, the aggregated error and bound
+    track_bounds: dict[tuple, tuple[str, float]] = {}
     n_obs = unmatched = 0
     for f in files:
         for row in pq.read_table(f, columns=["frame_token", "scene_token", "tes"]).to_pylist():
@@ -116,6 +125,11 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
                         bins[_bin_name(lo, hi)][1].append(e_agg)
                         if te.get("error_bound_90_m") is not None:
                             within[_bin_name(lo, hi)].append(e_agg <= te["error_bound_90_m"])
+                if te.get("error_bound_90_m") is not None:
+                    calibration.append(
+                        Matched(row["frame_token"], str(te["te_id"]), te["kind"], te["method"], e_agg, 0.0, r,
+                                error_bound_90_m=te["error_bound_90_m"])
+                    )  # fmt: skip
                 methods[te["method"]][0].append(e_single)
                 methods[te["method"]][1].append(e_agg)
                 if (_truth_support(t) or 0) > 0:
@@ -124,6 +138,8 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
                 if te["track_id"] is not None:
                     key = (row["scene_token"], te["track_id"])
                     track_errors[key].append(e_agg)
+                    if te.get("error_bound_90_m") is not None:
+                        track_bounds[key] = (te["method"], float(te["error_bound_90_m"]))
                     if te.get("quality") == "inconsistent":
                         flagged.add(key)
                 if "element_id" in t and te["track_id"] is not None:
@@ -142,6 +158,14 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
         report["lidar_supported"] = _stats(*lidar_supported)
     if any(within.values()):  # the share of aggregated errors within the stated 90% bound, per range bin
         report["within_bound_90_by_range"] = {k: (float(np.mean(v)) if v else None) for k, v in within.items()}
+    if calibration:  # the same per track method and range bin (observations), and per track
+        report["bound_calibration"] = bound_calibration(calibration)
+        per_track: dict[str, list[bool]] = defaultdict(list)
+        for key, (method, bound) in track_bounds.items():
+            per_track[method].append(float(np.median(track_errors[key])) <= bound)
+        report["bound_calibration_by_track"] = {
+            m: {"n": len(v), "within_bound_90": float(np.mean(v))} for m, v in sorted(per_track.items())
+        }
     if contingency:
         report["identity"] = _identity(contingency)
     return report
@@ -193,6 +217,14 @@ def format_report(report: dict) -> str:
     cal = report.get("within_bound_90_by_range")
     if cal:
         lines.append("aggregated errors within the 90% bound: " + ", ".join(f"{k} {pct(v)}" for k, v in cal.items()))
+    if report.get("bound_calibration"):
+        lines += format_bound_calibration(
+            report["bound_calibration"], "  per track method and truth range bin (observations; calibrated: ~90% each; n):"
+        )
+        lines.append(
+            "  per track: "
+            + ", ".join(f"{m} {pct(c['within_bound_90'])} ({c['n']})" for m, c in report["bound_calibration_by_track"].items())
+        )
     t = report.get("by_track", {})
     if t.get("n"):
         lines.append(

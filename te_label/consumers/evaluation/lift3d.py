@@ -201,6 +201,40 @@ def _calibration(items: list[Matched]) -> dict:
     return {"with_bound": len(pairs), "within_bound_90": float(np.mean(e <= b)), "median_bound_90_m": float(np.median(b))}
 
 
+def bound_calibration(matched: list[Matched]) -> dict:
+    """Per depth source (``lidar``, ``mono``) and truth range bin: elements with a bound, and the share within it.
+
+    Calibrated means about 0.9 in every cell (the issue's target: 0.85-0.95); a cell of a few elements
+    says little (its ``n`` is given).
+    """
+    out: dict = {}
+    for source in sorted({m.depth_source for m in matched if m.error_bound_90_m is not None}):
+        cells = {}
+        for lo, hi in RANGE_BINS_M:
+            pairs = [
+                (m.error_m, m.error_bound_90_m)
+                for m in matched
+                if m.depth_source == source and m.error_bound_90_m is not None and lo <= m.range_m < hi
+            ]
+            e, b = np.array(pairs).T if pairs else (np.zeros(0), np.zeros(0))
+            cells[range_bin_name(lo, hi)] = {"n": len(pairs), "within_bound_90": float(np.mean(e <= b)) if pairs else None}
+        out[source] = cells
+    return out
+
+
+def format_bound_calibration(calibration: dict, title: str) -> list[str]:
+    """Lines: per group, the share of errors within the 90% bound per range bin (and the count)."""
+
+    def cell(c: dict) -> str:
+        share = c["within_bound_90"]
+        return ("-" if share is None else f"{100 * share:.1f}%") + f" ({c['n']})"
+
+    lines = [title]
+    for group, cells in calibration.items():
+        lines.append(f"  {group:<14}" + ", ".join(f"{b} {cell(c)}" for b, c in cells.items()))
+    return lines
+
+
 def tail_shares(errors_m) -> dict:
     """``share_over_0.5m`` / ``share_over_2m``: the share of errors above each of ``TAIL_THRESHOLDS_M``."""
     e = np.asarray(errors_m, dtype=np.float64)
@@ -227,6 +261,8 @@ def report_of(matched: list[Matched], n_truth: int, unmatched: int, unlifted: in
             "supported": _stats([m for m in matched if (m.truth_lidar_hits or 0) > 0]),
             "unsupported": _stats([m for m in matched if m.truth_lidar_hits == 0]),
         }
+    if any(m.error_bound_90_m is not None for m in matched):
+        report["bound_calibration"] = bound_calibration(matched)
     if any(m.has_background_points is not None for m in matched):
         report["by_background_points"] = {
             "with": _stats([m for m in matched if m.has_background_points]),
@@ -263,6 +299,11 @@ def format_report(report: dict) -> str:
     for group in ("by_depth_source", "by_kind", "by_range", "by_truth_lidar_support", "by_background_points"):
         for k, s in report.get(group, {}).items():
             lines.append(_row(f"{group[3:]}={k}", s, 30))
+    if report.get("bound_calibration"):
+        lines += format_bound_calibration(
+            report["bound_calibration"],
+            "errors within the 90% bound per depth source and truth range bin (calibrated: ~90% each; n):",
+        )
     return "\n".join(lines)
 
 

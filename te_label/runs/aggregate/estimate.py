@@ -1,41 +1,53 @@
 """One position per track from its observations (world frame), with its uncertainty.
 
-An observation ``j`` is a point ``p_j`` on its viewing ray (origin ``o_j``, unit direction ``d_j``)
-with a covariance that is ``sigma_along^2`` along the ray and ``sigma_perp^2`` across it (see
-``AggregateConfig``); its information matrix is ``d d^T / sigma_along^2 + (I - d d^T) / sigma_perp^2``.
-The position is the generalised least-squares point of a set of observations,
-``X = (sum L_j)^-1 sum L_j p_j``, computed robustly (the worst offender beyond the chi-square gates
-is dropped, one at a time, and the fit repeated):
+Every observation ``j`` is a viewing ray (origin ``o_j``, unit direction ``d_j``: through the box
+centre) plus, where the lift chose one, a LiDAR depth along it (the point ``p_j``) and, where the
+lift had one, the monocular reference depth along it (the point ``m_j``). The position ``X`` is one
+robust fit over all of them, three kinds of terms, each a chi-square:
 
-- ``lidar-fused``: the LiDAR-supported observations only, each with its LiDAR depth; first the
-  largest mutually consistent group of them (a wrong surface behind or in front of the element
-  does not repeat across frames), then the fit;
-- ``triangulated`` / ``mono-fused``: every observation's ray (the across-ray terms: the point
-  closest to all rays) with its monocular depth as a weak prior along the ray (the along-ray
-  terms); an outlying ray drops the observation, an outlying depth only its prior. It is
-  ``triangulated`` when the supporting camera centers span ``min_baseline_m`` and the rays
-  ``min_parallax_deg``, else ``mono-fused`` (a degenerate baseline: the prior decides the depth).
+- the ray: the distance of ``X`` from the ray, ``|(I - d d^T)(X - o)|^2 / sigma_perp^2`` (2 dof).
+  Every observation has one, LiDAR or not, also one whose depth is wrong: the box centre is the
+  element's wherever its depth came from, so where the camera moved across the element's
+  bearing (parallax) the rays alone place it (triangulation) and tell a wrong surface from the
+  element: a wall 3 m behind lies off the other frames' rays;
+- the LiDAR depth: ``(d^T (X - p))^2 / sigma_lidar^2`` (1 dof), tested with the depth's own noise
+  (``sigma_consensus_m``) and weighted in the fit with ``sigma_along_m`` (wider where the lift found
+  another plausible surface in the box);
+- the monocular depth: ``(d^T (X - m))^2 / sigma_mono^2``, with the prior's honest spread (a
+  monocular element's own 90% bound where the lift stated one). The monocular depths of one element
+  share its error (the element's size against the prior), so together they count as one
+  observation (their information is averaged, not summed); they enter the fit only where no LiDAR
+  depth does, and otherwise vote (``MONO_WEIGHT``) between hypotheses.
 
-Without rays (calibration ``none``) every observation is isotropic with its along-ray sigma.
-The covariance is ``(sum L_j)^-1`` scaled by the reduced chi-square when that exceeds 1.
+Robust fit (RANSAC-like, with a truncated-quadratic cost, MSAC): the hypotheses are every LiDAR
+point and the least-squares point of all rays and monocular depths; each is refined by iterating
+"take the terms within their gates (``outlier_perp_chi2``, ``outlier_along_chi2``;
+``MONO_VOTE_CHI2`` for the votes), solve the generalised least squares of those" until the sets no
+longer change, and scored by ``sum min(chi2, gate)`` over all terms (an outlying term costs its
+gate: a wrong depth costs ``outlier_along_chi2``, a missed ray ``outlier_perp_chi2``). The cheapest
+wins. A LiDAR depth counts only while its ray holds; a ray that misses drops the whole observation
+(another element, a bad pose); an outlying monocular depth drops only its prior.
 
-Robustness to wrong observations (a wall or an occluder chosen in some frames): the LiDAR consensus
-counts votes, one per LiDAR observation that agrees with the seed plus ``MONO_VOTE`` per monocular
-observation whose depth along its ray agrees (``MONO_VOTE_CHI2``), precision only breaking ties,
-so that a wrong surface with many points does not outweigh two frames that agree. A track whose
-observations do not agree is flagged rather than trusted (``quality``):
+The method: ``lidar-fused`` when LiDAR depths are among the terms, else ``triangulated`` when the
+rays' camera centres span ``min_baseline_m`` and the rays ``min_parallax_deg``, else ``mono-fused``
+(a degenerate baseline: the prior decides the depth). Without rays (calibration ``none``) every
+depth term is isotropic (3 dof, gated at ``gate_chi2``). The covariance is the inverse of the
+terms' information, scaled by the reduced chi-square when that exceeds 1.
 
-- ``inconsistent``: the LiDAR observations the position rests on are no more than those it rejects
-  (a tie between surfaces), or two thirds of at least ``MIN_MONO_CHECK`` monocular depths disagree
-  with it (``outlier_along_chi2``);
-- ``mono``: no LiDAR-supported observation (triangulated or mono-fused);
+A track whose observations do not agree is flagged rather than trusted (``quality``):
+
+- ``inconsistent``: another hypothesis, away from the chosen position (``gate_chi2``), costs less
+  than ``outlier_along_chi2`` more in its rays and LiDAR depths (the monocular votes may break
+  such a tie but do not settle it), or two thirds of at least ``MIN_MONO_CHECK`` monocular depths
+  disagree with a LiDAR-fused position (``outlier_along_chi2``);
+- ``mono``: no LiDAR depth among the terms (triangulated or mono-fused);
 - ``single``: one observation; ``ok`` otherwise.
 
 ``error_bound_90_m`` is a 90% bound of the position's 3D error: ``1.645`` sigma along the worst axis
-of the covariance, scaled per method and range bin (``BOUND_CALIBRATION``, measured on the
-realistic sample), for an inconsistent track at least the distance to the rejected LiDAR
-observations, and for a track without LiDAR at least the smallest single-frame bound of its
-observations (the size prior's error is the same in every frame, it does not average out).
+of the covariance, scaled per method and range bin (``BOUND_CALIBRATION``, fitted on the realistic
+sample), for an inconsistent track at least the distance to each competing hypothesis (or, flagged
+by the monocular depths, to each rejected LiDAR point), and for a mono-fused track at least the
+smallest single-frame bound of its observations.
 """
 
 from __future__ import annotations
@@ -57,14 +69,16 @@ from te_label.runs.aggregate.records import (
     QUALITY_SINGLE,
 )
 
-MONO_VOTE = 0.5
-MONO_VOTE_CHI2 = 3.84  # 1 dof, 95%: a monocular depth votes for a LiDAR point this close along its ray
+MONO_WEIGHT = 1.0  # the monocular depths' one vote: this times their mean truncated chi-square
+MONO_VOTE_CHI2 = 3.84  # 1 dof, 95%: a monocular depth votes for a hypothesis this close along its ray
 MIN_MONO_CHECK = 3
+MAX_HYPOTHESES = 24  # LiDAR points tried as seeds (evenly spaced over the track when it has more)
+MAX_REFINE_ITERATIONS = 12
+RIDGE_PER_M2 = 1e-9  # keeps the normal equations regular where a hypothesis has too few terms (pulls to itself)
 Z90 = 1.645
 RANGE_BINS_M = (15.0, 30.0, 60.0)
 # (method, range bin of the mean observation range) -> factor on 1.645 sigma_max
-# (the realistic sample, seed 1, 200 frames, robust fusion: lidar-fused tracks covered 89-92% at 1.0; the
-# monocular tracks rest on their single-frame bounds, see estimate_track)
+# (see the module docstring; fitted on the realistic sample, seed 1, 200 frames, robust fusion)
 BOUND_CALIBRATION: dict[tuple[str, int], float] = {
     **{(m, b): 1.0 for m in (METHOD_LIDAR, METHOD_TRIANGULATED, METHOD_MONO, METHOD_SINGLE) for b in range(4)},
     (METHOD_LIDAR, 2): 1.05,
@@ -99,8 +113,9 @@ class Observation:
     sigma_mono_m: float  # of p_mono_world
     sigma_assoc_along_m: float
     sigma_consensus_m: Optional[float] = None  # LiDAR: the along-ray sigma of the depth itself (sigma_along_m may be
-    # widened where the lift found another plausible surface); the consensus compares depths with it
+    # widened where the lift found another plausible surface); the depth is tested with it
     error_bound_90_m: Optional[float] = None  # the single-frame element's own bound, where the lift stated one
+    has_reference: bool = True  # p_mono_world is a monocular depth (False: the lift had none, e.g. backend none)
 
     def info(self, along_sigma_m: float, use_ray: bool = True, use_prior: bool = True) -> np.ndarray:
         if self.dir_world is None:
@@ -120,14 +135,20 @@ class Observation:
         ddt = np.outer(self.dir_world, self.dir_world)
         return ddt * along_sigma_m**2 + (np.eye(3) - ddt) * self.sigma_perp_m**2
 
+    def mono_sigma_m(self) -> float:
+        """The honest spread of the monocular depth: the lift's own bound of a monocular element, where stated."""
+        if not self.is_lidar and self.error_bound_90_m is not None:
+            return max(self.sigma_mono_m, self.error_bound_90_m / Z90)
+        return self.sigma_mono_m
+
 
 @dataclass(frozen=True, eq=False)
 class Estimate:
     position_world_m: np.ndarray
     cov_m2: np.ndarray
     method: str
-    supporting: tuple[int, ...]  # observation indices the position rests on
-    outliers: tuple[int, ...]  # indices its robust fit rejected (the rest are unused: mono ones of a LiDAR fit)
+    supporting: tuple[int, ...]  # observation indices the position rests on (their ray, or depth without a ray)
+    outliers: tuple[int, ...]  # indices whose ray or LiDAR depth the robust fit rejected (the rest are unused)
     num_lidar_supporting: int
     uncertainty_m: float
     spread_m: Optional[float]
@@ -136,117 +157,191 @@ class Estimate:
     parallax_deg: Optional[float]
     quality: str = QUALITY_OK
     error_bound_90_m: float = 0.0
-
-
-def _solve(info: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """X and its covariance from stacked information matrices (n, 3, 3) and points (n, 3)."""
-    total = info.sum(axis=0)
-    rhs = np.einsum("nij,nj->i", info, points)
-    cov = np.linalg.pinv(total, hermitian=True)
-    return cov @ rhs, cov
-
-
-def _inflate(cov: np.ndarray, chi2: float, dof: int) -> np.ndarray:
-    return cov * max(1.0, chi2 / dof) if dof > 0 else cov
+    alternatives_m: tuple[float, ...] = ()  # inconsistent: how far the competing positions reach (see _quality)
+    bound_raw_m: float = 0.0  # 1.645 sigma_max, before BOUND_CALIBRATION (scripts/fit_bound_calibration.py)
+    bound_floor_m: float = 0.0  # what the bound is at least, whatever the calibration
+    mean_range_m: float = 0.0  # of the observations: BOUND_CALIBRATION's range bin
 
 
 def _sigma_max(cov: np.ndarray) -> float:
     return float(np.sqrt(max(np.linalg.eigvalsh(cov).max(), 0.0)))
 
 
-def _fit_lidar(obs: Sequence[Observation], cfg: AggregateConfig) -> Optional[tuple[np.ndarray, np.ndarray, list[int], list[int]]]:
-    lid = [o for o in obs if o.is_lidar]
-    if not lid:
-        return None
-    pts = np.array([o.p_world for o in lid])
-    covs = np.array([o.cov(o.sigma_consensus_m or o.sigma_along_m) for o in lid])
-    floor = np.eye(3) * cfg.assoc_floor_m**2 * 0.25
-    # consensus: the observation with the most votes of mutually consistent observations (one per LiDAR
-    # observation, MONO_VOTE per agreeing monocular depth), their precision breaking ties only
-    w = np.array([1.0 / o.sigma_along_m**2 for o in lid])
-    diff = pts[:, None, :] - pts[None, :, :]
-    s = covs[:, None] + covs[None, :] + floor
-    m2 = np.einsum("abi,abij,abj->ab", diff, np.linalg.inv(s), diff)
-    agree = m2 < cfg.lidar_consensus_chi2
-    mono = [o for o in obs if not o.is_lidar]
-    votes = agree.sum(axis=1).astype(np.float64)
-    if mono:
-        votes += MONO_VOTE * _mono_agreement(pts, [o.sigma_along_m for o in lid], mono, MONO_VOTE_CHI2).sum(axis=1)
-    support = votes + 1e-9 * (agree @ w) / max(float(w.sum()), 1e-300)
-    seed = int(np.argmax(support))
-    keep = list(np.nonzero(agree[seed])[0])
-    for _ in range(cfg.max_robust_iterations):
-        info = np.array([lid[k].info(lid[k].sigma_along_m) for k in keep])
-        x, cov = _solve(info, pts[keep])
-        r = pts[keep] - x
-        m2_own = np.einsum("ni,nij,nj->n", r, info, r)
-        worst = int(np.argmax(m2_own))
-        if len(keep) > 1 and m2_own[worst] > cfg.gate_chi2:
-            keep.pop(worst)
-            continue
-        chi2 = float(m2_own.sum())
-        cov = _inflate(cov, chi2, 3 * len(keep) - 3)
-        return x, cov, [lid[k].index for k in keep], [o.index for k, o in enumerate(lid) if k not in keep]
-    raise RuntimeError("internal error: the LiDAR fit did not converge")
+@dataclass(frozen=True, eq=False)
+class _Terms:
+    """A track's observations stacked (n rows): rays, LiDAR depths, monocular depths."""
+
+    o: np.ndarray  # (n, 3) camera centres (zero without a ray)
+    d: np.ndarray  # (n, 3) unit rays (zero without a ray)
+    has_dir: np.ndarray  # (n,)
+    D: np.ndarray  # (n, 3, 3) d d^T (the depth terms' direction), I without a ray (isotropic)
+    P: np.ndarray  # (n, 3, 3) I - d d^T (the ray term), zero without a ray
+    s_perp: np.ndarray
+    lidar: np.ndarray  # (n,) has a LiDAR depth
+    p_l: np.ndarray
+    s_l: np.ndarray  # the depth's own noise: its gate, cost and weight in the fit
+    s_l_bound: np.ndarray  # its sigma in the bound's covariance (wider where the lift saw another plausible surface)
+    has_ref: np.ndarray
+    p_m: np.ndarray
+    s_m: np.ndarray
+    gate_l: np.ndarray  # per depth term: 1 dof along a ray, 3 dof without one
+    gate_m: np.ndarray
 
 
-def _mono_agreement(points: np.ndarray, sigmas_m: Sequence[float], mono: Sequence[Observation], chi2: float) -> np.ndarray:
-    """(len(points), len(mono)): whether each monocular depth agrees, along its ray, with each point."""
-    pm = np.array([o.p_mono_world for o in mono])
-    # the lift's own bound of a monocular element, where it stated one, is the honest spread of its depth
-    sm = np.array([max(o.sigma_mono_m, (o.error_bound_90_m or 0.0) / Z90) for o in mono])
-    d = np.array([o.dir_world if o.dir_world is not None else np.zeros(3) for o in mono])
-    has_dir = np.array([o.dir_world is not None for o in mono])
-    r = points[:, None, :] - pm[None, :, :]
-    along = np.where(has_dir[None, :], np.einsum("aji,ji->aj", r, d), np.linalg.norm(r, axis=2))
-    var = sm[None, :] ** 2 + np.asarray(sigmas_m, dtype=np.float64)[:, None] ** 2
-    return along**2 / var < chi2
-
-
-def _fit_rays(obs: Sequence[Observation], cfg: AggregateConfig) -> tuple[np.ndarray, np.ndarray, list[int], list[int]]:
-    n = len(obs)
+def _terms(obs: Sequence[Observation], cfg: AggregateConfig) -> _Terms:
     has_dir = np.array([o.dir_world is not None for o in obs])
     d = np.array([o.dir_world if o.dir_world is not None else np.zeros(3) for o in obs])
-    pts = np.array([o.p_mono_world for o in obs])
-    s_perp = np.array([o.sigma_perp_m for o in obs])
-    s_mono = np.array([o.sigma_mono_m for o in obs])
+    o_w = np.array([o.origin_world if o.origin_world is not None else np.zeros(3) for o in obs])
     ddt = np.einsum("ni,nj->nij", d, d)
-    ddt[~has_dir] = np.eye(3)  # no ray: the prior is isotropic
-    perp_proj = np.eye(3)[None] - ddt
-    use_ray = has_dir.copy()
-    use_prior = np.ones(n, dtype=bool)
-    for _ in range(cfg.max_robust_iterations + 2 * n):
-        info = (ddt * (use_prior / s_mono**2)[:, None, None]) + perp_proj * (use_ray / s_perp**2)[:, None, None]
-        x, cov = _solve(info, pts)
-        r = pts - x
-        along = np.einsum("ni,ni->n", r, d)
-        rr = np.einsum("ni,ni->n", r, r)
-        along2 = np.where(has_dir, along**2, rr) / s_mono**2
-        perp2 = np.where(has_dir, np.maximum(rr - along**2, 0.0), 0.0) / s_perp**2
-        # worst offender, normalised by its gate; never the last two rays / the last prior
-        cand_perp = np.where(use_ray & (perp2 > cfg.outlier_perp_chi2), perp2 / cfg.outlier_perp_chi2, 0.0)
-        cand_along = np.where(use_prior & (along2 > cfg.outlier_along_chi2), along2 / cfg.outlier_along_chi2, 0.0)
-        if use_ray.sum() <= 2:
-            cand_perp[:] = 0.0
-        if use_prior.sum() <= 1:
-            cand_along[:] = 0.0
-        if cand_perp.max(initial=0.0) == 0.0 and cand_along.max(initial=0.0) == 0.0:
-            chi2 = float(perp2[use_ray].sum() + along2[use_prior].sum())
-            dof = int(2 * use_ray.sum() + use_prior[has_dir].sum() + 3 * use_prior[~has_dir].sum()) - 3
-            keep = use_ray | (~has_dir & use_prior)
-            return (
-                x,
-                _inflate(cov, chi2, dof),
-                [o.index for k, o in enumerate(obs) if keep[k]],
-                [o.index for k, o in enumerate(obs) if not keep[k]],
-            )
-        if cand_perp.max() >= cand_along.max():
-            k = int(np.argmax(cand_perp))
-            use_ray[k] = False
-            use_prior[k] = False  # a ray that misses is another element or a bad pose: drop it whole
+    D = np.where(has_dir[:, None, None], ddt, np.eye(3)[None])
+    P = np.where(has_dir[:, None, None], np.eye(3)[None] - ddt, 0.0)
+    lidar = np.array([o.is_lidar for o in obs])
+    return _Terms(
+        o=o_w,
+        d=d,
+        has_dir=has_dir,
+        D=D,
+        P=P,
+        s_perp=np.array([o.sigma_perp_m for o in obs]),
+        lidar=lidar,
+        p_l=np.array([o.p_world for o in obs]),
+        s_l=np.array([(o.sigma_consensus_m or o.sigma_along_m) for o in obs]),
+        s_l_bound=np.array([o.sigma_along_m for o in obs]),
+        has_ref=np.array([o.has_reference for o in obs]),
+        p_m=np.array([o.p_mono_world for o in obs]),
+        s_m=np.array([o.mono_sigma_m() for o in obs]),
+        gate_l=np.where(has_dir, cfg.outlier_along_chi2, cfg.gate_chi2),
+        gate_m=np.where(has_dir, MONO_VOTE_CHI2, cfg.gate_chi2),
+    )
+
+
+def _chi2(t: _Terms, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ray, LiDAR depth, monocular depth) chi-squares of hypotheses ``x`` (h, 3): each (h, n)."""
+    r = x[:, None, :] - t.o[None]
+    along = np.einsum("hni,ni->hn", r, t.d)
+    ray = np.where(t.has_dir, np.maximum(np.einsum("hni,hni->hn", r, r) - along**2, 0.0), 0.0) / t.s_perp**2
+
+    def depth(p: np.ndarray, s: np.ndarray) -> np.ndarray:
+        q = x[:, None, :] - p[None]
+        a = np.einsum("hni,ni->hn", q, t.d)
+        return np.where(t.has_dir, a**2, np.einsum("hni,hni->hn", q, q)) / s**2
+
+    return ray, depth(t.p_l, t.s_l), depth(t.p_m, t.s_m)
+
+
+@dataclass(frozen=True, eq=False)
+class _Fit:
+    x: np.ndarray  # (h, 3)
+    info: np.ndarray  # (h, 3, 3)
+    ray_in: np.ndarray  # (h, n) the ray is a term
+    lid_in: np.ndarray  # the LiDAR depth is a term
+    prior_in: np.ndarray  # the monocular depth is a term of the fit (only where no LiDAR depth is)
+    cost: np.ndarray  # (h,) truncated chi-square of all terms
+    cost_geometric: np.ndarray  # (h,) the same over rays and LiDAR depths only
+    chi2_fit: np.ndarray  # (h,) chi-square of the fit's terms, as weighted in the fit
+
+
+def _masks(t: _Terms, x: np.ndarray, cfg: AggregateConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ray, lid, mono = _chi2(t, x)
+    holds = ~t.has_dir | (ray < cfg.outlier_perp_chi2)  # the ray holds (or there is none)
+    ray_in = t.has_dir & holds
+    lid_in = t.lidar & holds & (lid < t.gate_l)
+    prior_gate = np.where(t.has_dir, cfg.outlier_along_chi2, cfg.gate_chi2)
+    prior_in = t.has_ref & holds & (mono < prior_gate) & ~lid_in.any(axis=1, keepdims=True)
+    return ray_in, lid_in, prior_in
+
+
+def _weights(
+    t: _Terms, ray_in: np.ndarray, lid_in: np.ndarray, prior_in: np.ndarray, s_l: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    w_r = ray_in / t.s_perp**2
+    w_l = lid_in / s_l**2
+    n_prior = prior_in.sum(axis=1, keepdims=True)
+    w_m = prior_in / t.s_m**2 / np.maximum(n_prior, 1)  # one element's monocular depths weigh as one
+    return w_r, w_l, w_m
+
+
+def _information(w_r: np.ndarray, w_depth: np.ndarray, t: _Terms) -> np.ndarray:
+    return np.einsum("hn,nij->hij", w_r, t.P) + np.einsum("hn,nij->hij", w_depth, t.D)
+
+
+def _solve(
+    t: _Terms, x0: np.ndarray, ray_in: np.ndarray, lid_in: np.ndarray, prior_in: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The generalised least-squares points (h, 3) of each hypothesis' terms, and their information."""
+    w_r, w_l, w_m = _weights(t, ray_in, lid_in, prior_in, t.s_l)
+    info = _information(w_r, w_l + w_m, t)
+    rhs = (
+        np.einsum("hn,nij,nj->hi", w_r, t.P, t.o)
+        + np.einsum("hn,nij,nj->hi", w_l, t.D, t.p_l)
+        + np.einsum("hn,nij,nj->hi", w_m, t.D, t.p_m)
+    )
+    x = np.linalg.solve(info + RIDGE_PER_M2 * np.eye(3)[None], (rhs + RIDGE_PER_M2 * x0)[..., None])[..., 0]
+    return x, info
+
+
+def _robust_fit(t: _Terms, seeds: np.ndarray, cfg: AggregateConfig) -> _Fit:
+    x = seeds.copy()
+    masks = _masks(t, x, cfg)
+    for _ in range(MAX_REFINE_ITERATIONS):
+        x, info = _solve(t, x, *masks)
+        new = _masks(t, x, cfg)
+        if all(np.array_equal(a, b) for a, b in zip(masks, new)):
+            break
+        masks = new
+    ray_in, lid_in, prior_in = masks
+    x, info = _solve(t, x, *masks)
+    ray, lid, mono = _chi2(t, x)
+    geometric = np.where(t.has_dir, np.minimum(ray, cfg.outlier_perp_chi2), 0.0).sum(axis=1) + np.where(
+        t.lidar, np.where(lid_in, np.minimum(lid, t.gate_l), t.gate_l), 0.0
+    ).sum(axis=1)
+    holds = ~t.has_dir | ray_in
+    # the monocular depths share one error (the element's size against the prior): together they are one vote,
+    # their mean truncated chi-square, which breaks a tie of rays and LiDAR depths but never outweighs one of them
+    vote_terms = np.where(holds, np.minimum(mono, t.gate_m), t.gate_m)
+    votes = MONO_WEIGHT * np.where(t.has_ref, vote_terms, 0.0).sum(axis=1) / max(int(t.has_ref.sum()), 1)
+    # the fit's own chi-square (the monocular depths as one)
+    mono_fit = np.where(prior_in, mono, 0.0).sum(axis=1) / np.maximum(prior_in.sum(axis=1), 1)
+    chi2_fit = np.where(ray_in, ray, 0.0).sum(axis=1) + np.where(lid_in, lid, 0.0).sum(axis=1) + mono_fit
+    return _Fit(x, info, ray_in, lid_in, prior_in, geometric + votes, geometric, chi2_fit)
+
+
+def _seeds(obs: Sequence[Observation], t: _Terms, cfg: AggregateConfig) -> np.ndarray:
+    """Every LiDAR point (at most ``MAX_HYPOTHESES``, evenly spaced) and the robust point of the rays and monocular depths."""
+    lid = np.flatnonzero(t.lidar)
+    if lid.size > MAX_HYPOTHESES:
+        lid = lid[np.linspace(0, lid.size - 1, MAX_HYPOTHESES).round().astype(int)]
+    return np.vstack([t.p_l[lid], _ray_seed(t, cfg)[None]])
+
+
+def _ray_seed(t: _Terms, cfg: AggregateConfig) -> np.ndarray:
+    """The rays and monocular depths without LiDAR, the worst offender beyond its gate dropped one at a time.
+
+    Backward elimination, not one least-squares pass: one ray of a neighbouring element pulls the
+    least-squares point of tight rays off all of them. Never the last two rays or the last prior.
+    """
+    ray_in = t.has_dir.copy()
+    prior_in = t.has_ref.copy()
+    none = np.zeros_like(ray_in)
+    x = t.p_m.mean(axis=0)
+    prior_gate = np.where(t.has_dir, cfg.outlier_along_chi2, cfg.gate_chi2)
+    for _ in range(2 * len(ray_in) + 1):
+        x = _solve(t, x[None], ray_in[None], none[None], prior_in[None])[0][0]
+        ray, _, mono = _chi2(t, x[None])
+        cand_ray = np.where(ray_in & (ray[0] > cfg.outlier_perp_chi2), ray[0] / cfg.outlier_perp_chi2, 0.0)
+        cand_prior = np.where(prior_in & (mono[0] > prior_gate), mono[0] / prior_gate, 0.0)
+        if ray_in.sum() <= 2:
+            cand_ray[:] = 0.0
+        if prior_in.sum() <= 1:
+            cand_prior[:] = 0.0
+        if cand_ray.max(initial=0.0) == 0.0 and cand_prior.max(initial=0.0) == 0.0:
+            break
+        if cand_ray.max() >= cand_prior.max():
+            k = int(np.argmax(cand_ray))
+            ray_in[k] = prior_in[k] = False  # a ray that misses is another element or a bad pose: drop it whole
         else:
-            use_prior[int(np.argmax(cand_along))] = False
-    raise RuntimeError("internal error: the ray fit did not converge")
+            prior_in[int(np.argmax(cand_prior))] = False
+    return x
 
 
 def _geometry(obs: Sequence[Observation], x: np.ndarray) -> tuple[Optional[float], Optional[float], Optional[float]]:
@@ -267,38 +362,38 @@ def _geometry(obs: Sequence[Observation], x: np.ndarray) -> tuple[Optional[float
     return residual, baseline, parallax
 
 
+def _single(o: Observation) -> Estimate:
+    cov = o.cov(o.sigma_along_m)
+    bound = Z90 * _sigma_max(cov) * BOUND_CALIBRATION[(METHOD_SINGLE, _range_bin(o.range_m))]
+    return Estimate(
+        o.p_world.copy(), cov, METHOD_SINGLE, (o.index,), (), int(o.is_lidar), _sigma_max(cov),
+        None, None, None, None, QUALITY_SINGLE, bound,
+    )  # fmt: skip
+
+
 def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate:
     """The track's position, method and uncertainty (see the module docstring)."""
     if not obs:
         raise ValueError("a track needs at least one observation")
     if len(obs) == 1:
-        o = obs[0]
-        cov = o.cov(o.sigma_along_m)
-        bound = Z90 * _sigma_max(cov) * BOUND_CALIBRATION[(METHOD_SINGLE, _range_bin(o.range_m))]
-        return Estimate(
-            o.p_world.copy(),
-            cov,
-            METHOD_SINGLE,
-            (o.index,),
-            (),
-            int(o.is_lidar),
-            _sigma_max(cov),
-            None,
-            None,
-            None,
-            None,
-            QUALITY_SINGLE,
-            bound,
-        )
-    by_index = {o.index: o for o in obs}
-    lidar = _fit_lidar(obs, cfg)
-    if lidar is not None:
-        x, cov, supporting, outliers = lidar
-        method = METHOD_LIDAR
-    else:
-        x, cov, supporting, outliers = _fit_rays(obs, cfg)
-        method = METHOD_MONO
-    sup = [by_index[i] for i in supporting]
+        return _single(obs[0])
+    t = _terms(obs, cfg)
+    fit = _robust_fit(t, _seeds(obs, t, cfg), cfg)
+    best = int(np.argmin(fit.cost))
+    x = fit.x[best]
+    ray_in, lid_in, prior_in = fit.ray_in[best], fit.lid_in[best], fit.prior_in[best]
+    n_terms = int(2 * ray_in.sum() + np.where(t.has_dir, 1, 3)[lid_in].sum() + (1 if prior_in.any() else 0))
+    # the position trusts each LiDAR depth's own noise; the covariance keeps the lift's doubt about an ambiguous
+    # depth (another plausible surface in its box) unless the other frames' rays or depths pin the point anyway
+    w_r, w_l, w_m = _weights(t, ray_in[None], lid_in[None], prior_in[None], t.s_l_bound)
+    cov = np.linalg.pinv(_information(w_r, w_l + w_m, t)[0], hermitian=True)
+    cov = cov * max(1.0, float(fit.chi2_fit[best]) / (n_terms - 3)) if n_terms > 3 else cov
+    used = ray_in | lid_in | (~t.has_dir & prior_in)
+    rejected = (t.has_dir & ~ray_in) | (t.lidar & ~lid_in) | (~t.has_dir & ~t.lidar & prior_in.any() & ~prior_in)
+    supporting = [o.index for k, o in enumerate(obs) if used[k] and not rejected[k]]
+    outliers = [o.index for k, o in enumerate(obs) if rejected[k]]
+    method = METHOD_LIDAR if lid_in.any() else METHOD_MONO
+    sup = [o for k, o in enumerate(obs) if used[k] and not rejected[k]]
     residual, baseline, parallax = _geometry(sup, x)
     if (
         method == METHOD_MONO
@@ -309,24 +404,23 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
     ):
         method = METHOD_TRIANGULATED
     spread = float(np.sqrt(np.mean([np.sum((o.p_world - x) ** 2) for o in sup]))) if len(sup) > 1 else None
-    quality, alternatives = _quality(obs, by_index, x, method, supporting, outliers, cfg)
+    quality, alternatives = _quality(obs, t, fit, best, cov, method, lid_in, cfg)
     mean_range = float(np.mean([o.range_m for o in obs]))
-    bound = Z90 * _sigma_max(cov) * BOUND_CALIBRATION[(method, _range_bin(mean_range))]
-    for a in alternatives:
-        bound = max(bound, a)
-    if method != METHOD_LIDAR:
-        # a monocular depth's error is mostly the element's size against the prior, the same in every frame:
-        # it does not average out over the track, so the track is no better than its best single frame
+    raw = Z90 * _sigma_max(cov)
+    floor = max(alternatives, default=0.0)
+    if method == METHOD_MONO:
+        # no parallax: the depth is the prior's, whose error (the element's size against the prior) is the same in
+        # every frame and does not average out: the track is no better than its best single frame
         own = [o.error_bound_90_m for o in sup if o.error_bound_90_m is not None]
-        if own:
-            bound = max(bound, min(own))
+        floor = max(floor, min(own, default=0.0))
+    bound = max(raw * BOUND_CALIBRATION[(method, _range_bin(mean_range))], floor)
     return Estimate(
         x,
         cov,
         method,
         tuple(supporting),
         tuple(outliers),
-        sum(1 for o in sup if o.is_lidar),
+        int(lid_in.sum()),
         _sigma_max(cov),
         spread,
         residual,
@@ -334,32 +428,48 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
         parallax,
         quality,
         float(bound),
+        tuple(alternatives),
+        raw,
+        floor,
+        mean_range,
     )
 
 
 def _quality(
     obs: Sequence[Observation],
-    by_index: dict,
-    x: np.ndarray,
+    t: _Terms,
+    fit: _Fit,
+    best: int,
+    cov: np.ndarray,
     method: str,
-    supporting: Sequence[int],
-    outliers: Sequence[int],
+    lid_in: np.ndarray,
     cfg: AggregateConfig,
 ) -> tuple[str, list[float]]:
-    """The track's quality flag (module docstring) and, when inconsistent, the distances to the rejected LiDAR points."""
+    """The track's quality flag (module docstring) and, when inconsistent, how far the competing positions reach."""
     if method != METHOD_LIDAR:
         return QUALITY_MONO, []
-    n_sup = sum(1 for i in supporting if by_index[i].is_lidar)
-    rejected = [by_index[i] for i in outliers if by_index[i].is_lidar]
-    mono = [o for o in obs if not o.is_lidar]
-    inconsistent = bool(rejected) and len(rejected) >= n_sup
+    x = fit.x[best]
+    # competing hypotheses: away from the chosen position, and nearly as cheap in rays and LiDAR depths
+    floor = np.eye(3) * cfg.assoc_floor_m**2 * 0.25
+    rivals: list[float] = []
+    for h in range(len(fit.x)):
+        if h == best or fit.cost_geometric[h] - fit.cost_geometric[best] >= cfg.outlier_along_chi2:
+            continue
+        r = fit.x[h] - x
+        s = np.linalg.pinv(fit.info[best], hermitian=True) + np.linalg.pinv(fit.info[h], hermitian=True) + floor
+        if float(r @ np.linalg.solve(s, r)) > cfg.gate_chi2:
+            # the rival may be the truth: the bound reaches past it by the rival's own 90% spread
+            rivals.append(float(np.linalg.norm(r)) + Z90 * _sigma_max(np.linalg.pinv(fit.info[h], hermitian=True)))
+    if rivals:
+        return QUALITY_INCONSISTENT, sorted(set(round(v, 6) for v in rivals))
+    mono = [k for k, o in enumerate(obs) if not o.is_lidar and t.has_ref[k]]
     if len(mono) >= MIN_MONO_CHECK:
-        sigma = float(np.mean([by_index[i].sigma_along_m for i in supporting]))
-        agree = _mono_agreement(x[None, :], [sigma], mono, cfg.outlier_along_chi2)[0]
-        inconsistent |= bool(agree.mean() < 1.0 / 3.0)
-    if not inconsistent:
-        return QUALITY_OK, []
-    return QUALITY_INCONSISTENT, [float(np.linalg.norm(o.p_world - x)) for o in rejected]
+        _, _, chi2_m = _chi2(t, x[None])
+        agree = chi2_m[0, mono] < cfg.outlier_along_chi2
+        if agree.mean() < 1.0 / 3.0:
+            rejected = [k for k in range(len(obs)) if t.lidar[k] and not lid_in[k]]
+            return QUALITY_INCONSISTENT, [float(np.linalg.norm(t.p_l[k] - x)) for k in rejected]
+    return QUALITY_OK, []
 
 
 __all__ = ["Observation", "Estimate", "estimate_track"]

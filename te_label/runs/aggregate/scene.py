@@ -149,7 +149,8 @@ def _observation(
     p_cam = np.asarray(te["center_cam_m"], dtype=np.float64)
     range_m = float(np.linalg.norm(p_cam))
     ref, depth = te.get("reference_depth_m"), float(te["depth_m"])
-    p_mono_cam = p_cam * (float(ref) / depth) if ref is not None and depth > 0 and np.isfinite(ref) and ref > 0 else p_cam
+    has_reference = ref is not None and depth > 0 and bool(np.isfinite(ref)) and ref > 0
+    p_mono_cam = p_cam * (float(ref) / depth) if has_reference else p_cam
     if view is not None:
         p_world = view.world_SE3_cam.transform_points(p_cam)
         p_mono = view.world_SE3_cam.transform_points(p_mono_cam)
@@ -186,6 +187,7 @@ def _observation(
         sigma_assoc_along_m=max(along, cfg.assoc_depth_sigma_rel * range_m),
         sigma_consensus_m=plain,
         error_bound_90_m=float(te["error_bound_90_m"]) if te.get("error_bound_90_m") is not None else None,
+        has_reference=has_reference and view is not None,
     )
 
 
