@@ -45,6 +45,7 @@ from te_label.stages.lift import uncertainty  # noqa: E402
 
 QUANTILE = 0.9
 MIN_GROUP = 20
+PLATEAU = 0.0
 
 
 def _truth(run: Path, truth_path: Path) -> dict:
@@ -73,6 +74,11 @@ def single_frame(run: Path, truth_path: Path) -> dict:
             out[f"{key[0]}/{key[1]}"] = {"n": int(r.size), "factor_now": uncertainty.CALIBRATION[key], "fitted": round(f, 3)}
         else:
             out[f"{key[0]}/{key[1]}"] = {"n": int(r.size), "factor_now": uncertainty.CALIBRATION[key], "fitted": None}
+    for source in sorted({k[0] for k in uncertainty.CALIBRATION}):
+        r = np.concatenate([np.asarray(v) for k, v in ratios.items() if k[0] == source] or [np.zeros(0)])
+        if r.size >= MIN_GROUP:
+            f = float(np.quantile(r, QUANTILE))
+            out[f"{source}/all"] = {"n": int(r.size), "factor_now": float("nan"), "fitted": round(f, 3)}
     return out
 
 
@@ -131,15 +137,35 @@ def aggregated(run: Path, truth_path: Path) -> dict:
             "fitted": None if f is None else round(f, 3),
             "coverage_fitted": None if f is None else float(np.mean(err <= np.maximum(f * raw, floor))),
         }
+    for method in sorted({k[0] for k in groups}):
+        g = np.concatenate([np.asarray(v) for k, v in groups.items() if k[0] == method])
+        if len(g) >= MIN_GROUP:
+            err, raw, floor = g.T
+            f = _smallest_factor(err, raw, floor)
+            out[f"{method}/all"] = {
+                "n": len(g),
+                "factor_now": float("nan"),
+                "fitted": round(f, 3),
+                "coverage_fitted": float(np.mean(err <= np.maximum(f * raw, floor))),
+            }
     return out
 
 
 def _smallest_factor(err: np.ndarray, raw: np.ndarray, floor: np.ndarray) -> float:
-    """The smallest f with mean(err <= max(f raw, floor)) >= QUANTILE (1.0 if the floors alone suffice)."""
+    """The factor at the 90th percentile of ``error / raw``, moved down to the start of its coverage plateau.
+
+    The observations of one track share one error and one bound, so coverage rises in steps: where it is
+    flat around the quantile (within ``PLATEAU`` of its value there), the smallest factor of the flat part.
+    1.0 when the floors alone hold 90%.
+    """
     if np.mean(err <= floor) >= QUANTILE:
         return 1.0
     need = np.where(err <= floor, 0.0, err / np.maximum(raw, 1e-12))
-    return float(np.quantile(need, QUANTILE))
+    f = float(np.quantile(need, QUANTILE))
+    target = float(np.mean(need <= f)) - PLATEAU
+    candidates = np.unique(need[(need <= f) & (need > 0)])
+    ok = [c for c in candidates if np.mean(need <= c) >= target]
+    return float(ok[0]) if ok else f
 
 
 def main(argv=None) -> int:

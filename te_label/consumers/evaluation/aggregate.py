@@ -128,7 +128,8 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
                 if te.get("error_bound_90_m") is not None:
                     calibration.append(
                         Matched(row["frame_token"], str(te["te_id"]), te["kind"], te["method"], e_agg, 0.0, r,
-                                error_bound_90_m=te["error_bound_90_m"])
+                                error_bound_90_m=te["error_bound_90_m"],
+                                label_range_m=float(np.linalg.norm(te["agg_center_ego_m"])))
                     )  # fmt: skip
                 methods[te["method"]][0].append(e_single)
                 methods[te["method"]][1].append(e_agg)
@@ -219,7 +220,7 @@ def format_report(report: dict) -> str:
         lines.append("aggregated errors within the 90% bound: " + ", ".join(f"{k} {pct(v)}" for k, v in cal.items()))
     if report.get("bound_calibration"):
         lines += format_bound_calibration(
-            report["bound_calibration"], "  per track method and truth range bin (observations; calibrated: ~90% each; n):"
+            report["bound_calibration"], "  per track method and range bin of the label (observations; calibrated: ~90% each; n):"
         )
         lines.append(
             "  per track: "

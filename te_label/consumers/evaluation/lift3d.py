@@ -55,6 +55,7 @@ class Matched:
     has_background_points: Optional[bool] = None
     truth_lidar_hits: Optional[int] = None  # the element's own returns in the sweep (truth), when known
     error_bound_90_m: Optional[float] = None  # the element's stated 90% bound, when the shard has one
+    label_range_m: Optional[float] = None  # the labelled center's distance from the ego origin (what a user sees)
 
 
 def range_bin_name(lo: float, hi: float) -> str:
@@ -138,6 +139,7 @@ def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple
                     t.get("has_background_points"),
                     _truth_support(t),
                     te.get("error_bound_90_m"),
+                    float(np.linalg.norm(p)),
                 )
             )
     n_truth = sum(1 for t in truth if t["frame_token"] in labelled_frames)
@@ -202,10 +204,12 @@ def _calibration(items: list[Matched]) -> dict:
 
 
 def bound_calibration(matched: list[Matched]) -> dict:
-    """Per depth source (``lidar``, ``mono``) and truth range bin: elements with a bound, and the share within it.
+    """Per depth source (``lidar``, ``mono``) and range bin: elements with a bound, and the share within it.
 
-    Calibrated means about 0.9 in every cell (the issue's target: 0.85-0.95); a cell of a few elements
-    says little (its ``n`` is given).
+    The bin is the label's own range (``label_range_m``, the truth's where a caller has no other): a
+    user filtering labels at 70 m by their bound has only the label, and binning by the truth's range
+    would select, among monocular elements, those whose depth came out short. Calibrated means about
+    0.9 in every cell (issue 12's target: 0.85-0.95); a cell of a few elements says little (its ``n``).
     """
     out: dict = {}
     for source in sorted({m.depth_source for m in matched if m.error_bound_90_m is not None}):
@@ -214,7 +218,9 @@ def bound_calibration(matched: list[Matched]) -> dict:
             pairs = [
                 (m.error_m, m.error_bound_90_m)
                 for m in matched
-                if m.depth_source == source and m.error_bound_90_m is not None and lo <= m.range_m < hi
+                if m.depth_source == source
+                and m.error_bound_90_m is not None
+                and lo <= (m.range_m if m.label_range_m is None else m.label_range_m) < hi
             ]
             e, b = np.array(pairs).T if pairs else (np.zeros(0), np.zeros(0))
             cells[range_bin_name(lo, hi)] = {"n": len(pairs), "within_bound_90": float(np.mean(e <= b)) if pairs else None}
@@ -302,7 +308,7 @@ def format_report(report: dict) -> str:
     if report.get("bound_calibration"):
         lines += format_bound_calibration(
             report["bound_calibration"],
-            "errors within the 90% bound per depth source and truth range bin (calibrated: ~90% each; n):",
+            "errors within the 90% bound per depth source and range bin of the label (calibrated: ~90% each; n):",
         )
     return "\n".join(lines)
 

@@ -77,12 +77,13 @@ MAX_REFINE_ITERATIONS = 12
 RIDGE_PER_M2 = 1e-9  # keeps the normal equations regular where a hypothesis has too few terms (pulls to itself)
 Z90 = 1.645
 RANGE_BINS_M = (15.0, 30.0, 60.0)
-# (method, range bin of the mean observation range) -> factor on 1.645 sigma_max
-# (see the module docstring; fitted on the realistic sample, seed 1, 200 frames, robust fusion)
+# (method, range bin of the mean observation range) -> factor on 1.645 sigma_max. Fitted with
+# scripts/fit_bound_calibration.py on the realistic sample, seed 1, 200 frames (robust fusion): lidar-fused
+# tracks one factor for all bins (per bin, whole tracks move the 90% point in steps: 0.95-1.57 on that seed);
+# triangulated and mono-fused tracks are too few there (under 20 observations per bin) and keep 1.0
 BOUND_CALIBRATION: dict[tuple[str, int], float] = {
-    **{(m, b): 1.0 for m in (METHOD_LIDAR, METHOD_TRIANGULATED, METHOD_MONO, METHOD_SINGLE) for b in range(4)},
-    (METHOD_LIDAR, 2): 1.05,
-    (METHOD_LIDAR, 3): 1.08,
+    **{(m, b): 1.0 for m in (METHOD_TRIANGULATED, METHOD_MONO, METHOD_SINGLE) for b in range(4)},
+    **{(METHOD_LIDAR, b): 0.96 for b in range(4)},
 }
 
 
@@ -394,11 +395,12 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
     outliers = [o.index for k, o in enumerate(obs) if rejected[k]]
     method = METHOD_LIDAR if lid_in.any() else METHOD_MONO
     sup = [o for k, o in enumerate(obs) if used[k] and not rejected[k]]
-    residual, baseline, parallax = _geometry(sup, x)
+    # the rays that hold, also of observations whose depth was rejected: the geometry that placed the point
+    residual, baseline, parallax = _geometry([o for k, o in enumerate(obs) if ray_in[k]], x)
     if (
         method == METHOD_MONO
         and baseline is not None
-        and len(sup) >= 2
+        and int(ray_in.sum()) >= 2
         and baseline >= cfg.min_baseline_m
         and parallax >= cfg.min_parallax_deg
     ):

@@ -39,10 +39,10 @@ CALIBRATION: dict[tuple[str, int], float] = {
     ("lidar", 1): 0.46,
     ("lidar", 2): 1.0,
     ("lidar", 3): 2.31,
-    ("mono", 0): 0.78,
-    ("mono", 1): 0.78,
-    ("mono", 2): 0.78,
-    ("mono", 3): 0.78,
+    ("mono", 0): 0.79,  # too few elements under 15 m (9): the factor of all monocular elements
+    ("mono", 1): 0.97,
+    ("mono", 2): 0.85,
+    ("mono", 3): 0.48,
 }
 
 

@@ -1,0 +1,107 @@
+"""Every observation's ray in the robust fit: triangulation where parallax allows, known answers (issue 12, item 4)."""
+
+import numpy as np
+from test_aggregate_estimate import CFG, TARGET, _obs
+
+from te_label.runs.aggregate.estimate import Z90, estimate_track
+from te_label.runs.aggregate.records import (
+    METHOD_LIDAR,
+    METHOD_TRIANGULATED,
+    QUALITY_INCONSISTENT,
+    QUALITY_MONO,
+    QUALITY_OK,
+)
+
+
+def _range(origin):
+    return float(np.linalg.norm(TARGET - np.asarray(origin, dtype=float)))
+
+
+def _lidar(index, origin, depth_m, sigma_m=0.1):
+    o = _obs(index, origin, depth_m, lidar=True)
+    o.sigma_along_m = o.sigma_consensus_m = sigma_m
+    return o
+
+
+def _drive_by(n, x0=20.0, step_m=6.0):
+    """Camera centres along the road (x), the element 3 m to the side and 3.5 m up: the bearing changes."""
+    return [np.array([x0 + step_m * k, 0.0, 1.5]) for k in range(n)]
+
+
+def _straight_at_target(n):
+    start = np.array([30.0, 0.0, 1.5])
+    u = (TARGET - start) / np.linalg.norm(TARGET - start)
+    return [start + 5.0 * k * u for k in range(n)]
+
+
+def test_biased_lidar_depths_lose_to_rays_that_meet_at_the_truth():
+    # every frame's LiDAR depth is the wall 4 m behind the element (consistent, precise), but the box centres' rays,
+    # seen while driving by (parallax 3.6 degrees), all pass through the element
+    obs = [_lidar(k, o, _range(o) + 4.0) for k, o in enumerate(_drive_by(8))]
+    e = estimate_track(obs, CFG)
+    single = min(np.linalg.norm(o.p_world - TARGET) for o in obs)
+    assert single > 3.9
+    assert np.linalg.norm(e.position_world_m - TARGET) < 0.1, e.position_world_m
+    assert e.method == METHOD_TRIANGULATED and e.quality == QUALITY_MONO
+    assert set(e.outliers) == set(range(8)) and e.num_lidar_supporting == 0  # their depths, not their rays
+    assert e.parallax_deg > 3.0
+    assert e.error_bound_90_m >= np.linalg.norm(e.position_world_m - TARGET)
+
+
+def test_without_parallax_the_rays_cannot_tell_and_the_lidar_depths_decide():
+    # the same wall, the camera driving straight at the element: every ray is one line, no triangulation
+    obs = [_lidar(k, o, _range(o) + 4.0) for k, o in enumerate(_straight_at_target(8))]
+    e = estimate_track(obs, CFG)
+    assert e.method == METHOD_LIDAR and e.num_lidar_supporting == 8
+    assert abs(np.linalg.norm(e.position_world_m - TARGET) - 4.0) < 0.1  # the limit of any aggregation: stated here
+
+
+def test_mono_rays_support_a_lidar_fit_and_tighten_it_across():
+    org = _drive_by(9)
+    lidar = [_lidar(k, org[k], _range(org[k]), sigma_m=0.05) for k in (0, 4, 8)]
+    mono = [_obs(k, org[k], 1.3 * _range(org[k])) for k in (1, 2, 3, 5, 6, 7)]  # sizes 30% off: depths far off
+    alone = estimate_track(lidar, CFG)
+    both = estimate_track(lidar + mono, CFG)
+    assert both.method == METHOD_LIDAR and both.quality == QUALITY_OK
+    assert {1, 2, 3, 5, 6, 7} <= set(both.supporting)  # their rays
+    assert np.linalg.norm(both.position_world_m - TARGET) < 0.02
+    assert np.linalg.eigvalsh(both.cov_m2).max() < np.linalg.eigvalsh(alone.cov_m2).max()
+
+
+def test_a_wrong_surface_repeated_in_most_frames_loses_to_the_one_the_rays_confirm():
+    # an occluder plane 8 m in front of the element: 5 frames pick it (their points lie on it, where each ray
+    # crosses it), 2 frames pick the element; votes by count alone would choose the occluder
+    org = _drive_by(7)
+    obs = []
+    for k, o in enumerate(org):
+        d = (TARGET - o) / _range(o)
+        occluder_depth = (TARGET[0] - 8.0 - o[0]) / d[0]  # where the ray crosses the plane x = TARGET_x - 8
+        obs.append(_lidar(k, o, _range(o) if k in (1, 5) else occluder_depth))
+    e = estimate_track(obs, CFG)
+    assert np.linalg.norm(e.position_world_m - TARGET) < 0.1
+    assert set(e.outliers) == {0, 2, 3, 4, 6} and e.method == METHOD_LIDAR
+
+
+def test_a_true_tie_is_flagged_and_the_bound_reaches_past_the_rival():
+    # no parallax, two frames on the element, two on a wall 2 m behind, equally precise, no monocular help
+    org = _straight_at_target(4)
+    obs = [_lidar(k, org[k], _range(org[k]) + (2.0 if k in (0, 2) else 0.0), sigma_m=0.1) for k in range(4)]
+    for o in obs:
+        o.has_reference = False
+    e = estimate_track(obs, CFG)
+    assert e.quality == QUALITY_INCONSISTENT
+    err = np.linalg.norm(e.position_world_m - TARGET)
+    assert err < 0.1 or abs(err - 2.0) < 0.1
+    assert e.error_bound_90_m > 2.0 + Z90 * 0.05  # the rival's distance plus its own spread
+    assert e.error_bound_90_m >= err
+
+
+def test_monocular_depths_are_one_vote_and_do_not_outvote_a_lidar_depth():
+    # one LiDAR depth on the element and eight monocular depths of an element 1.5x the prior (all 33% short),
+    # the camera driving straight at it: the monocular depths agree with each other, not with the truth
+    org = _straight_at_target(9)
+    obs = [_lidar(0, org[0], _range(org[0]), sigma_m=0.2)]
+    obs += [_obs(k, org[k], _range(org[k]) / 1.5) for k in range(1, 9)]
+    e = estimate_track(obs, CFG)
+    assert e.method == METHOD_LIDAR
+    assert np.linalg.norm(e.position_world_m - TARGET) < 0.3
