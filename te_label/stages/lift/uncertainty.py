@@ -13,11 +13,18 @@ and range bin (``CALIBRATION``), so that about 90% of true errors fall below it:
 - **monocular depth**: the reference's spread, ``z (exp(1.645 sigma) - 1)`` with the backend's
   ``reference_sigma_log`` (the upper side, the wider one), along the ray.
 
-``CALIBRATION`` was measured on the realistic sample (``te-label sample --realism realistic``,
-seed 1, 80 frames, size-prior reference); the bounds are then checked on other seeds
-(``te-label eval-3d`` prints the share of errors under the bound per range bin). The factors
-are the sample's, not the world's: recalibrate on data with truth before trusting them
-elsewhere.
+``CALIBRATION`` was fitted on the realistic sample (``te-label sample --realism realistic``, seed 1,
+200 frames, size-prior reference) with ``scripts/fit_bound_calibration.py``: per source and bin the
+90th percentile of error over the uncalibrated bound (monocular under 15 m: too few elements, the
+factor of all monocular ones). It is checked on other seeds (``te-label eval-3d`` prints the share
+of errors under the bound per source and range bin; docs/depth.md has the figures). The factors are
+the sample's, not the world's: recalibrate on data with truth before trusting them elsewhere.
+
+The networks' ``reference_sigma_log`` (0.25, ``te_label.stages.depth.dense.DenseDepthBackend``) is
+a stated assumption, not calibrated: no network's weights are available offline where te-label is
+tested (the tests build a random transformers model, which measures nothing) and the sample has no
+simulated network. ``te-label eval-depth`` measures a network's AbsRel against LiDAR on real data;
+set the backend's value from it and refit ``CALIBRATION`` on data with truth.
 """
 
 from __future__ import annotations
