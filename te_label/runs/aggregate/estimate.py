@@ -452,16 +452,22 @@ def _quality(
         return QUALITY_MONO, []
     x = fit.x[best]
     # competing hypotheses: away from the chosen position, and nearly as cheap in rays and LiDAR depths
-    floor = np.eye(3) * cfg.assoc_floor_m**2 * 0.25
+    near = fit.cost_geometric - fit.cost_geometric[best] < cfg.outlier_along_chi2
+    same = (
+        (fit.ray_in == fit.ray_in[best]).all(axis=1)
+        & (fit.lid_in == fit.lid_in[best]).all(axis=1)
+        & (fit.prior_in == fit.prior_in[best]).all(axis=1)
+    )  # refined to the same terms: the same point
+    cand = np.flatnonzero(near & ~same)
     rivals: list[float] = []
-    for h in range(len(fit.x)):
-        if h == best or fit.cost_geometric[h] - fit.cost_geometric[best] >= cfg.outlier_along_chi2:
-            continue
-        r = fit.x[h] - x
-        s = np.linalg.pinv(fit.info[best], hermitian=True) + np.linalg.pinv(fit.info[h], hermitian=True) + floor
-        if float(r @ np.linalg.solve(s, r)) > cfg.gate_chi2:
-            # the rival may be the truth: the bound reaches past it by the rival's own 90% spread
-            rivals.append(float(np.linalg.norm(r)) + Z90 * _sigma_max(np.linalg.pinv(fit.info[h], hermitian=True)))
+    if cand.size:
+        floor = np.eye(3) * cfg.assoc_floor_m**2 * 0.25
+        covs = np.linalg.pinv(fit.info[np.append(cand, best)], hermitian=True)
+        r = fit.x[cand] - x
+        m2 = np.einsum("hi,hi->h", r, np.linalg.solve(covs[:-1] + covs[-1][None] + floor[None], r[..., None])[..., 0])
+        spread = Z90 * np.sqrt(np.maximum(np.linalg.eigvalsh(covs[:-1])[:, -1], 0.0))
+        # the rival may be the truth: the bound reaches past it by the rival's own 90% spread
+        rivals = [float(np.linalg.norm(r[i]) + spread[i]) for i in np.flatnonzero(m2 > cfg.gate_chi2)]
     if rivals:
         return QUALITY_INCONSISTENT, sorted(set(round(v, 6) for v in rivals))
     mono = [k for k, o in enumerate(obs) if not o.is_lidar and t.has_ref[k]]
