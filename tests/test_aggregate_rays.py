@@ -105,3 +105,25 @@ def test_monocular_depths_are_one_vote_and_do_not_outvote_a_lidar_depth():
     e = estimate_track(obs, CFG)
     assert e.method == METHOD_LIDAR
     assert np.linalg.norm(e.position_world_m - TARGET) < 0.3
+
+
+def test_two_rays_of_neighbouring_elements_crossing_near_the_cameras_are_not_a_triangulation():
+    # an association error: two frames 5 m apart, each sees a different sign 60 m ahead (LiDAR on each); their rays
+    # cross 12 m from the cameras, at a fifth of either reference depth: no point there, whichever depth is kept
+    from te_label.runs.aggregate.estimate import Observation
+
+    def obs(index, origin, element):
+        origin, element = np.asarray(origin, dtype=float), np.asarray(element, dtype=float)
+        r = float(np.linalg.norm(element - origin))
+        return Observation(
+            index=index, step=index, frame_index=index, te_index=0, time_s=0.5 * index, kind="road_sign",
+            class_id=8, te_id=str(index), p_world=element, p_mono_world=element, origin_world=origin,
+            dir_world=(element - origin) / r, range_m=r, is_lidar=True, sigma_perp_m=0.09, sigma_along_m=0.2,
+            sigma_mono_m=0.15 * r, sigma_assoc_along_m=0.3 * r, sigma_consensus_m=0.2,
+        )  # fmt: skip
+
+    a, b = np.array([60.0, 10.0, 3.0]), np.array([60.0, -10.0, 3.0])
+    e = estimate_track([obs(0, [0.0, -2.5, 3.0], a), obs(1, [0.0, 2.5, 3.0], b)], CFG)
+    assert e.method == METHOD_LIDAR
+    assert min(np.linalg.norm(e.position_world_m - a), np.linalg.norm(e.position_world_m - b)) < 0.01
+    assert e.quality == QUALITY_INCONSISTENT and e.error_bound_90_m > 20.0

@@ -10,7 +10,9 @@ Noise model of one observation (ray length ``r`` = distance from the camera, ``f
   error grows with the box);
 - along the ray, LiDAR-supported: ``(lidar_sigma_m + lidar_sigma_per_m * r) / sqrt(min(n, lidar_max_points))``
   with ``n`` the support points (quality: range and number of points), plus the pose error;
-- along the ray, monocular: ``mono_sigma_rel * r`` (the weak prior of triangulation).
+- along the ray, monocular: ``mono_sigma_rel * r`` (the weak prior of triangulation); in the robust fit a
+  monocular element's own 90% bound where the lift stated one, and ``reference_sigma_rel * r`` for the
+  reference depth of a LiDAR observation.
 
 Association gates use the along-ray sigma ``max(own, assoc_depth_sigma_rel * r)`` (a monocular or a
 wrong-surface LiDAR depth must not split a track; the perpendicular distance decides) and add
@@ -36,6 +38,9 @@ class AggregateConfig:
     lidar_sigma_per_m: float = 0.003
     lidar_max_points: int = 9
     mono_sigma_rel: float = 0.15
+    # the spread of a LiDAR observation's reference depth where the robust fit weighs or tests it (the lift states
+    # no bound for it): the size prior's, 0.30 in log depth (real heads and signs are 0.6-2 m long)
+    reference_sigma_rel: float = 0.30
     default_focal_px: float = 1000.0  # when no intrinsics are known (calibration none)
     assoc_depth_sigma_rel: float = 0.30
     assoc_floor_m: float = 0.2

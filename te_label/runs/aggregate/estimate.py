@@ -13,19 +13,24 @@ robust fit over all of them, three kinds of terms, each a chi-square:
 - the LiDAR depth: ``(d^T (X - p))^2 / sigma_lidar^2`` (1 dof), tested with the depth's own noise
   (``sigma_consensus_m``) and weighted in the fit with ``sigma_along_m`` (wider where the lift found
   another plausible surface in the box);
-- the monocular depth: ``(d^T (X - m))^2 / sigma_mono^2``, with the prior's honest spread (a
-  monocular element's own 90% bound where the lift stated one). The monocular depths of one element
+- the monocular depth: its offset along the ray, tested in log depth (the error is relative:
+  ``(log(depth / reference) * reference / sigma_mono)^2``, a point behind the camera is out) and
+  weighted in the fit as ``(d^T (X - m))^2 / sigma_mono^2``, with the prior's honest spread (a
+  monocular element's own 90% bound where the lift stated one, ``reference_sigma_rel`` of the
+  reference depth of a LiDAR observation). The monocular depths of one element
   share its error (the element's size against the prior), so together they count as one
   observation (their information is averaged, not summed); they enter the fit only where no LiDAR
   depth does, and otherwise vote (``MONO_WEIGHT``) between hypotheses.
 
 Robust fit (RANSAC-like, with a truncated-quadratic cost, MSAC): the hypotheses are every LiDAR
-point and the least-squares point of all rays and monocular depths; each is refined by iterating
+point and the point of the rays and monocular depths (the worst offender beyond its gate dropped
+one at a time); each is refined by iterating
 "take the terms within their gates (``outlier_perp_chi2``, ``outlier_along_chi2``;
 ``MONO_VOTE_CHI2`` for the votes), solve the generalised least squares of those" until the sets no
 longer change, and scored by ``sum min(chi2, gate)`` over all terms (an outlying term costs its
 gate: a wrong depth costs ``outlier_along_chi2``, a missed ray ``outlier_perp_chi2``). The cheapest
-wins. A LiDAR depth counts only while its ray holds; a ray that misses drops the whole observation
+wins among those that rest on a depth (LiDAR or monocular) or on three rays: two rays of
+neighbouring elements always nearly cross somewhere. A LiDAR depth counts only while its ray holds; a ray that misses drops the whole observation
 (another element, a bad pose); an outlying monocular depth drops only its prior.
 
 The method: ``lidar-fused`` when LiDAR depths are among the terms, else ``triangulated`` when the
@@ -189,6 +194,14 @@ class _Terms:
     gate_m: np.ndarray
 
 
+def _reference_sigma_m(o: Observation, cfg: AggregateConfig) -> float:
+    """The monocular depth's spread: a monocular element's own bound; a LiDAR observation's reference, the prior's."""
+    if o.is_lidar:
+        origin = o.origin_world if o.origin_world is not None else o.p_world - o.range_m * np.array([1.0, 0.0, 0.0])
+        return max(o.sigma_mono_m, cfg.reference_sigma_rel * float(np.linalg.norm(o.p_mono_world - origin)))
+    return o.mono_sigma_m()
+
+
 def _terms(obs: Sequence[Observation], cfg: AggregateConfig) -> _Terms:
     has_dir = np.array([o.dir_world is not None for o in obs])
     d = np.array([o.dir_world if o.dir_world is not None else np.zeros(3) for o in obs])
@@ -210,7 +223,7 @@ def _terms(obs: Sequence[Observation], cfg: AggregateConfig) -> _Terms:
         s_l_bound=np.array([o.sigma_along_m for o in obs]),
         has_ref=np.array([o.has_reference for o in obs]),
         p_m=np.array([o.p_mono_world for o in obs]),
-        s_m=np.array([o.mono_sigma_m() for o in obs]),
+        s_m=np.array([_reference_sigma_m(o, cfg) for o in obs]),
         gate_l=np.where(has_dir, cfg.outlier_along_chi2, cfg.gate_chi2),
         gate_m=np.where(has_dir, MONO_VOTE_CHI2, cfg.gate_chi2),
     )
@@ -227,7 +240,14 @@ def _chi2(t: _Terms, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]
         a = np.einsum("hni,ni->hn", q, t.d)
         return np.where(t.has_dir, a**2, np.einsum("hni,hni->hn", q, q)) / s**2
 
-    return ray, depth(t.p_l, t.s_l), depth(t.p_m, t.s_m)
+    # a monocular depth's error is relative (the element's size against the prior): tested in log depth, with the
+    # relative spread s / depth (a point at a tenth of the reference depth is not "3 sigma" off, it is 8)
+    ref_m = np.einsum("ni,ni->n", t.p_m - t.o, t.d)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_ratio = np.log(np.maximum(along, 1e-9) / np.maximum(ref_m, 1e-9))
+        mono_log = np.where(along > 0, (log_ratio * ref_m / t.s_m) ** 2, np.inf)
+    mono = np.where(t.has_dir & (ref_m > 0), mono_log, depth(t.p_m, t.s_m))
+    return ray, depth(t.p_l, t.s_l), mono
 
 
 @dataclass(frozen=True, eq=False)
@@ -380,7 +400,10 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
         return _single(obs[0])
     t = _terms(obs, cfg)
     fit = _robust_fit(t, _seeds(obs, t, cfg), cfg)
-    best = int(np.argmin(fit.cost))
+    # a point needs a depth: a LiDAR depth, a monocular one, or rays enough to check their intersection (two rays
+    # of neighbouring elements always nearly cross somewhere; a third must pass there too)
+    placed = fit.lid_in.any(axis=1) | fit.prior_in.any(axis=1) | (fit.ray_in.sum(axis=1) >= 3)
+    best = int(np.argmin(np.where(placed, fit.cost, np.inf))) if placed.any() else int(np.argmin(fit.cost))
     x = fit.x[best]
     ray_in, lid_in, prior_in = fit.ray_in[best], fit.lid_in[best], fit.prior_in[best]
     n_terms = int(2 * ray_in.sum() + np.where(t.has_dir, 1, 3)[lid_in].sum() + (1 if prior_in.any() else 0))
