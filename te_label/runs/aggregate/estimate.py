@@ -123,18 +123,6 @@ class Observation:
     error_bound_90_m: Optional[float] = None  # the single-frame element's own bound, where the lift stated one
     has_reference: bool = True  # p_mono_world is a monocular depth (False: the lift had none, e.g. backend none)
 
-    def info(self, along_sigma_m: float, use_ray: bool = True, use_prior: bool = True) -> np.ndarray:
-        if self.dir_world is None:
-            return np.eye(3) / along_sigma_m**2
-        d = self.dir_world
-        ddt = np.outer(d, d)
-        out = np.zeros((3, 3))
-        if use_prior:
-            out += ddt / along_sigma_m**2
-        if use_ray:
-            out += (np.eye(3) - ddt) / self.sigma_perp_m**2
-        return out
-
     def cov(self, along_sigma_m: float) -> np.ndarray:
         if self.dir_world is None:
             return np.eye(3) * along_sigma_m**2
