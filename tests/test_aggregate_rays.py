@@ -127,3 +127,21 @@ def test_two_rays_of_neighbouring_elements_crossing_near_the_cameras_are_not_a_t
     assert e.method == METHOD_LIDAR
     assert min(np.linalg.norm(e.position_world_m - a), np.linalg.norm(e.position_world_m - b)) < 0.01
     assert e.quality == QUALITY_INCONSISTENT and e.error_bound_90_m > 20.0
+
+
+def test_a_view_of_the_neighbour_on_the_arm_is_split_off_into_a_track_of_its_own():
+    from te_label.runs.aggregate.scene import AggregateStats, _split_missed, _Track
+
+    obs = [_obs(k, [x, 0.0, 1.5]) for k, x in enumerate([30.0, 40.0, 50.0, 60.0, 70.0])]
+    obs.append(_obs(5, [45.0, 0.0, 1.5], ray_offset_m=1.5))  # the light 1.5 m along the arm, in one frame
+    track = _Track("traffic_light", obs, {o.step for o in obs}, estimate_track(obs, CFG))
+    assert track.estimate.missed == (5,)
+    stats = AggregateStats()
+    tracks = _split_missed([track], CFG, stats)
+    assert sorted(len(t.obs) for t in tracks) == [1, 5] and stats.split_observations == 1
+    main = next(t for t in tracks if len(t.obs) == 5)
+    assert np.linalg.norm(main.estimate.position_world_m - TARGET) < 0.05
+    # a ray just outside its gate but within the association floor stays: the tail of this element's noise
+    near = obs[:5] + [_obs(5, [45.0, 0.0, 1.5], ray_offset_m=0.1)]
+    e_near = estimate_track(near, CFG)
+    assert 5 in e_near.outliers and e_near.missed == ()

@@ -155,6 +155,7 @@ class Estimate:
     bound_raw_m: float = 0.0  # 1.645 sigma_max, before BOUND_CALIBRATION (scripts/fit_bound_calibration.py)
     bound_floor_m: float = 0.0  # what the bound is at least, whatever the calibration
     mean_range_m: float = 0.0  # of the observations: BOUND_CALIBRATION's range bin
+    missed: tuple[int, ...] = ()  # rays that miss even with assoc_floor_m: another element's (scene.py splits them off)
 
 
 def _sigma_max(cov: np.ndarray) -> float:
@@ -427,6 +428,10 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
         own = [o.error_bound_90_m for o in sup if o.error_bound_90_m is not None]
         floor = max(floor, min(own, default=0.0))
     bound = max(raw * BOUND_CALIBRATION[(method, _range_bin(mean_range))], floor)
+    # a ray that misses beyond its gate even with the association floor added to its sigma: another element's
+    # view (lights on one arm are 1.5 m apart), not the tail of this one's noise
+    perp2_m2 = _chi2(t, x[None])[0][0] * t.s_perp**2
+    missed = t.has_dir & ~ray_in & (perp2_m2 / (t.s_perp**2 + cfg.assoc_floor_m**2) > cfg.outlier_perp_chi2)
     return Estimate(
         x,
         cov,
@@ -445,6 +450,7 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
         raw,
         floor,
         mean_range,
+        tuple(o.index for k, o in enumerate(obs) if missed[k]),
     )
 
 

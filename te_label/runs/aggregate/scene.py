@@ -59,6 +59,7 @@ class AggregateStats:
     track_methods: Counter = field(default_factory=Counter)
     outliers: int = 0  # observations not supporting their track's position
     merges: int = 0
+    split_observations: int = 0  # observations whose ray missed their track's position, given tracks of their own
     lights_smoothed: int = 0  # light observations whose smoothed state differs from the raw one
     # annotation ids: consecutive observations of a track with the same te_id; consecutive frames'
     # elements sharing a te_id that are in the same track
@@ -82,6 +83,7 @@ class AggregateStats:
             "track_methods": dict(sorted(self.track_methods.items())),
             "outlier_observations": self.outliers,
             "track_merges": self.merges,
+            "observations_split_off": self.split_observations,
             "lights_changed_by_smoothing": self.lights_smoothed,
             "annotation_id_agreement": {
                 "consecutive_track_pairs": self.track_pairs,
@@ -197,6 +199,10 @@ def _mahalanobis2(r: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 
 def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
+    return _split_missed(_merge(_associate_steps(observations, cfg), cfg, stats), cfg, stats)
+
+
+def _associate_steps(observations: Sequence[Observation], cfg: AggregateConfig) -> list[_Track]:
     by_step: dict[int, list[Observation]] = {}
     for o in observations:
         by_step.setdefault(o.step, []).append(o)
@@ -226,7 +232,29 @@ def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats:
                 t.estimate = estimate_track(t.obs, cfg)
             else:
                 tracks.append(_Track(o.kind, [o], {step}, estimate_track([o], cfg)))
-    return _merge(tracks, cfg, stats)
+    return tracks
+
+
+def _split_missed(tracks: list[_Track], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
+    """Observations whose ray misses their track's position belong to another element: tracks of their own.
+
+    One pass: they are removed, the track re-estimated, and they are associated among themselves (the
+    same gates, in time order), so that two views of a neighbouring element stay together.
+    """
+    out: list[_Track] = []
+    missed: list[Observation] = []
+    for t in tracks:
+        drop = set(t.estimate.missed)
+        if not drop or len(drop) >= len(t.obs):
+            out.append(t)
+            continue
+        keep = [o for o in t.obs if o.index not in drop]
+        missed += [o for o in t.obs if o.index in drop]
+        out.append(_Track(t.kind, keep, {o.step for o in keep}, estimate_track(keep, cfg)))
+    if missed:
+        stats.split_observations += len(missed)
+        out += _merge(_associate_steps(sorted(missed, key=lambda o: o.index), cfg), cfg, stats)
+    return out
 
 
 def _merge(tracks: list[_Track], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
