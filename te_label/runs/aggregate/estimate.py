@@ -50,9 +50,14 @@ A track whose observations do not agree is flagged rather than trusted (``qualit
 
 ``error_bound_90_m`` is a 90% bound of the position's 3D error: ``1.645`` sigma along the worst axis
 of the covariance, scaled per method and range bin (``BOUND_CALIBRATION``, fitted on the realistic
-sample), for an inconsistent track at least the distance to each competing hypothesis (or, flagged
-by the monocular depths, to each rejected LiDAR point), and for a mono-fused track at least the
-smallest single-frame bound of its observations.
+sample), for an inconsistent track at least the distance to each competing hypothesis plus that
+one's own 90% spread (the rival may be the truth; flagged by the monocular depths: the distance to
+each rejected LiDAR point), and for a mono-fused track at least the smallest single-frame bound of
+its observations.
+
+``missed``: the observations whose ray misses the position even with ``assoc_floor_m`` added to its
+sigma (``outlier_perp_chi2``): another element's views, which ``scene`` splits off into tracks of
+their own.
 """
 
 from __future__ import annotations
