@@ -8,8 +8,9 @@ element's association covariance (tight across the viewing ray, loose along it: 
 distance to the back-projected ray is what discriminates, also where the monocular depth is
 poor) plus ``assoc_floor_m``; pairs of another kind (light vs sign) or beyond ``gate_chi2`` are
 never matched, and unmatched elements start tracks. After the pass, tracks of one kind that were
-never seen in the same step and whose positions agree (``merge_chi2``) are merged. Then each
-track's position is estimated (``estimate.estimate_track``), light states are smoothed
+never seen in the same step and whose positions agree (``merge_chi2``) are merged, and views whose
+ray misses their track (``Estimate.missed``: another element's) are split off into tracks of their
+own. Then each track's position is estimated (``estimate.estimate_track``), light states are smoothed
 (``states.LightHMM``), and every element gets its track's position in its own frame.
 """
 
