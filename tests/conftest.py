@@ -53,7 +53,7 @@ def nuscenes_mini_olv2() -> Path:
 
 @pytest.fixture(scope="session")
 def sample20(tmp_path_factory) -> Path:
-    """The built-in sample, 20 frames, seed 0 (read-only: copy before corrupting)."""
+    """The built-in sample (the default realism: realistic), 20 frames, seed 0 (read-only: copy before corrupting)."""
     from te_label.sample import generate_sample
 
     out = tmp_path_factory.mktemp("sample20")
@@ -213,10 +213,21 @@ def shard_tables(out: Path) -> dict:
 
 
 @pytest.fixture(scope="session")
-def sample_realistic(tmp_path_factory) -> Path:
-    """The realistic sample (``--realism realistic``), 20 frames, seed 0 (read-only)."""
+def sample_realistic(sample20) -> Path:
+    """The realistic sample (``--realism realistic``), 20 frames, seed 0 (read-only): ``sample20``,
+    since realistic is the default (the tests that use this name need the realistic one)."""
+    from te_label.sample.realism import DEFAULT_REALISM, REALISM_REALISTIC
+
+    assert DEFAULT_REALISM == REALISM_REALISTIC, "sample20 is no longer the realistic sample: generate one here"
+    return sample20
+
+
+@pytest.fixture(scope="session")
+def sample20_easy(tmp_path_factory) -> Path:
+    """The easy sample (``--realism easy``: every element at the size prior's size, nothing close
+    behind, boxes 0-1.5 px loose), 20 frames, seed 0 (read-only), for tests of exact geometry."""
     from te_label.sample import generate_sample
 
-    out = tmp_path_factory.mktemp("sample_realistic")
-    generate_sample(out, frames=20, seed=0, realism="realistic")
+    out = tmp_path_factory.mktemp("sample20_easy")
+    generate_sample(out, frames=20, seed=0, realism="easy")
     return out

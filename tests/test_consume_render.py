@@ -31,17 +31,28 @@ def test_render_one_frame_draws_boxes_and_bev(run_dir, tmp_path):
     assert str(png) in proc.stdout and f"({row['num_tes']} TE(s)" in proc.stdout
     im = np.asarray(Image.open(png).convert("RGB"))
     # the layout: a 960 px wide camera image (1600 x 900 scaled by 0.6) and a 60 x 60 cell BEV panel at 9 px per cell
-    lay = FrameRenderer(run_dir).render(row["frame_token"], tmp_path / "again.png").layout
+    again = FrameRenderer(run_dir).render(row["frame_token"], tmp_path / "again.png")
+    lay = again.layout
     assert lay.image_size_px == (960, 540) and lay.scale_px == 9 and lay.grid_shape == (13, 60, 60)
     assert im.shape == (lay.height_px, lay.width_px, 3) == (26 + 540, 960 + 8 + 540, 3)
     assert np.array_equal(im, np.asarray(Image.open(tmp_path / "again.png").convert("RGB")))  # deterministic
 
-    hits = 0
-    for te in row["tes"]:  # each box's left edge, half way down, has its class colour
+    # each box's left edge, half way down, has its class colour where no label covers it: labels are
+    # drawn over all boxes (black background), and on the realistic sample the far elements' boxes
+    # crowd around the vanishing point, under their neighbours' labels
+    labels = [lb for lb in again.label_boxes_px if lb is not None]
+    assert len(again.label_boxes_px) == len(row["tes"]) and len(labels) == len(row["tes"])  # all CAM_FRONT
+    hits = []
+    for te in row["tes"]:
         b = te["box"]
         x, y = lay.image_px(b["x_min_px"], (b["y_min_px"] + b["y_max_px"]) / 2)
-        hits += tuple(im[int(round(y)), int(round(x))]) == CLASS_COLORS[te["class_id"]]
-    assert hits >= 0.8 * len(row["tes"]) and hits >= 3
+        px, py = int(round(x)), int(round(y))
+        if any(x0 <= px <= x1 and y0 <= py <= y1 for x0, y0, x1, y1 in labels):
+            continue
+        hits.append(tuple(im[py, px]) == CLASS_COLORS[te["class_id"]])
+    assert len(hits) >= 3 and sum(hits) >= 0.8 * len(hits), hits
+    x0, y0, x1, y1 = labels[-1]  # the label drawn last lies where it says: its black background
+    assert tuple(im[int(y0) + 1, int(x0) + 1]) == (0, 0, 0) and x1 - x0 > 20 and y1 - y0 > 8
 
     grid = bev_grid(run_dir)
     drawn = 0

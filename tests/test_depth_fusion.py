@@ -74,10 +74,15 @@ def test_ideal_reference_beats_lidar_median_on_boxes_with_background_points(samp
     """The oracle returns each element's rendered depth; then the reference rule must pick the element's points.
 
     Stated margin, on the boxes that hold points of a surface behind the element: the reference
-    rule's mean 3D error is at least 1 m below lidar-median's and its p90 at most a fifth of it;
-    no such box is off by more than 0.3 m with the reference rule, while lidar-median is off by
-    more than 0.5 m on at least 3 of them (on seed 0: mean 0.013 m against 8.9 m, p90 0.024 m
-    against 39 m, 0 against 10 boxes).
+    rule's mean 3D error is at least 1 m below lidar-median's and its p90 at most a fifth of it,
+    while lidar-median is off by more than 0.5 m on at least 3 of them. Where the element itself
+    has LiDAR returns, no such box is off by more than 0.3 m with the reference rule. Where it has
+    none (the realistic sample's walls close behind a small far sign), the rule may only take a
+    surface within its tolerance of the reference: the error is at most that tolerance along the
+    ray (the ray is at most 1.1x the z-depth inside CAM_FRONT's field of view) plus the same 0.3 m.
+    On the realistic sample, seed 0: 34 such boxes (28 with returns on the element), mean 0.10 m
+    against 6.1 m, p90 0.05 m against 21 m, 0.12 m at most where the element has returns, 2 boxes
+    (no returns, a wall 1.4-1.6 m behind a sign at 39-44 m) over 0.5 m against 12 with lidar-median.
     """
     monkeypatch.setitem(BACKENDS, "truth-oracle", "test_depth_support:TruthDepth")
     errors = {}
@@ -103,7 +108,12 @@ def test_ideal_reference_beats_lidar_median_on_boxes_with_background_points(samp
     med = np.array([errors["lidar-median"][k] for k in bg])
     assert ref.mean() + 1.0 <= med.mean(), (ref.mean(), med.mean())
     assert np.percentile(ref, 90) <= 0.2 * np.percentile(med, 90)
-    assert ref.max() <= 0.3 and (med > 0.5).sum() >= 3
+    assert (med > 0.5).sum() >= 3
+    own = np.array([truth[k]["num_lidar_hits"] > 0 for k in bg])
+    assert own.sum() >= 10, "the sample must hold boxes with points on the element and behind it"
+    assert ref[own].max() <= 0.3, ref[own]
+    tolerance = np.array([max(P.tolerance_abs_m, P.tolerance_rel * truth[k]["depth_m"]) for k in bg])
+    assert np.all(ref[~own] <= 1.1 * tolerance[~own] + 0.3), (ref[~own], tolerance[~own])
 
 
 def test_none_backend_reports_boxes_without_lidar_support(sample6, tmp_path):

@@ -99,13 +99,17 @@ def test_lifting_without_lidar_is_mono_and_says_so(sample20, tmp_path):
     nus = NuScenesAdapter(sample20 / "nuscenes")
     token_of_ts = {nus.load_frame(k).camera("CAM_FRONT").timestamp_us: k.frame_token for k in nus.frame_keys()}
     by_key = {(t["frame_token"], t["te_id"]): t for t in truth}
-    rel = [
-        abs(t["depth_m"] - by_key[(token_of_ts[r["timestamp_us"]], t["te_id"])]["depth_m"])
-        / by_key[(token_of_ts[r["timestamp_us"]], t["te_id"])]["depth_m"]
-        for r in rows
-        for t in r["tes"]
-    ]
-    assert len(rel) == len(tes) and np.median(rel) < 0.10
+    pairs = [(t, by_key[(token_of_ts[r["timestamp_us"]], t["te_id"])]) for r in rows for t in r["tes"]]
+    rel = np.array([abs(t["depth_m"] - g["depth_m"]) / g["depth_m"] for t, g in pairs])
+    assert len(rel) == len(tes)
+    # The size prior's depth is f L_prior / l_px: an element k times the prior's size is put at 1/k of its
+    # depth. With the element's true size (the truth's size_ratio_to_prior) the depth is good to the
+    # box's pixel error (the prior's own accuracy, 10% in the median); without it the median error is
+    # at most the size spread's (|1/k - 1|) plus that 10%.
+    ratio = np.array([g["size_ratio_to_prior"] for _, g in pairs])
+    sized = np.array([abs(t["depth_m"] * k - g["depth_m"]) / g["depth_m"] for (t, g), k in zip(pairs, ratio)])
+    assert np.median(sized) < 0.10, np.median(sized)
+    assert np.median(rel) < np.median(np.abs(1 / ratio - 1)) + 0.10, (np.median(rel), np.median(np.abs(1 / ratio - 1)))
 
 
 def _subset_a(sample20, root):

@@ -9,7 +9,7 @@ import pytest
 from conftest import need, run_cli
 
 from te_label.consumers.evaluation.lift3d import evaluate
-from te_label.io.shards.reader import read_shard_metadata, read_table, shard_files
+from te_label.io.shards.reader import read_frames, read_shard_metadata, read_table, shard_files
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +24,17 @@ def test_accuracy_on_the_sample(sample_run, sample20):
     mono = report["by_depth_source"]["mono"]
     assert lidar["n"] >= 10 and mono["n"] >= 10, report
     assert lidar["median_error_m"] <= 0.3, report
-    assert mono["median_rel_depth_error"] <= 0.10, report
+    # Mono elements rest on the size prior, z = f L_prior / l_px: an element k times the prior's size
+    # is put at 1/k of its depth. The realistic sample draws real head and sign sizes (k 0.8-1.8,
+    # in the truth's size_ratio_to_prior), so the bound is the median of that spread, |1/k - 1|,
+    # plus the prior's own 10% (box pixels); with k known the depth is good to that 10%.
+    truth = {(t["frame_token"], t["te_id"]): t for t in pq.read_table(sample20 / "truth.parquet").to_pylist()}
+    monos = [(te, truth[(r.frame_token, te.te_id)]) for r in read_frames(out) for te in r.tes if te.depth_source == "mono"]
+    assert len(monos) == mono["n"]
+    k = np.array([g["size_ratio_to_prior"] for _, g in monos])
+    assert mono["median_rel_depth_error"] <= np.median(np.abs(1 / k - 1)) + 0.10, report
+    sized = [abs(te.depth_m * q - g["depth_m"]) / g["depth_m"] for (te, g), q in zip(monos, k)]
+    assert np.median(sized) <= 0.10, np.median(sized)
     assert report["unmatched_predictions"] == 0
     assert report["matched"] == report["truth_elements"]
 

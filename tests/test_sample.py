@@ -13,7 +13,16 @@ from PIL import Image
 
 from te_label.foundation.geometry import SE3
 from te_label.foundation.records.classes import NUM_CLASSES, te_class
-from te_label.sample import TRUTH_SCHEMA, SampleExistsError, SampleOptionError, SampleSummary, generate_sample, load_truth
+from te_label.sample import (
+    NUSCENES_VERSION,
+    TRUTH_SCHEMA,
+    SampleExistsError,
+    SampleOptionError,
+    SampleSummary,
+    generate_sample,
+    load_truth,
+)
+from te_label.sample.realism import BOX_CLIP_PX
 
 TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "log")
 EMPTY = ("attribute", "category", "instance", "map", "sample_annotation", "visibility")
@@ -38,6 +47,10 @@ def truth(sample) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def index(tables):
+    return _index(tables)
+
+
+def _index(tables):
     """Per sample token: (camera sample_data, lidar sample_data); plus token -> row maps."""
     sd = {}
     for r in tables["sample_data"]:
@@ -137,14 +150,35 @@ def test_nuscenes_tables(sample, tables):
 
 
 def test_timing_and_distinct_poses(tables, index):
+    """Camera and LiDAR poses are the ego's at their own timestamps: they differ by the scene's speed
+    times the 20-45 ms between them. The realistic sample's ego stands still in some scenes (the two
+    poses then coincide) and drives at 2-16 m/s in the others (``te_label.sample.realism``)."""
     sd, poses, _ = index
-    for s in tables["sample"]:
-        cam, lid = sd[s["token"]]["jpg"], sd[s["token"]]["pcd"]
-        assert s["timestamp"] == lid["timestamp"]
-        assert 20_000 <= lid["timestamp"] - cam["timestamp"] <= 45_000
-        pc, pl = poses[cam["ego_pose_token"]], poses[lid["ego_pose_token"]]
-        moved = np.linalg.norm(np.subtract(pl["translation"], pc["translation"]))
-        assert 0.1 < moved < 0.6  # 8-12 m/s over 20-45 ms
+    speeds = []
+    for scene in tables["scene"]:
+        samples = [s for s in tables["sample"] if s["scene_token"] == scene["token"]]
+        samples.sort(key=lambda s: s["timestamp"])
+        lidar = [poses[sd[s["token"]]["pcd"]["ego_pose_token"]] for s in samples]
+        # the scene's speed from its keyframes (constant speed along the road; the lateral sway moves
+        # the ego by at most 0.2 m/s x 0.5 s between keyframes)
+        steps = [
+            np.linalg.norm(np.subtract(b["translation"], a["translation"])) / ((b["timestamp"] - a["timestamp"]) * 1e-6)
+            for a, b in zip(lidar, lidar[1:])
+        ]
+        speed = float(np.median(steps))
+        assert speed == 0.0 or 2.0 - 0.4 <= speed <= 16.0 + 0.4, speed
+        speeds.append(speed)
+        for s in samples:
+            cam, lid = sd[s["token"]]["jpg"], sd[s["token"]]["pcd"]
+            assert s["timestamp"] == lid["timestamp"]
+            dt_s = (lid["timestamp"] - cam["timestamp"]) * 1e-6
+            assert 0.020 <= dt_s <= 0.045
+            pc, pl = poses[cam["ego_pose_token"]], poses[lid["ego_pose_token"]]
+            moved = np.linalg.norm(np.subtract(pl["translation"], pc["translation"]))
+            assert abs(moved - speed * dt_s) <= 0.02, (moved, speed, dt_s)
+            if speed > 0:
+                assert moved > 0.02  # distinct poses: at least 2 m/s over 20 ms, less the tolerance
+    assert max(speeds) > 0, "no scene of the sample drives: the camera/LiDAR pose difference is not exercised"
 
 
 def test_lidar_files(sample, tables):
@@ -161,7 +195,17 @@ def test_lidar_files(sample, tables):
         assert rng_m.max() <= 100.2 and rng_m.min() > 1.0
 
 
-def test_center_projects_into_box(truth, index):
+@pytest.mark.parametrize("realism", ["realistic", "easy"])
+def test_center_projects_into_box(realism, truth, index, sample20_easy):
+    """The box center is the element's projected center, to the box's rounding and perspective
+    (1.5 px: easy boxes grow by one margin on every side), plus, on the realistic sample, half the
+    span of its per-edge jitter (``BOX_CLIP_PX``: edges move independently, -2..+3 px)."""
+    if realism == "easy":
+        tables = {p.stem: json.loads(p.read_text()) for p in (sample20_easy / "nuscenes" / NUSCENES_VERSION).glob("*.json")}
+        index, truth = _index(tables), load_truth(sample20_easy / "truth.parquet").to_pylist()
+        tolerance_px = 1.5
+    else:
+        tolerance_px = 1.5 + (BOX_CLIP_PX[1] - BOX_CLIP_PX[0]) / 2
     sd, _, calib = index
     assert truth
     for r in truth:
@@ -171,7 +215,7 @@ def test_center_projects_into_box(truth, index):
         assert p[2] > 0
         uv = (K @ p)[:2] / p[2]
         center = np.array([(r["x_min_px"] + r["x_max_px"]) / 2, (r["y_min_px"] + r["y_max_px"]) / 2])
-        assert np.abs(uv - center).max() <= 1.5, r
+        assert np.abs(uv - center).max() <= tolerance_px, r
         assert 0 <= r["x_min_px"] < r["x_max_px"] <= 1599 and 0 <= r["y_min_px"] < r["y_max_px"] <= 899
         assert r["y_max_px"] - r["y_min_px"] >= 6
 

@@ -55,8 +55,8 @@ def test_boxes_jittered_but_hold_the_center(truth):
     assert 0.3 < np.std(offsets) < 3.0
 
 
-def test_easy_sample_keeps_the_prior_sizes(sample20):
-    truth = pq.read_table(sample20 / "truth.parquet").to_pylist()
+def test_easy_sample_keeps_the_prior_sizes(sample20_easy):
+    truth = pq.read_table(sample20_easy / "truth.parquet").to_pylist()
     ratios = np.array([t["size_ratio_to_prior"] for t in truth])
     assert ratios.min() > 0.94 and ratios.max() < 1.06
     assert {t["element_type"] for t in truth} == {"housing", "sign"}
@@ -65,9 +65,15 @@ def test_easy_sample_keeps_the_prior_sizes(sample20):
 def test_cli_realism_option(tmp_path):
     from conftest import run_cli
 
-    proc = run_cli("sample", tmp_path / "r", "--frames", "2", "--seed", "4", "--realism", "realistic", check=True)
-    assert "wrote 2 frame(s)" in proc.stdout
-    types = {t["element_type"] for t in pq.read_table(tmp_path / "r" / "truth.parquet").to_pylist()}
+    def truth_of(name, *realism):
+        proc = run_cli("sample", tmp_path / name, "--frames", "2", "--seed", "4", *realism, check=True)
+        assert "wrote 2 frame(s)" in proc.stdout
+        return pq.read_table(tmp_path / name / "truth.parquet")
+
+    realistic = truth_of("r", "--realism", "realistic")
+    types = {t["element_type"] for t in realistic.to_pylist()}
     assert types and not types & {"housing", "sign"}  # realistic element types, not the easy ones
+    assert truth_of("default").equals(realistic)  # realistic is the default
+    assert {t["element_type"] for t in truth_of("e", "--realism", "easy").to_pylist()} <= {"housing", "sign"}
     bad = run_cli("sample", tmp_path / "b", "--frames", "2", "--realism", "hard")
     assert bad.returncode == 2 and "realism" in (bad.stdout + bad.stderr)

@@ -20,10 +20,10 @@ def sample_cmd(
     frames_per_scene: int = typer.Option(10, "--frames-per-scene", help="Keyframes per scene."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a sample already in OUT_DIR."),
     realism: str = typer.Option(
-        "easy",
+        "realistic",
         "--realism",
-        help="easy (every element at the size prior's size) or realistic "
-        "(real head/sign sizes, backplates, poles, walls close behind, occluders, box jitter).",
+        help="realistic (real head/sign sizes, backplates, poles, walls close behind, occluders, box jitter) "
+        "or easy (every element at the size prior's size, nothing close behind: exact geometry on perfect data).",
     ),
     style: str = typer.Option(
         "default",

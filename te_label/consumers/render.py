@@ -103,6 +103,9 @@ class RenderResult:
     layout: RenderLayout
     num_tes: int
     notes: tuple[str, ...]  # what could not be drawn (missing image, sweep)
+    # PNG box (x0, y0, x1, y1) of each TE's label on the camera image, in the row's TE order (None:
+    # another camera's TE); labels are drawn over all boxes, so they may hide parts of other boxes
+    label_boxes_px: tuple[Optional[tuple[float, float, float, float]], ...] = ()
 
 
 def read_run_config(run_dir: Path) -> dict[str, Any]:
@@ -236,14 +239,16 @@ class FrameRenderer:
             fill=(230, 230, 230),
             font=_font(14),
         )
-        self._draw_boxes(draw, layout, [t for t in tes if t["camera"] == camera], font)
+        drawn = self._draw_boxes(draw, layout, [t for t in tes if t["camera"] == camera], font)
+        labels = iter(drawn)
+        label_boxes = tuple(next(labels) if t["camera"] == camera else None for t in tes)
         self._draw_bev(canvas, draw, layout, tes, points_ego)
         out = Path(path)
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(f".{out.name}.tmp")
         canvas.save(tmp, format="PNG")
         tmp.replace(out)
-        return RenderResult(out, token, layout, len(tes), tuple(notes))
+        return RenderResult(out, token, layout, len(tes), tuple(notes), label_boxes)
 
     # -- pieces --------------------------------------------------------------------------
 
@@ -279,7 +284,11 @@ class FrameRenderer:
         return ego_cam_SE3_lidar.transform_points(points)
 
     @staticmethod
-    def _draw_boxes(draw: ImageDraw.ImageDraw, layout: RenderLayout, tes: Sequence[dict], font: Any) -> None:
+    def _draw_boxes(
+        draw: ImageDraw.ImageDraw, layout: RenderLayout, tes: Sequence[dict], font: Any
+    ) -> list[tuple[float, float, float, float]]:
+        """Outline each TE's box, then label each; returns the label boxes (PNG pixels), in ``tes`` order."""
+        labels = []
         width = max(1, round(2 * min(1.0, layout.image_scale * 1.6)))
         for te in tes:
             b = te["box"]
@@ -296,8 +305,11 @@ class FrameRenderer:
             tb = draw.textbbox((0, 0), label, font=font)
             th = tb[3] - tb[1]
             ty = max(layout.image_origin_px[1], y0 - th - 4)
-            draw.rectangle([x0, ty, x0 + (tb[2] - tb[0]) + 4, ty + th + 3], fill=(0, 0, 0))
+            label_box = (x0, ty, x0 + (tb[2] - tb[0]) + 4, ty + th + 3)
+            draw.rectangle(list(label_box), fill=(0, 0, 0))
             draw.text((x0 + 2, ty - tb[1] + 1), label, fill=color, font=font)
+            labels.append(label_box)
+        return labels
 
     def _draw_bev(
         self, canvas: Image.Image, draw: ImageDraw.ImageDraw, layout: RenderLayout, tes: Sequence[dict], points_ego: np.ndarray

@@ -86,7 +86,7 @@ def annotate_frame(
     ego_SE3_lidar: SE3,
     sweep: SimulatedSweep,
     rng: np.random.Generator,
-    realism: str = "easy",
+    realism: str = "realistic",
 ) -> list[TETruth]:
     """The annotated TEs of one frame, in the scene's TE order."""
     from te_label.foundation.records.classes import LIGHT

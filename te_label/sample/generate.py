@@ -37,7 +37,7 @@ from te_label.sample.annotate import TETruth, annotate_frame
 from te_label.sample.lanes import build_lanes, find_intersection, frame_annotation
 from te_label.sample.lidar import simulate_sweep
 from te_label.sample.raycast import RayCaster
-from te_label.sample.realism import REALISM_EASY, REALISMS
+from te_label.sample.realism import DEFAULT_REALISM, REALISMS
 from te_label.sample.render import render_frame
 from te_label.sample.sensors import (
     CAM_FRONT_K,
@@ -149,7 +149,7 @@ def generate_sample(
     frames_per_scene: int = 10,
     *,
     overwrite: bool = False,
-    realism: str = REALISM_EASY,
+    realism: str = DEFAULT_REALISM,
     style: str = "default",
 ) -> SampleSummary:
     """Generate the synthetic sample under ``out_dir`` (see the module docstring).
@@ -159,10 +159,10 @@ def generate_sample(
     about 10 % of the frames (at least one, never a scene's first) get no OpenLane-V2 file.
     Raises ``SampleExistsError`` (a FileExistsError) when ``out_dir`` already holds sample outputs
     and ``overwrite`` is False (with ``overwrite`` only those outputs are removed first), and
-    ``SampleOptionError`` (a ValueError) for invalid arguments. ``realism``: ``easy`` (every element
-    at the size prior's size, boxes 0-1.5 px loose) or ``realistic`` (``te_label.sample.realism``:
-    real head and sign sizes, backplates, poles through boxes, walls close behind, partial
-    occluders, box jitter, stopped and fast ego).
+    ``SampleOptionError`` (a ValueError) for invalid arguments. ``realism``: ``realistic`` (the
+    default; ``te_label.sample.realism``: real head and sign sizes, backplates, poles through
+    boxes, walls close behind, partial occluders, box jitter, stopped and fast ego) or ``easy``
+    (every element at the size prior's size, boxes 0-1.5 px loose: exact geometry on perfect data).
 
     ``style`` (``te_label.sample.style``): ``default`` (the fixed look), ``random`` (domain
     randomisation for training data) or ``holdout`` (a look ``random`` never draws, for
@@ -325,7 +325,7 @@ def _make_frame(
     t_cam_us: int,
     logfile: str,
     nus_root: Path,
-    realism: str = REALISM_EASY,
+    realism: str = DEFAULT_REALISM,
     scene_style: st.SceneStyle = st.DEFAULT_STYLE,
 ) -> FrameOut:
     world_SE3_ego_lidar = scene.world_SE3_ego(t_lidar_us)

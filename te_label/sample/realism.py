@@ -1,4 +1,4 @@
-"""The realistic sample (``te-label sample --realism realistic``): what makes real labels hard.
+"""The realistic sample (``te-label sample``, the default; ``--realism realistic``): what makes real labels hard.
 
 The easy sample draws every element at the size-prior's size (+-5%), on a plain pole, with
 nothing close behind it and annotation boxes 0-1.5 px loose. Real data differs, and a labeller
@@ -39,6 +39,11 @@ if TYPE_CHECKING:
 REALISM_EASY = "easy"
 REALISM_REALISTIC = "realistic"
 REALISMS = (REALISM_EASY, REALISM_REALISTIC)
+# What ``te-label sample`` and ``generate_sample`` draw unless told otherwise: the realistic sample,
+# so that the tests and the demo see the cases that make real labels hard. ``easy`` stays for
+# exact geometry on perfect data (elements at the prior's size, no walls close behind, boxes only
+# 0-1.5 px loose) and for comparing with figures measured on it.
+DEFAULT_REALISM = REALISM_REALISTIC
 
 # name, face width, face height, housing depth (m), lamps, lamp axis, weight, backplate probability
 LIGHT_TYPES = (

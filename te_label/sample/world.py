@@ -418,7 +418,7 @@ def build_scene(
     element_id_base: int,
     size_rng: Optional[np.random.Generator] = None,
     size_range: tuple[float, float] = (1.0, 1.0),
-    realism: str = "easy",
+    realism: str = "realistic",
 ) -> tuple[SceneWorld, list[int]]:
     """Lay out one scene. Returns the world and the TE classes that could not be placed.
 
