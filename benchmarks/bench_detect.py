@@ -61,7 +61,8 @@ def main() -> int:
     work = a.work or Path(tempfile.mkdtemp(prefix="te-bench-detect-"))
     sample = work / "sample"
     if not (sample / "nuscenes").is_dir():
-        generate_sample(sample, frames=a.frames, seed=0, frames_per_scene=a.frames)
+        # the easy sample, pinned: the throughput figures in docs/benchmarks.md were measured on it
+        generate_sample(sample, frames=a.frames, seed=0, frames_per_scene=a.frames, realism="easy")
     model = a.model or str(te_model_yaml("yolo26n.yaml", work))
     workers = [None if w.strip() == "default" else int(w) for w in a.decode_workers.split(",")]
     detectors = {

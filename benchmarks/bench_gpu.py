@@ -257,7 +257,8 @@ def main(argv: Optional[list[str]] = None) -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="te-bench-gpu-"))
     try:
-        generate_sample(tmp / "sample", frames=min(max(a.frames, 2), 20), seed=0, frames_per_scene=20)
+        # the easy sample, pinned: the throughput figures in docs/benchmarks.md were measured on it
+        generate_sample(tmp / "sample", frames=min(max(a.frames, 2), 20), seed=0, frames_per_scene=20, realism="easy")
         adapter = NuScenesAdapter(tmp / "sample" / "nuscenes")
         base = adapter.frame_keys()
         keys = [base[i % len(base)] for i in range(a.frames)]

@@ -208,7 +208,10 @@ def main() -> None:
     a.out.mkdir(parents=True, exist_ok=True)
     base = a.out / "base"
     if not (base / "truth.parquet").exists():
-        generate_sample(base, frames=40, seed=1, frames_per_scene=20, overwrite=True)
+        # the easy sample, pinned: docs/benchmarks.md's throughput and memory figures were measured on
+        # it, and a benchmark compares versions on the same input (the realistic default adds walls,
+        # occluders and other LiDAR surfaces, which changes the per-frame work)
+        generate_sample(base, frames=40, seed=1, frames_per_scene=20, overwrite=True, realism="easy")
     report: dict = {
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
         "frames": a.frames,

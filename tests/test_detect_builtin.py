@@ -18,8 +18,13 @@ from detect_common import boxes_rows, recall
 from te_label.foundation.errors import ConfigError
 from te_label.io.shards.reader import read_table
 
-# measured when the shipped model was built (torch 2.14.1 CPU, Ultralytics 8.4.190): sample6 has 91
-# TEs; 97 boxes, class-agnostic recall 0.90, class-aware 0.75, precision 0.85; card mAP50 0.77
+# measured when the shipped model was built (torch 2.14.1 CPU, Ultralytics 8.4.190) on the easy sample6
+# (the default realism then): 91 TEs; 97 boxes, class-agnostic recall 0.90, class-aware 0.75, precision
+# 0.85; card mAP50 0.77. sample6 is now the realistic one (real sizes, backplates, occluders, jittered
+# boxes), which the model, trained on easy scenes, never saw: 78 TEs, 88 boxes, recall 0.94, class-aware
+# 0.89, precision 0.83. The bounds say what the test is about, not either measurement: the model finds
+# most TEs of a world it never saw (recall 0.8), mostly with the right class (0.65), with few spurious
+# boxes (precision 0.7).
 RECALL_BOUND = 0.8  # class-agnostic, IoU >= 0.5 one-to-one, conf 0.25, on sample6
 CLASS_RECALL_BOUND = 0.65  # class-aware, same matching
 PRECISION_BOUND = 0.7  # matched boxes / boxes, class-agnostic

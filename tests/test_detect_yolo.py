@@ -1,11 +1,19 @@
 """The detector end to end with a yolo26n trained here, from random weights, on a generated sample.
 
-Training (module fixture, through ``te-label train-detector``): ``sample20`` (seed 0, two scenes,
-all 13 classes) as 128 px windows around its TEs at native pixel scale plus background windows,
-8 epochs with the recipe (mosaic + mixup, no HSV, no flip, repeat factors, cls gain 1.0) and
-``--preset cpu-tiny``: about 90 s on one CPU core. Detection runs on the full 1600x900 frames
-of ``sample6`` (seed 3: another generated world, never seen in training) at imgsz 1600 (native
-scale).
+Training (module fixture, through ``te-label train-detector``): the easy sample (seed 0, 20
+frames, two scenes, all 13 classes) as 128 px windows around its TEs at native pixel scale plus
+background windows, 8 epochs with the recipe (mosaic + mixup, no HSV, no flip, repeat factors, cls
+gain 1.0) and ``--preset cpu-tiny``: about 90 s on one CPU core. Detection runs on the full
+1600x900 frames of an easy 6-frame sample (seed 3: another generated world, never seen in
+training) at imgsz 1600 (native scale).
+
+Both samples pin ``realism="easy"`` (the default is realistic): what this module tests is
+train-detector's recipe and the detect -> eval -> lift chain on the model it writes, and its
+recall floor asks whether a 90-second training learned anything that carries to another world.
+That needs a look such a training can learn: on the realistic samples (five head types,
+backplates, occluders, 200 mm heads at 80 m) the same training reached a class-agnostic recall of
+0.13, too close to nothing to tell a working pipeline from a broken one. Detection on realistic
+scenes is measured with the shipped model (``test_detect_builtin.py``).
 
 The recall bound is class-agnostic (a TE counts when one predicted box overlaps it at IoU >= 0.5,
 one-to-one, conf 0.25): a from-scratch model after a CPU minute and a half localises TEs far
@@ -31,7 +39,7 @@ from te_label.io.shards.reader import read_table
 pytestmark = pytest.mark.slow  # trains a detector (minutes on CPU)
 need("torch", "ultralytics", extra="models")
 
-RECALL_BOUND = 0.3  # class-agnostic, IoU >= 0.5, conf 0.25, on sample6 (measured 0.42)
+RECALL_BOUND = 0.3  # class-agnostic, IoU >= 0.5, conf 0.25, on the held-out sample (measured 0.42)
 CLASS_RECALL_BOUND = 0.15  # class-aware, same matching (measured 0.24)
 BOXES_PER_TE_BOUND = 3.0  # the recall must not come from a carpet of boxes (measured 1.9)
 TRAIN_ARGS = [
@@ -59,26 +67,44 @@ TRAIN_ARGS = [
 
 
 @pytest.fixture(scope="module")
-def trained(sample20, tmp_path_factory):
+def train_sample(sample20_easy):
+    """Seed 0, 20 frames, easy realism (see the module docstring for why easy)."""
+    return sample20_easy
+
+
+@pytest.fixture(scope="module")
+def held_out_sample(tmp_path_factory):
+    """Seed 3, 6 frames in one scene, easy realism: another world than the training one."""
+    from te_label.sample import generate_sample
+
+    out = tmp_path_factory.mktemp("sample6_easy")
+    generate_sample(out, frames=6, seed=3, frames_per_scene=6, realism="easy")
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(train_sample, tmp_path_factory):
     out = tmp_path_factory.mktemp("detector")
     # a process of its own: training seeds the global RNGs and sets torch's thread count and deterministic mode
-    proc = run_cli("train-detector", "--sample", sample20, "--out", out, *TRAIN_ARGS, timeout=900, check=True, subprocess=True)
+    proc = run_cli(
+        "train-detector", "--sample", train_sample, "--out", out, *TRAIN_ARGS, timeout=900, check=True, subprocess=True
+    )
     return out, proc
 
 
 @pytest.fixture(scope="module")
-def held_out(sample6):
-    """(frame tokens, truth rows) of sample6: another seed's world, never seen in training."""
+def held_out(held_out_sample):
+    """(frame tokens, truth rows) of held_out_sample: another seed's world, never seen in training."""
     from te_label.io.datasets.nuscenes import NuScenesAdapter
 
-    truth = pq.read_table(sample6 / "truth.parquet").to_pylist()
-    frames = {k.frame_token for k in NuScenesAdapter(sample6 / "nuscenes").frame_keys()}
+    truth = pq.read_table(held_out_sample / "truth.parquet").to_pylist()
+    frames = {k.frame_token for k in NuScenesAdapter(held_out_sample / "nuscenes").frame_keys()}
     assert len(frames) == 6 and len(truth) >= 60
     return frames, truth
 
 
 @pytest.fixture(scope="module")
-def detected(trained, sample6, tmp_path_factory):
+def detected(trained, held_out_sample, tmp_path_factory):
     out_dir, _ = trained
     out = tmp_path_factory.mktemp("detect") / "boxes.jsonl"
     summary = out.with_name("summary.json")
@@ -86,7 +112,7 @@ def detected(trained, sample6, tmp_path_factory):
     proc = run_cli(
         "detect",
         "--dataroot",
-        sample6 / "nuscenes",
+        held_out_sample / "nuscenes",
         "--model",
         out_dir / "model.pt",
         "--out",
@@ -101,7 +127,7 @@ def detected(trained, sample6, tmp_path_factory):
     return out, json.loads(summary.read_text()), proc
 
 
-def test_training_follows_the_recipe(trained, sample20, held_out):
+def test_training_follows_the_recipe(trained, train_sample, held_out):
     out, proc = trained
     report = json.loads((out / "train_report.json").read_text())
     recipe = report["recipe"]
@@ -124,7 +150,7 @@ def test_training_follows_the_recipe(trained, sample20, held_out):
     frames, _ = held_out
     from te_label.io.datasets.nuscenes import NuScenesAdapter
 
-    train_frames = {k.frame_token for k in NuScenesAdapter(sample20 / "nuscenes").frame_keys()}
+    train_frames = {k.frame_token for k in NuScenesAdapter(train_sample / "nuscenes").frame_keys()}
     train_images = [p.name for p in (out / "dataset" / "images" / "train").iterdir()]
     assert train_images and {name.split("_c")[0] for name in train_images} <= train_frames
     assert not train_frames & frames
@@ -151,7 +177,7 @@ def test_detect_finds_the_held_out_tes(detected, held_out, capsys):
     aware = _recall(truth, preds, class_aware=True)
     with capsys.disabled():
         print(
-            f"\n[detect] sample6 TEs {len(truth)}, boxes {len(preds)}: class-agnostic recall {agnostic:.3f}, "
+            f"\n[detect] easy sample6 TEs {len(truth)}, boxes {len(preds)}: class-agnostic recall {agnostic:.3f}, "
             f"class-aware {aware:.3f}"
         )
     assert agnostic >= RECALL_BOUND
@@ -161,11 +187,11 @@ def test_detect_finds_the_held_out_tes(detected, held_out, capsys):
     assert summary["settings"]["imgsz"] == 1600 and summary["settings"]["tta_scales"] is None
 
 
-def test_eval_detect_on_the_detections(detected, held_out, sample6, tmp_path, capsys):
+def test_eval_detect_on_the_detections(detected, held_out, held_out_sample, tmp_path, capsys):
     out, _, _ = detected
     _, truth = held_out
     report_path = tmp_path / "eval.json"
-    proc = run_cli("eval-detect", out, "--truth", sample6 / "truth.parquet", "--json", report_path, check=True)
+    proc = run_cli("eval-detect", out, "--truth", held_out_sample / "truth.parquet", "--json", report_path, check=True)
     report = json.loads(report_path.read_text())
     o = report["overall"]
     with capsys.disabled():
@@ -179,13 +205,13 @@ def test_eval_detect_on_the_detections(detected, held_out, sample6, tmp_path, ca
     assert "DET_t" in proc.stdout
 
 
-def test_detect_then_lift(detected, held_out, sample6, tmp_path):
+def test_detect_then_lift(detected, held_out, held_out_sample, tmp_path):
     """`te-label detect ... && te-label lift --boxes ...`: the boxes are lifted with their scores."""
     out, _, _ = detected
     frames, _ = held_out
     rows = _rows(out)
     run = tmp_path / "run"
-    run_cli("lift", "--dataroot", sample6 / "nuscenes", "--boxes", out, "--out", run, "--no-progress", check=True)
+    run_cli("lift", "--dataroot", held_out_sample / "nuscenes", "--boxes", out, "--out", run, "--no-progress", check=True)
     got = {r["frame_token"]: r for r in read_table(run).to_pylist()}
     for token in frames:
         assert got[token]["status"] == "ok", got[token]["error"]
@@ -197,26 +223,28 @@ def test_detect_then_lift(detected, held_out, sample6, tmp_path):
     assert set(got) == frames  # the detector saw every frame: none is "no annotation"
 
 
-def test_run_with_the_detect_stage(trained, sample6, tmp_path):
+def test_run_with_the_detect_stage(trained, held_out_sample, tmp_path):
     out_dir, _ = trained
     pipeline = yaml.safe_load((REPO / "pipelines" / "detect.yaml").read_text())
     pipeline["detect"].update({"model": str(out_dir / "model.pt"), "imgsz": 640})
     path = tmp_path / "detect.yaml"
     path.write_text(yaml.safe_dump(pipeline))
     run = tmp_path / "run"
-    proc = run_cli("run", "--pipeline", path, "--dataroot", sample6 / "nuscenes", "--out", run, "--limit", "3", "--no-progress")
+    proc = run_cli(
+        "run", "--pipeline", path, "--dataroot", held_out_sample / "nuscenes", "--out", run, "--limit", "3", "--no-progress"
+    )
     assert proc.returncode == 0, proc.stderr
     rows = read_table(run).to_pylist()
     assert len(rows) == 3 and all(r["status"] == "ok" for r in rows)
     assert all(te["score"] < 1.0 and te["te_id"].startswith("CAM_FRONT:") for r in rows for te in r["tes"])
 
 
-def test_a_bad_image_gives_an_error_row_and_the_rest_are_detected(trained, sample6, tmp_path):
+def test_a_bad_image_gives_an_error_row_and_the_rest_are_detected(trained, held_out_sample, tmp_path):
     from te_label.io.datasets.nuscenes import NuScenesAdapter
 
     out_dir, _ = trained
     sample = tmp_path / "sample"
-    shutil.copytree(sample6, sample)
+    shutil.copytree(held_out_sample, sample)
     adapter = NuScenesAdapter(sample / "nuscenes")
     keys = adapter.frame_keys()
     corrupt = adapter.load_frame(keys[1]).camera("CAM_FRONT").image_path
@@ -273,12 +301,12 @@ def _detector(trained, **kw):
     return YoloDetector(str(out_dir / "model.pt"), **kw)
 
 
-def _held_out_images(sample6, held_out):
+def _held_out_images(held_out_sample, held_out):
     from te_label.io.datasets.nuscenes import NuScenesAdapter
     from te_label.stages.detect.yolo import decode_bgr
 
     frames, _ = held_out
-    adapter = NuScenesAdapter(sample6 / "nuscenes")
+    adapter = NuScenesAdapter(held_out_sample / "nuscenes")
     out = []
     for k in adapter.frame_keys():
         if k.frame_token in frames:
@@ -287,14 +315,14 @@ def _held_out_images(sample6, held_out):
     return out
 
 
-def test_tta_fused_boxes_are_well_formed(trained, sample6, held_out):
+def test_tta_fused_boxes_are_well_formed(trained, held_out_sample, held_out):
     from te_label.foundation.geometry.boxes import iou_matrix
     from te_label.stages.detect.yolo import fuse_boxes, scaled_imgsz
 
     scales = (0.7, 1.0, 1.4)
     det = _detector(trained, imgsz=960, conf=0.1, tta_scales=scales)
     assert [scaled_imgsz(960, s) for s in scales] == [672, 960, 1344]
-    ((token, image),) = _held_out_images(sample6, held_out)[:1]
+    ((token, image),) = _held_out_images(held_out_sample, held_out)[:1]
     h, w = image.shape[:2]
     per_scale = det.predict_scales([image], scales)[0]
     assert sum(len(b) for b in per_scale) > 0
@@ -321,7 +349,7 @@ def test_tta_fused_boxes_are_well_formed(trained, sample6, held_out):
     assert len(out) == len(fuse_boxes(per_scale, w, h, "wbf", det.tta_iou, det.conf, det.max_det))
 
 
-def test_tta_upscaling_recalls_small_tes_that_one_scale_misses(trained, sample6, held_out):
+def test_tta_upscaling_recalls_small_tes_that_one_scale_misses(trained, held_out_sample, held_out):
     """Constructed case: at imgsz 960 (0.6 of the native 1600) small TEs (<= 40 px tall) fall below
     what the model learned to see; adding the 1.4x scale (imgsz 1344) recovers them (measured:
     2 of 71 at 1.0x, 18 with TTA)."""
@@ -329,7 +357,7 @@ def test_tta_upscaling_recalls_small_tes_that_one_scale_misses(trained, sample6,
     from te_label.stages.detect.yolo import fuse_boxes
 
     _, truth = held_out
-    images = _held_out_images(sample6, held_out)
+    images = _held_out_images(held_out_sample, held_out)
     tokens = {token for token, _ in images}
     small = [t for t in truth if t["frame_token"] in tokens and t["y_max_px"] - t["y_min_px"] <= 40]
     assert len(small) >= 15
@@ -352,7 +380,7 @@ def test_tta_upscaling_recalls_small_tes_that_one_scale_misses(trained, sample6,
     assert len(found_1 - found_tta) <= 1  # fusion keeps what one scale found
 
 
-def test_a_model_whose_names_are_not_te_classes_is_refused(trained, sample6, tmp_path):
+def test_a_model_whose_names_are_not_te_classes_is_refused(trained, held_out_sample, tmp_path):
     from te_label.foundation.errors import ConfigError
     from te_label.stages.detect.yolo import class_map, te_model_yaml
 
@@ -376,7 +404,7 @@ def test_a_model_whose_names_are_not_te_classes_is_refused(trained, sample6, tmp
     bad = tmp_path / "te-bad-yolo26n.yaml"
     bad.write_text(yaml.safe_dump(d))
     out = tmp_path / "boxes.jsonl"
-    proc = run_cli("detect", "--dataroot", sample6 / "nuscenes", "--model", bad, "--out", out, "--no-progress")
+    proc = run_cli("detect", "--dataroot", held_out_sample / "nuscenes", "--model", bad, "--out", out, "--no-progress")
     assert proc.returncode == 2
     assert "'car'" in proc.stderr and "'Person'" in proc.stderr and "4: " in proc.stderr and "11: " in proc.stderr
     assert "Turn-Left" not in proc.stderr  # case and hyphens aside, it is turn_left

@@ -125,15 +125,14 @@ def test_run_writes_topology_next_to_the_frames(olv2_run):
     assert not np.allclose(vecs[sentences[0]], vecs[sentences[1]])
 
 
-@pytest.mark.slow  # the sentence encoder (olv2_run embeds with all-MiniLM-L6-v2)
-def test_sentences_are_byte_identical_to_the_template(olv2_run, sample20):
-    out, _ = olv2_run
-    rows = _topology(out)
+def _check_sentences(rows, sample):
+    """Every OpenLane-V2 frame's sentence equals the template read from its file; (frames whose ego
+    lane connects a turn, frames with governing TEs)."""
     seen_turn = seen_tes = 0
     for r in rows:
         info = json.loads(
             (
-                sample20
+                sample
                 / "openlanev2"
                 / r["frame_token"].split("/")[0]
                 / r["frame_token"].split("/")[1]
@@ -150,7 +149,41 @@ def test_sentences_are_byte_identical_to_the_template(olv2_run, sample20):
         assert {e["from_lane_id"] for e in r["lclc"]} <= lane_ids and {e["te_id"] for e in r["lcte"]} <= {
             str(t["id"]) for t in info["annotation"]["traffic_element"]
         }
-    assert seen_turn and seen_tes and any(not r["governing_te_ids"] for r in rows) is not None
+    return seen_turn, seen_tes
+
+
+@pytest.mark.slow  # the sentence encoder (olv2_run embeds with all-MiniLM-L6-v2)
+def test_sentences_are_byte_identical_to_the_template(olv2_run, sample20):
+    out, _ = olv2_run
+    rows = _topology(out)
+    _, seen_tes = _check_sentences(rows, sample20)
+    # (sample20, the realistic seed 0, has intersections, but in no frame is the ego on an approach
+    # lane: the turn phrases are checked on another seed, test_sentences_with_turns_match_the_template)
+    assert len(rows) == 18 and seen_tes
+
+
+def test_sentences_with_turns_match_the_template(tmp_path):
+    """The sentences of frames whose ego lane connects turns (realistic seed 2: 13 of 18 annotated frames)."""
+    from te_label.pipeline import load_config
+    from te_label.runs.job import run_job
+    from te_label.sample import generate_sample
+
+    sample, out = tmp_path / "sample", tmp_path / "run"
+    generate_sample(sample, frames=20, seed=2, realism="realistic")
+    cfg = load_config(
+        REPO / "pipelines" / "openlanev2.yaml",
+        {
+            "out": str(out),
+            "dataroot": str(sample / "openlanev2"),
+            "openlanev2": str(sample / "openlanev2"),
+            "progress": False,
+            "topo": {"encoder": "none"},  # the sentence does not depend on the encoder
+        },
+    )
+    run_job(cfg, log=lambda m: None)
+    rows = _topology(out)
+    seen_turn, seen_tes = _check_sentences(rows, sample)
+    assert len(rows) == 18 and seen_turn >= 5 and seen_tes
 
 
 @pytest.mark.slow  # the sentence encoder (olv2_run embeds with all-MiniLM-L6-v2)

@@ -9,10 +9,13 @@ real nuScenes calibration, simulates LIDAR_TOP sweeps by ray casting, and writes
   centerlines, LCLC and LCTE, and an image copy),
 - ``out_dir/truth.parquet`` (one row per annotated TE per frame, ``TRUTH_SCHEMA``).
 
+``realism``: ``realistic`` (the default; ``realism``: real element sizes, poles, walls close
+behind, occluders, box jitter) or ``easy`` (every element at the size prior's size).
+
 Modules: ``sensors`` (calibration, beam pattern), ``world`` (primitives, layout, ego motion),
 ``raycast``, ``render`` (PIL painter's renderer), ``glyphs`` (sign faces), ``lidar``,
-``annotate`` (boxes and truth), ``lanes`` (centerlines, intersections, LCLC, LCTE), ``writer``
-(nuScenes / OpenLane-V2 / Parquet), ``generate``.
+``annotate`` (boxes and truth), ``realism`` (the realistic setting), ``lanes`` (centerlines,
+intersections, LCLC, LCTE), ``writer`` (nuScenes / OpenLane-V2 / Parquet), ``generate``.
 """
 
 from te_label.sample.generate import SampleExistsError, SampleOptionError, SampleSummary, generate_sample

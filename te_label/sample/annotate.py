@@ -5,8 +5,9 @@ camera, its box lies fully inside the image, the box is at least ``MIN_BOX_HEIGH
 the camera ray to its face centre meets no other primitive (its own pole and arm excluded).
 
 Box: the bounding box of the projected face outline (housing front face corners, or the disc
-perimeter) grown by one random margin of 0-1.5 px on every side, each edge rounded to the
-nearest integer pixel (pixel centres on integers, as the intrinsics).
+perimeter) grown by one random margin of 0-1.5 px on every side (easy setting; the realistic one,
+the default, moves each edge on its own: see below), each edge rounded to the nearest integer
+pixel (pixel centres on integers, as the intrinsics).
 
 LiDAR support: ``num_lidar_hits`` counts the sweep's returns on the TE's housing or disc.
 ``has_background_points``: some return from another primitive (or the ground) projects inside
