@@ -136,8 +136,8 @@ def _merge_one_at_a_time(tracks, cfg):
 def test_heap_merge_equals_the_one_at_a_time_merge(seed, budget, monkeypatch):
     """Tracks that the association left apart (each seen once, in its own step, 0.3 m noise on a 2 m grid):
     the heap-ordered merge makes exactly the merges of the old search-per-merge loop, in the same order;
-    also where its first candidate pairs are formed in chunks of 16 tracks (``budget`` 64, not the
-    default ``_PAIR_BUDGET``)."""
+    also where its first candidate pairs are formed in chunks of at most 64 (``budget``, not the default
+    ``_PAIR_BUDGET``: a few tracks per chunk)."""
     from te_label.runs.aggregate import scene
     from te_label.runs.aggregate.scene import _merge, _Track, _TrackTable
 
@@ -213,7 +213,7 @@ def test_track_index_gives_every_pair_the_dense_gate_accepts_as_tracks_change():
 @pytest.mark.parametrize("seed", range(2))
 def test_association_in_chunks_gives_the_same_tracks(seed, monkeypatch):
     """The association forms its candidate pairs in chunks of at most ``_PAIR_BUDGET`` (memory): with a
-    budget of a few pairs (chunks of 16 elements) the tracks and their observations are those of one
+    budget of 64 pairs (a chunk per element or few) the tracks and their observations are those of one
     chunk. The scene is a dense one whose gate reaches far (the association's along-ray sigma at 30 %
     of the range, as a monocular depth gives it), seen in 3 steps with 0.3 m noise."""
     from te_label.runs.aggregate import scene
@@ -229,5 +229,38 @@ def test_association_in_chunks_gives_the_same_tracks(seed, monkeypatch):
         return sorted(tuple(o.index for o in t.obs) for t in _associate(obs, AggregateConfig(), AggregateStats()))
 
     whole = run(1 << 40)
-    assert run(64) == whole
+    assert run(64) == whole and run(2000) == whole
     assert len(whole) < len(obs) and max(len(t) for t in whole) > 1  # associations that could go wrong
+
+
+def test_pair_chunks_hold_the_budget_and_every_pair():
+    """``TrackIndex.pair_chunks``: each chunk at most ``budget`` candidates (or one element alone), their
+    union the pairs of one search, elements in order; with tracks moved since the snapshot."""
+    from te_label.runs.aggregate.gating import TrackIndex, budget_chunks
+
+    assert list(budget_chunks(np.array([3, 3, 3, 10, 1, 1]), 6)) == [(0, 2), (2, 3), (3, 4), (4, 6)]
+    rng = np.random.default_rng(7)
+    x = rng.uniform(0, 20, (400, 3))
+    c = np.repeat(np.eye(3)[None] * 0.5, 400, 0)
+    index = TrackIndex()
+    for t in range(300):
+        index.changed(t, c[t])
+    x_b, c_b = rng.uniform(0, 20, (120, 3)), c[:120]
+    index.pairs(x[:300], x_b, c_b, 0.04, 16.0)  # the snapshot: the first 300 tracks
+    x[:40] += 3.0  # 40 of them move, 100 are new
+    for t in list(range(40)) + list(range(300, 400)):
+        index.changed(t, c[t])
+    whole = set(zip(*(a.tolist() for a in index.pairs(x, x_b, c_b, 0.04, 16.0))))
+    chunks = list(index.pair_chunks(x, x_b, c_b, 0.04, 16.0, budget=50))
+    assert len(chunks) > 5
+    got: list[tuple[int, int]] = []
+    last = -1
+    for i, j in chunks:
+        assert len(i) <= 50 or len(set(j.tolist())) == 1
+        if j.size:
+            assert j.min() > last  # consecutive elements, each in one chunk
+            last = int(j.max())
+        got += list(zip(i.tolist(), j.tolist()))
+    assert len(got) == len(set(got)) and set(got) == whole
+    d = np.linalg.norm(x[:, None] - x_b[None], axis=2)
+    assert {(int(a), int(b)) for a, b in zip(*np.nonzero(d < 4.0))} <= whole  # well inside the gate's reach

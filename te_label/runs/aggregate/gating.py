@@ -39,15 +39,39 @@ def gated_pairs(
     return i, j.astype(np.int64)
 
 
+def budget_chunks(counts: np.ndarray, budget: int) -> Iterator[tuple[int, int]]:
+    """Consecutive ranges ``[lo, hi)`` of items whose ``counts`` sum to at most ``budget`` (an item over it alone).
+
+    The candidate pairs of a dense scene are formed chunk by chunk, each chunk's counted in advance
+    (``cKDTree.query_ball_point(..., return_length=True)``, which builds no lists), so their memory
+    is bounded by the budget while a sparse scene still takes few, large chunks.
+    """
+    ends = np.cumsum(counts, dtype=np.int64)
+    lo, n = 0, len(ends)
+    while lo < n:
+        base = int(ends[lo - 1]) if lo else 0
+        hi = max(lo + 1, int(np.searchsorted(ends, base + budget, side="right")))
+        yield lo, hi
+        lo = hi
+
+
+def _flatten(hits: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row per hit, hit) of ``query_ball_point``'s lists ``hits``, one list per row of ``rows``."""
+    lens = [len(h) for h in hits]
+    total = int(sum(lens))
+    return np.repeat(rows, lens), np.fromiter((k for h in hits for k in h), dtype=np.int64, count=total)
+
+
 class TrackIndex:
     """Radius search over the tracks of a scene, whose set grows and whose positions change step by step.
 
     A k-d tree over a snapshot of the positions serves the tracks that did not change since it was
-    built; the tracks created or re-estimated since (``changed``) are searched apart, from a small tree
-    over the step's elements. The snapshot is rebuilt when those exceed ``max(1024, 8 sqrt(n))``, so a
-    step costs its elements times log n plus its changed tracks, not a new tree over every track (which
-    made a long log quadratic in its tracks). The pairs are the same superset as ``gated_pairs``
-    gives (the radius uses the largest track trace seen, an upper bound), so the gate keeps exactly
+    built; the tracks created or re-estimated since (``changed``) are searched apart, in a small tree
+    over them. The snapshot is rebuilt when those exceed ``max(1024, 8 sqrt(n))``, so a step costs
+    its elements times log n plus its changed tracks, not a new tree over every track (which made a
+    long log quadratic in its tracks). The pairs are the same superset as ``gated_pairs`` gives (the
+    radius uses the largest trace of the tracks' current covariances, kept beside them: one track
+    whose covariance was wide once does not widen every later search), so the gate keeps exactly
     the same pairs.
     """
 
@@ -55,41 +79,67 @@ class TrackIndex:
         self._tree: cKDTree | None = None
         self._n_tree = 0
         self._changed: set[int] = set()
-        self.max_trace = 0.0
+        self._trace = np.zeros(1024)  # each track's covariance trace now
+
+    def _traces(self, first: int, traces: np.ndarray) -> None:
+        end = first + len(traces)
+        if end > len(self._trace):
+            self._trace = np.concatenate([self._trace, np.zeros(max(end, 2 * len(self._trace)) - len(self._trace))])
+        self._trace[first:end] = traces
 
     def changed(self, t: int, cov: np.ndarray) -> None:
         """Track ``t`` was created or moved; ``cov`` its covariance now."""
-        self.max_trace = max(self.max_trace, float(np.trace(cov)))
+        self._traces(t, np.array([np.trace(cov)]))
         if t < self._n_tree:
             self._changed.add(t)
+
+    def added(self, first: int, covs: np.ndarray) -> None:
+        """Tracks ``first``, ``first + 1``, ... were created with covariances ``covs`` (n, 3, 3)."""
+        if len(covs):
+            self._traces(first, _trace(covs))
+            self._changed.update(range(first, min(first + len(covs), self._n_tree)))
 
     def pairs(
         self, x: np.ndarray, x_b: np.ndarray, cov_b: np.ndarray, floor_trace: float, chi2: float
     ) -> tuple[np.ndarray, np.ndarray]:
         """Pairs (i into the tracks ``x``, j into the elements) that can pass the gate (see ``gated_pairs``)."""
+        parts = list(self.pair_chunks(x, x_b, cov_b, floor_trace, chi2, budget=None))
+        if not parts:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+    def pair_chunks(
+        self, x: np.ndarray, x_b: np.ndarray, cov_b: np.ndarray, floor_trace: float, chi2: float, budget: int | None
+    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """``pairs`` in chunks of consecutive elements, each of at most ``budget`` candidates (None: one chunk)."""
         n = len(x)
         if n == 0 or len(x_b) == 0:
-            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+            return
         if self._tree is None or len(self._changed) + n - self._n_tree > max(1024, 8 * int(np.sqrt(n))):
             self._tree, self._n_tree = cKDTree(x, copy_data=True), n  # x is updated in place later
             self._changed.clear()
-        trace_b = _trace(cov_b)
-        radius = np.sqrt(chi2 * (self.max_trace + trace_b + floor_trace))
-        hits = self._tree.query_ball_point(x_b, r=radius)
-        stale = self._changed
-        j = np.repeat(np.arange(len(x_b)), [len(h) for h in hits])
-        i = np.fromiter((k for h in hits for k in h), dtype=np.int64, count=len(j))
-        if stale:  # their snapshot positions are old: drop those hits, search them where they are now
-            keep = ~np.isin(i, np.fromiter(stale, dtype=np.int64, count=len(stale)))
-            i, j = i[keep], j[keep]
-        moved = np.array(sorted(stale) + list(range(self._n_tree, n)), dtype=np.int64)
-        if moved.size:
-            r_max = float(np.sqrt(chi2 * (self.max_trace + float(trace_b.max()) + floor_trace)))
-            near = cKDTree(x_b).query_ball_point(x[moved], r=r_max)
-            mi = np.repeat(moved, [len(h) for h in near])
-            mj = np.fromiter((k for h in near for k in h), dtype=np.int64, count=len(mi))
-            i, j = np.concatenate([i, mi]), np.concatenate([j, mj])
-        return i, j.astype(np.int64)
+        radius = np.sqrt(chi2 * (float(self._trace[:n].max()) + _trace(cov_b) + floor_trace))
+        stale = np.fromiter(self._changed, dtype=np.int64, count=len(self._changed))
+        # their snapshot positions are old: their hits there are dropped, they are searched where they are now
+        moved = np.concatenate([np.sort(stale), np.arange(self._n_tree, n, dtype=np.int64)])
+        moved_tree = cKDTree(x[moved]) if moved.size else None
+        if budget is None:
+            ranges: Iterator[tuple[int, int]] = iter([(0, len(x_b))])
+        else:
+            counts = self._tree.query_ball_point(x_b, r=radius, return_length=True)
+            if moved_tree is not None:
+                counts = counts + moved_tree.query_ball_point(x_b, r=radius, return_length=True)
+            ranges = budget_chunks(counts, budget)
+        for lo, hi in ranges:
+            rows = np.arange(lo, hi, dtype=np.int64)
+            j, i = _flatten(self._tree.query_ball_point(x_b[lo:hi], r=radius[lo:hi]), rows)
+            if stale.size:
+                keep = ~np.isin(i, stale)
+                i, j = i[keep], j[keep]
+            if moved_tree is not None:
+                mj, mk = _flatten(moved_tree.query_ball_point(x_b[lo:hi], r=radius[lo:hi]), rows)
+                i, j = np.concatenate([i, moved[mk]]), np.concatenate([j, mj])
+            yield i, j
 
 
 def gated_self_pairs(x: np.ndarray, cov: np.ndarray, floor_trace: float, chi2: float) -> tuple[np.ndarray, np.ndarray]:

@@ -8,8 +8,9 @@ element's association covariance (tight across the viewing ray, loose along it: 
 distance to the back-projected ray is what discriminates, also where the monocular depth is
 poor) plus ``assoc_floor_m``; pairs of another kind (light vs sign) or beyond ``gate_chi2`` are
 never matched, and unmatched elements start tracks. After the pass, tracks of one kind that were
-never seen in the same step and whose positions agree (``merge_chi2``) are merged. Then each
-track's position is estimated (``estimate.estimate_track``), light states are smoothed
+never seen in the same step and whose positions agree (``merge_chi2``) are merged, and views whose
+ray misses their track (``Estimate.missed``: another element's) are split off into tracks of their
+own. Then each track's position is estimated (``estimate.estimate_track``), light states are smoothed
 (``states.LightHMM``), and every element gets its track's position in its own frame.
 """
 
@@ -28,7 +29,7 @@ from te_label.foundation.records.classes import LIGHT
 from te_label.runs.aggregate.calib import AdapterCalibration, CameraPose, SceneFit, pose_from_row
 from te_label.runs.aggregate.config import AggregateConfig
 from te_label.runs.aggregate.estimate import Estimate, Observation, estimate_track
-from te_label.runs.aggregate.gating import TrackIndex, assign_sparse
+from te_label.runs.aggregate.gating import TrackIndex, assign_sparse, budget_chunks
 from te_label.runs.aggregate.records import (
     CALIB_NONE,
     FALLBACK_NO_POSE,
@@ -63,6 +64,7 @@ class AggregateStats:
     track_methods: Counter = field(default_factory=Counter)
     outliers: int = 0  # observations not supporting their track's position
     merges: int = 0
+    split_observations: int = 0  # observations whose ray missed their track's position, given tracks of their own
     lights_smoothed: int = 0  # light observations whose smoothed state differs from the raw one
     # annotation ids: consecutive observations of a track with the same te_id; consecutive frames'
     # elements sharing a te_id that are in the same track
@@ -86,6 +88,7 @@ class AggregateStats:
             "track_methods": dict(sorted(self.track_methods.items())),
             "outlier_observations": self.outliers,
             "track_merges": self.merges,
+            "observations_split_off": self.split_observations,
             "lights_changed_by_smoothing": self.lights_smoothed,
             "annotation_id_agreement": {
                 "consecutive_track_pairs": self.track_pairs,
@@ -159,7 +162,8 @@ def _observation(
     p_cam = np.asarray(te["center_cam_m"], dtype=np.float64)
     range_m = float(np.linalg.norm(p_cam))
     ref, depth = te.get("reference_depth_m"), float(te["depth_m"])
-    p_mono_cam = p_cam * (float(ref) / depth) if ref is not None and depth > 0 and np.isfinite(ref) and ref > 0 else p_cam
+    has_reference = ref is not None and depth > 0 and bool(np.isfinite(ref)) and ref > 0
+    p_mono_cam = p_cam * (float(ref) / depth) if has_reference else p_cam
     if view is not None:
         p_world = view.world_SE3_cam.transform_points(p_cam)
         p_mono = view.world_SE3_cam.transform_points(p_mono_cam)
@@ -196,6 +200,7 @@ def _observation(
         sigma_assoc_along_m=max(along, cfg.assoc_depth_sigma_rel * range_m),
         sigma_consensus_m=plain,
         error_bound_90_m=float(te["error_bound_90_m"]) if te.get("error_bound_90_m") is not None else None,
+        has_reference=has_reference and view is not None,
     )
 
 
@@ -229,6 +234,13 @@ class _TrackTable:
         self.x[t], self.c[t], self.kind[t] = x, c, kind
         self.index.changed(t, c)
 
+    def add_many(self, tracks: Sequence[_Track], x: np.ndarray, c: np.ndarray, kind: np.ndarray) -> None:
+        """``add`` of many at once (one numpy call, not one per track: a step may start 1,000,000)."""
+        t, n = len(self.tracks), len(tracks)
+        self.tracks.extend(tracks)
+        self.x[t : t + n], self.c[t : t + n], self.kind[t : t + n] = x, c, kind
+        self.index.added(t, c)
+
     def set(self, t: int, track: _Track) -> None:
         self.tracks[t] = track
         self.x[t], self.c[t] = track.estimate.position_world_m, track.estimate.cov_m2
@@ -240,6 +252,10 @@ def _kind_codes(kinds: Sequence[str], codes: dict[str, int]) -> np.ndarray:
 
 
 def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
+    return _split_missed(_merge(_associate_steps(observations, cfg), cfg, stats), cfg, stats)
+
+
+def _associate_steps(observations: Sequence[Observation], cfg: AggregateConfig) -> _TrackTable:
     by_step: dict[int, list[Observation]] = {}
     for o in observations:
         by_step.setdefault(o.step, []).append(o)
@@ -259,12 +275,9 @@ def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats:
             # in chunks of elements, each at most _PAIR_BUDGET candidates, only the pairs that pass are kept:
             # where the association's along-ray sigma is large (30 % of the range) the gate's ball reaches far,
             # and a dense scene's candidates would not fit in memory at once
-            kept: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-            chunk = max(16, _PAIR_BUDGET // n_tracks)
-            for lo in range(0, len(obs), chunk):
-                hi = min(len(obs), lo + chunk)
-                ti, oj = table.index.pairs(x, x_obs[lo:hi], c_obs[lo:hi], float(np.trace(floor)), cfg.gate_chi2)
-                oj = oj + lo
+            none = np.zeros(0, dtype=np.int64)
+            kept: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = [(none, none, np.zeros(0))]  # none may be found
+            for ti, oj in table.index.pair_chunks(x, x_obs, c_obs, float(np.trace(floor)), cfg.gate_chi2, _PAIR_BUDGET):
                 same = table.kind[ti] == kind_obs[oj]
                 ti, oj = ti[same], oj[same]
                 m2 = _mahalanobis2(x_obs[oj] - x[ti], c[ti] + c_obs[oj] + floor[None])
@@ -282,11 +295,35 @@ def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats:
             t.steps.add(step)
             t.est = estimate_track(t.obs, cfg)
             table.set(t_idx, t)
-        for k, j in enumerate(new):
-            o = obs[j]
-            # a track of one observation: its estimate is made when it is read (estimate_track's single path)
-            table.add(_Track(o.kind, [o], {step}, None), o.p_world, c_new[k], int(kind_obs[j]))
-    return _merge(table, cfg, stats)
+        # tracks of one observation: their estimates are made when read (estimate_track's single path)
+        at = np.asarray(new, dtype=np.int64)
+        table.add_many([_Track(obs[j].kind, [obs[j]], {step}, None) for j in new], x_obs[at], c_new, kind_obs[at])
+    return table
+
+
+def _split_missed(tracks: list[_Track], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
+    """Observations whose ray misses their track's position belong to another element: tracks of their own.
+
+    One pass: they are removed, the track re-estimated, and they are associated among themselves (the
+    same gates, in time order), so that two views of a neighbouring element stay together.
+    """
+    out: list[_Track] = []
+    missed: list[Observation] = []
+    for t in tracks:
+        if len(t.obs) < 2:  # one observation: its own ray holds (and its estimate is made only when read)
+            out.append(t)
+            continue
+        drop = set(t.estimate.missed)
+        if not drop or len(drop) >= len(t.obs):
+            out.append(t)
+            continue
+        keep = [o for o in t.obs if o.index not in drop]
+        missed += [o for o in t.obs if o.index in drop]
+        out.append(_Track(t.kind, keep, {o.step for o in keep}, estimate_track(keep, cfg)))
+    if missed:
+        stats.split_observations += len(missed)
+        out += _merge(_associate_steps(sorted(missed, key=lambda o: o.index), cfg), cfg, stats)
+    return out
 
 
 def _merge(table: _TrackTable, cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
@@ -303,12 +340,18 @@ def _merge(table: _TrackTable, cfg: AggregateConfig, stats: AggregateStats) -> l
     if n < 2:
         return [t for t in table.tracks if t is not None]
     x, c, kind = table.x[:n], table.c[:n], table.kind[:n]
+    # tracks seen in one step only (most, in a dense frame), and that step: two of them in the same step can
+    # never merge, their pair is dropped before the distance test (a merged track has two steps or more)
+    one_step = np.fromiter((len(t.steps) == 1 for t in table.tracks if t is not None), dtype=bool, count=n)
+    step = np.fromiter((min(t.steps) for t in table.tracks if t is not None), dtype=np.int64, count=n)
+    if one_step.all() and (step == step[0]).all():  # a scene of one step: nothing can merge
+        return [t for t in table.tracks if t is not None]
     version = np.zeros(n, dtype=np.int64)
     max_trace = float(np.einsum("nii->n", c).max())
     heap: list[tuple[float, int, int, int, int]] = []
 
     def push(a_idx: np.ndarray, b_idx: np.ndarray) -> None:
-        keep = kind[a_idx] == kind[b_idx]
+        keep = (kind[a_idx] == kind[b_idx]) & ~(one_step[a_idx] & one_step[b_idx] & (step[a_idx] == step[b_idx]))
         a_idx, b_idx = a_idx[keep], b_idx[keep]
         if a_idx.size == 0:
             return
@@ -317,17 +360,21 @@ def _merge(table: _TrackTable, cfg: AggregateConfig, stats: AggregateStats) -> l
             a, b = int(a_idx[k]), int(b_idx[k])
             heapq.heappush(heap, (float(m2[k]), a, b, int(version[a]), int(version[b])))
 
-    # the pairs (a < b) within the gate's reach, as gating.gated_self_pairs finds them, in chunks of tracks
-    # (at most _PAIR_BUDGET candidates each; only the pairs that pass enter the heap)
+    # the pairs (a < b) within the gate's reach (those of gating.gated_self_pairs), counted first: at most
+    # _PAIR_BUDGET of them are formed at once (all, by query_pairs in C, where they fit; else in chunks of
+    # tracks); only the pairs that pass enter the heap
     tree = cKDTree(x, copy_data=True)  # the positions before any merge (x changes in place)
     radius0 = float(np.sqrt(cfg.merge_chi2 * (2.0 * max_trace + floor_trace)))
-    chunk = max(16, _PAIR_BUDGET // n)
-    for lo in range(0, n, chunk):
-        hits = tree.query_ball_point(x[lo : lo + chunk], r=radius0)
-        a0 = np.repeat(np.arange(lo, lo + len(hits)), [len(h) for h in hits])
-        b0 = np.fromiter((k for h in hits for k in h), dtype=np.int64, count=len(a0))
-        later = b0 > a0
-        push(a0[later], b0[later])
+    if (int(tree.count_neighbors(tree, radius0)) - n) // 2 <= _PAIR_BUDGET:  # the count holds self and both orders
+        pairs = tree.query_pairs(r=radius0, output_type="ndarray").astype(np.int64).reshape(-1, 2)
+        push(pairs[:, 0], pairs[:, 1])
+    else:
+        for lo, hi in budget_chunks(tree.query_ball_point(x, r=radius0, return_length=True), _PAIR_BUDGET):
+            hits = tree.query_ball_point(x[lo:hi], r=radius0)
+            a0 = np.repeat(np.arange(lo, hi), [len(h) for h in hits])
+            b0 = np.fromiter((k for h in hits for k in h), dtype=np.int64, count=len(a0))
+            later = b0 > a0
+            push(a0[later], b0[later])
     moved: list[int] = []  # tracks whose position changed by a merge (not where the tree has them)
     while heap:
         _, a, b, va, vb = heapq.heappop(heap)
@@ -341,6 +388,7 @@ def _merge(table: _TrackTable, cfg: AggregateConfig, stats: AggregateStats) -> l
         table.set(keep_at, merged)
         version[keep_at] += 1
         version[gone] += 1
+        one_step[keep_at] = False
         stats.merges += 1
         max_trace = max(max_trace, float(np.trace(c[keep_at])))
         # the merged track's candidates: tracks near its new position (the tree for those that never moved,
