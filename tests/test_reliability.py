@@ -98,7 +98,32 @@ def test_changed_box_annotations_are_refused_not_kept_stale(sample, tmp_path):
     assert run_job(_cfg(sample, out, force=True), **QUIET).frames_labelled == 20
 
 
-def test_config_hash_is_unchanged_by_the_inputs(sample, tmp_path):
+def test_changed_model_weights_are_refused_naming_them(sample, tmp_path):
+    """A local weights file is identified by its content: retrained weights under the same name are a new input.
+    (The size-prior backend does not read ``depth.model``; the run's identity records it all the same.)"""
+    weights = tmp_path / "depth.pt"
+    weights.write_bytes(b"weights v1")
+    out = tmp_path / "run"
+    run_job(_cfg(sample, out, depth={"model": str(weights)}), **QUIET)
+    assert run_job(_cfg(sample, out, depth={"model": str(weights)}), **QUIET).frames_labelled == 0  # unchanged: resumes
+    weights.write_bytes(b"weights v2")  # retrained, same path
+    with pytest.raises(OutputError, match=r"inputs changed.*depth\.model: sha256:"):
+        run_job(_cfg(sample, out, depth={"model": str(weights)}), **QUIET)
+    assert _counts(out, 20) == {"kept": 20, "flagged": 0, "lost": 0}
+
+
+def test_a_corrected_boxes_file_is_refused_not_kept_stale(sample, tmp_path):
+    frames = sorted(_keyframe_rows(sample))
+    boxes = tmp_path / "boxes.jsonl"
+    row = {"camera": "CAM_FRONT", "x_min": 100.0, "y_min": 100.0, "x_max": 120.0, "y_max": 140.0, "class_id": 1, "score": 0.9}
+    boxes.write_text("".join(json.dumps({"frame_token": t, **row}) + "\n" for t in frames))
+    out = tmp_path / "run"
+    run_job(_cfg(sample, out, boxes=str(boxes), box_source="boxes", openlanev2=None), **QUIET)
+    boxes.write_text("".join(json.dumps({"frame_token": t, **row, "x_max": 125.0}) + "\n" for t in frames))  # corrected
+    with pytest.raises(OutputError, match=r"inputs changed.*boxes: sha256:"):
+        run_job(_cfg(sample, out, boxes=str(boxes), box_source="boxes", openlanev2=None), **QUIET)
+    assert _counts(out, 20) == {"kept": 20, "flagged": 0, "lost": 0}
+
     other = tmp_path / "copy"
     shutil.copytree(sample, other)
     assert _cfg(sample, tmp_path / "a").config_hash() == _cfg(other, tmp_path / "b").config_hash()
@@ -351,6 +376,23 @@ def _mutate(sample: Path, frame: str, frames: dict, how: str) -> tuple[str, ...]
         cam["filename"] = "../../etc/passwd"
         _save(sample, "sample_data", sd)
         return ("outside the dataroot",)
+    if how == "path-absolute":  # an absolute path is refused even where it names a file inside the dataroot
+        cam["filename"] = str((sample / "nuscenes" / cam["filename"]).resolve())
+        _save(sample, "sample_data", sd)
+        return ("outside the dataroot", cam["filename"])
+    if how == "symlink-out":  # a link inside the dataroot to an image outside it
+        outside = sample.parent / "outside.jpg"
+        shutil.copy(sample / "nuscenes" / cam["filename"], outside)
+        link = Path(cam["filename"]).with_name("link-out.jpg").as_posix()
+        (sample / "nuscenes" / link).symlink_to(outside)
+        cam["filename"] = link
+        _save(sample, "sample_data", sd)
+        return ("outside the dataroot", link)
+    if how == "fifo-sweep":
+        lidar = sample / "nuscenes" / sd[frames[frame]["lidar"]]["filename"]
+        lidar.unlink()
+        os.mkfifo(lidar)
+        return ("not a regular file", str(lidar))
     image = sample / "nuscenes" / cam["filename"]
     if how == "fifo-image":
         image.unlink()
@@ -370,7 +412,20 @@ def _mutate(sample: Path, frame: str, frames: dict, how: str) -> tuple[str, ...]
     raise AssertionError(how)
 
 
-PROBE = ["quaternion-0.05", "intrinsic-text", "no-width", "pose-text", "path-escape", "fifo-image", "jpeg-garbled", "huge-sweep"]
+PROBE = ["quaternion-0.05", "intrinsic-text", "no-width", "pose-text", "path-escape", "fifo-image", "jpeg-garbled", "huge-sweep",
+         "fifo-sweep", "path-absolute"]  # fmt: skip
+
+
+@pytest.mark.parametrize("how", ["symlink-out"])
+def test_a_nuscenes_path_through_a_symlink_out_of_the_dataroot_is_its_frames_error(sample, tmp_path, how):
+    frames = _keyframe_rows(sample)
+    token = sorted(frames)[3]
+    needles = _mutate(sample, token, frames, how)
+    out = tmp_path / "run"
+    run_job(_cfg(sample, out), **QUIET)
+    r = _rows(out)[token]
+    assert r["status"] == "error" and token in r["error"] and all(n in r["error"] for n in needles), r
+    assert _counts(out, 20) == {"kept": 19, "flagged": 1, "lost": 0}
 
 
 def test_probe_bad_values_each_become_their_frames_error(sample, tmp_path):
