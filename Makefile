@@ -59,7 +59,7 @@ bench-detect: $(STAMP)
 # reliability suite: the probe of issue 19 replayed (bad inputs, reruns, concurrent runs, corrupt shards, full disk)
 .PHONY: test-reliability
 test-reliability: $(STAMP)
-	$(PY) -m pytest -q -ra tests/test_reliability.py
+	$(PY) -m pytest -q -ra tests/test_reliability.py tests/test_reliability_adapters.py tests/test_image_check.py
 
 # aggregation of one scene of 1,000,000 elements (in one frame; over 2,000 steps): time and peak RSS; JSON in bench_out/
 bench-aggregate: $(STAMP)
