@@ -36,7 +36,9 @@ from detect_common import recall as _recall
 
 from te_label.io.shards.reader import read_table
 
-pytestmark = pytest.mark.slow  # trains a detector (minutes on CPU)
+# trains a detector (minutes on CPU); the module fixture's training counts against the first test's
+# timeout, so the suite-wide 600 s would fail it on a loaded 2-core machine (seen at load 5-6)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1500)]
 need("torch", "ultralytics", extra="models")
 
 RECALL_BOUND = 0.3  # class-agnostic, IoU >= 0.5, conf 0.25, on the held-out sample (measured 0.42)
@@ -87,7 +89,7 @@ def trained(train_sample, tmp_path_factory):
     out = tmp_path_factory.mktemp("detector")
     # a process of its own: training seeds the global RNGs and sets torch's thread count and deterministic mode
     proc = run_cli(
-        "train-detector", "--sample", train_sample, "--out", out, *TRAIN_ARGS, timeout=900, check=True, subprocess=True
+        "train-detector", "--sample", train_sample, "--out", out, *TRAIN_ARGS, timeout=1400, check=True, subprocess=True
     )
     return out, proc
 
