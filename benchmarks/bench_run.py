@@ -32,6 +32,13 @@ REPO = Path(__file__).resolve().parents[1]
 TE_LABEL = Path(sys.executable).parent / "te-label"
 
 
+def _link_or_copy(src: str, dst: str) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:  # another file system
+        shutil.copy2(src, dst)
+
+
 def tile_dataset(base: Path, dst: Path, frames: int) -> tuple[Path, Path]:
     """A nuScenes dataroot of ``frames`` keyframes reusing ``base``'s files, and its boxes file."""
     from te_label.sample import generate_sample  # noqa: F401  (base is made by the caller)
@@ -51,7 +58,8 @@ def tile_dataset(base: Path, dst: Path, frames: int) -> tuple[Path, Path]:
     if root.exists():
         shutil.rmtree(root)
     (root / version).mkdir(parents=True)
-    os.symlink(src_root / "samples", root / "samples")
+    # hard links, not a symlink to the base's folder: te-label refuses sensor files that resolve outside the dataroot
+    shutil.copytree(src_root / "samples", root / "samples", copy_function=_link_or_copy)
     samples = sorted(tables["sample"], key=lambda s: s["timestamp"])
     sd_by_sample: dict[str, list[dict]] = {}
     for sd in tables["sample_data"]:

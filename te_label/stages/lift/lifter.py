@@ -23,8 +23,12 @@ from te_label.stages.lift.project import ProjectedPoints, project_to_camera
 from te_label.stages.lift.robust import BoxContext, reference_sigma_log
 
 
-def _vec(p: np.ndarray) -> tuple[float, float, float]:
-    return (float(p[0]), float(p[1]), float(p[2]))
+def _vec3(p: list[float]) -> tuple[float, float, float]:
+    return (p[0], p[1], p[2])
+
+
+_NO_DEPTHS = np.zeros(0)
+_NO_DEPTHS.setflags(write=False)
 
 
 def _opt(x: Optional[float]) -> Optional[float]:
@@ -135,6 +139,10 @@ def lift_frame(
             )
         centers_uv = np.array([d.box.center_px for d in dets], dtype=np.float64).reshape(-1, 2)
         rays_z = cam.ray_dirs_cam(centers_uv)[:, 2]
+        boxes_px = [(d.box.x_min_px, d.box.y_min_px, d.box.x_max_px, d.box.y_max_px) for d in dets]
+        # each box's points by binary search over the points sorted by u, not a mask over all of them per box
+        members = projected.in_boxes(boxes_px) if projected is not None else None
+        sigma_log = reference_sigma_log(backend) if want_context else 0.0
 
         fused_list = []
         for j, (i, det, ref) in enumerate(zip(indices, dets, refs)):
@@ -155,22 +163,22 @@ def lift_frame(
                         view.image_path,
                         "depth",
                     )
-            if projected is not None:
-                inside = projected.in_box(det.box.x_min_px, det.box.y_min_px, det.box.x_max_px, det.box.y_max_px)
+            inside: Optional[np.ndarray] = None
+            if projected is not None and members is not None:
+                inside = members[j]
                 depths = projected.depth_m[inside]
                 pts = projected.points_cam_m[inside] if projected.points_cam_m is not None else None
             else:
-                inside = None
-                depths, pts = np.zeros(0), (np.zeros((0, 3)) if want_points else None)
+                depths, pts = _NO_DEPTHS, (np.zeros((0, 3)) if want_points else None)
             extra = {}
             if want_context:
                 extra["context"] = BoxContext(
-                    (det.box.x_min_px, det.box.y_min_px, det.box.x_max_px, det.box.y_max_px),
+                    boxes_px[j],
                     projected.uv_px[inside] if projected is not None and inside is not None else np.zeros((0, 2)),
                     cam.fx_px,
                     cam.fy_px,
                     te_class(det.class_id).kind,
-                    reference_sigma_log(backend),
+                    sigma_log,
                     1.0 / float(rays_z[j]),
                 )
             fused = fuse(depths, ref_z, params, points_cam_m=pts, **extra)
@@ -184,6 +192,11 @@ def lift_frame(
             p_cam = cam.backproject(centers_uv[lifted], z)
             p_ego = cam.ego_SE3_cam.transform_points(p_cam).reshape(-1, 3)
             p_lidar = lidar_SE3_cam.transform_points(p_cam).reshape(-1, 3) if lidar_SE3_cam is not None else None
+            # plain floats once per camera, not three numpy scalar reads per element and frame
+            cam_rows = [_vec3(r) for r in p_cam.tolist()]
+            ego_rows = [_vec3(r) for r in p_ego.tolist()]
+            lidar_rows = [_vec3(r) for r in p_lidar.tolist()] if p_lidar is not None else None
+        centers = centers_uv.tolist()
         for j, (i, det, ref, ref_z, n_points, fused) in enumerate(fused_list):
             cls = te_class(det.class_id)
             if fused is None:
@@ -208,8 +221,8 @@ def lift_frame(
                 kind=cls.kind,
                 score=float(det.score),
                 box=det.box,
-                center_u_px=float(centers_uv[j, 0]),
-                center_v_px=float(centers_uv[j, 1]),
+                center_u_px=centers[j][0],
+                center_v_px=centers[j][1],
                 depth_m=float(fused.depth_m),
                 depth_source=fused.source,
                 reference_depth_m=_opt(ref_z),
@@ -217,9 +230,9 @@ def lift_frame(
                 lidar_depth_m=fused.lidar_depth_m,
                 num_lidar_points=int(n_points),
                 num_support_points=fused.num_support_points,
-                center_cam_m=_vec(p_cam[k]),
-                center_lidar_m=_vec(p_lidar[k]) if p_lidar is not None else None,
-                center_ego_m=_vec(p_ego[k]),
+                center_cam_m=cam_rows[k],
+                center_lidar_m=lidar_rows[k] if lidar_rows is not None else None,
+                center_ego_m=ego_rows[k],
                 reference_center_depth_m=_opt(ref.center_depth_m) if ref is not None else None,
                 reference_box_depth_m=_opt(ref.box_depth_m) if ref is not None else None,
                 error_bound_90_m=_opt(fused.error_bound_90_m),

@@ -18,7 +18,7 @@ a superset by construction); where that window cannot be found reliably the cull
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 
@@ -43,6 +43,29 @@ class ProjectedPoints:
     def in_box(self, x_min: float, y_min: float, x_max: float, y_max: float) -> np.ndarray:
         u, v = self.uv_px[:, 0], self.uv_px[:, 1]
         return (u >= x_min) & (u <= x_max) & (v >= y_min) & (v <= y_max)
+
+    def in_boxes(self, boxes_px: Sequence[tuple[float, float, float, float]]) -> list[np.ndarray]:
+        """Per box (x_min, y_min, x_max, y_max): the rows inside it, ascending (the points ``in_box`` selects, in order).
+
+        The points are ordered by their pixel column once (a radix sort of small integers) and each
+        box takes its columns by binary search, then tests only those points exactly: a box costs its
+        own points, not a pass over all of them.
+        """
+        u, v = self.uv_px[:, 0], self.uv_px[:, 1]
+        b = np.asarray(boxes_px, dtype=np.float64).reshape(-1, 4)
+        if len(u) == 0 or not (u.min() >= 0 and u.max() < 32767):  # not image pixels: one mask per box
+            return [np.flatnonzero(self.in_box(*box)) for box in b.tolist()]
+        col = u.astype(np.int16)  # floor(u) for u >= 0; u >= x_min gives col >= floor(x_min), likewise x_max
+        order = np.argsort(col, kind="stable")  # radix sort for 16-bit keys: O(n)
+        col_sorted = col[order]
+        lo = np.searchsorted(col_sorted, np.floor(b[:, 0]), side="left")
+        hi = np.searchsorted(col_sorted, np.floor(b[:, 2]), side="right")
+        out = []
+        for k, (x_min, y_min, x_max, y_max) in enumerate(b.tolist()):
+            cand = order[lo[k] : hi[k]]
+            u_c, v_c = u[cand], v[cand]
+            out.append(np.sort(cand[(u_c >= x_min) & (u_c <= x_max) & (v_c >= y_min) & (v_c <= y_max)]))
+        return out
 
 
 def frustum_planes_lidar(
@@ -88,18 +111,25 @@ def frustum_cull(
     dtype = np.float32 if points_lidar.dtype == np.float32 else np.float64
     G, g = G.astype(dtype), g.astype(dtype)
 
-    def inside(cols: np.ndarray, plane: int) -> np.ndarray:
+    def inside(x: np.ndarray, y: np.ndarray, z: np.ndarray, plane: int) -> np.ndarray:
         # column arithmetic, not a BLAS product: thin products are slow and thread-hungry on a busy machine
-        f = cols[:, 0] * G[0, plane]
-        f += cols[:, 1] * G[1, plane]
-        f += cols[:, 2] * G[2, plane]
+        f = x * G[0, plane]
+        f += y * G[1, plane]
+        f += z * G[2, plane]
         return f > -g[plane]
 
-    rows = np.flatnonzero(inside(points_lidar, 0))  # the near plane first: it drops the half behind the camera
-    sub = points_lidar[rows, :3]
-    keep = inside(sub, 1)
-    for plane in (2, 3, 4):
-        keep &= inside(sub, plane)
+    # The cost per point is what matters (a 200k-point sweep, ~5% of it survives). Measured, best of 7 on the
+    # 2-core machine, one frame of benchmarks/bench_lift.py: contiguous column copies, three planes over all
+    # points, the last two over the survivors took 1.38 ms (200k points) / 0.21 ms (35k) against 3.0 / 0.56 ms
+    # for the planes over strided (N, 5) rows gathered with ``points[rows, :3]`` (a slow fancy index).
+    x, y, z = (np.ascontiguousarray(points_lidar[:, k]) for k in range(3))
+    keep = inside(x, y, z, 0)  # near: drops the half behind the camera
+    keep &= inside(x, y, z, 1)  # left and right: a camera sees about a sixth of a 360-degree sweep
+    keep &= inside(x, y, z, 2)
+    rows = np.flatnonzero(keep)
+    x, y, z = x[rows], y[rows], z[rows]
+    keep = inside(x, y, z, 3)
+    keep &= inside(x, y, z, 4)
     return rows[keep]
 
 
@@ -120,7 +150,7 @@ def project_to_camera(
     """
     if cull and len(points_lidar):
         rows = frustum_cull(points_lidar, cam_SE3_lidar, camera, min_depth_m, region_px)
-        xyz = np.asarray(points_lidar[rows, :3], dtype=np.float64)
+        xyz = np.asarray(np.take(points_lidar, rows, axis=0)[:, :3], dtype=np.float64)  # take: faster than [rows, :3]
     else:
         rows = None
         xyz = np.asarray(points_lidar[:, :3], dtype=np.float64)
