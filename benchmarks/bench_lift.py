@@ -17,8 +17,9 @@ fusion rule:
 - ``project``: te-label's lift as shipped (cull to the frustum of the boxes, then project).
 
 Results are checked equal (same depth source and support, depths and centers within 1e-9 m),
-then timed (one BLAS thread unless the environment says otherwise); frames/s and the ratio to
-``plain`` are printed and saved as JSON. The lift with the ``robust`` fusion rule is timed on the
+then timed in CPU seconds of this process (``time.process_time``; one BLAS thread unless the
+environment says otherwise), so that the figures are per core on a shared machine: frames per
+CPU-second and the ratio to ``plain`` are printed and saved as JSON. The lift with the ``robust`` fusion rule is timed on the
 same frames (``robust f/s``; ``robust cost``: its CPU time per frame over the reference rule's,
 the best of ``--repeat`` x 3 alternating runs of the two, so that a busy machine skews both alike). Exit 1 when the NAVSIM-size ratio is below
 ``--min-ratio`` (5).
@@ -190,13 +191,13 @@ def check_equal(plain: list[dict], tes, label: str) -> None:
 
 
 def time_frames(fn, frames, params, prior, repeat: int) -> float:
-    """Best-of-``repeat`` seconds per frame over all frames."""
+    """Best-of-``repeat`` CPU seconds per frame over all frames (process time: the machine is shared, one thread)."""
     best = float("inf")
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for frame, dets, points in frames:
             fn(frame, dets, points, params, prior)
-        best = min(best, (time.perf_counter() - t0) / len(frames))
+        best = min(best, (time.process_time() - t0) / len(frames))
     return best
 
 
@@ -228,9 +229,12 @@ def main(argv=None) -> int:
         "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
         "boxes_per_frame": NUM_BOXES,
         "frames_per_size": args.frames,
+        "timer": "time.process_time (frames per CPU-second)",
+        "load_average_start": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
         "sizes": {},
     }
     print(
+        "frames per CPU-second\n"
         f"{'size':<10}{'points':>8}{'boxes':>7}{'plain f/s':>11}{'nocull f/s':>12}{'project f/s':>13}{'ratio':>8}{'cull gain':>11}"
         f"{'robust f/s':>12}{'robust cost':>13}"
     )
@@ -251,24 +255,25 @@ def main(argv=None) -> int:
         row = {
             "points": n_points,
             "boxes": n_boxes,
-            "plain_frames_per_s": 1 / t_plain,
-            "project_nocull_frames_per_s": 1 / t_nocull,
-            "project_frames_per_s": 1 / t_proj,
+            "plain_frames_per_cpu_s": 1 / t_plain,
+            "project_nocull_frames_per_cpu_s": 1 / t_nocull,
+            "project_frames_per_cpu_s": 1 / t_proj,
             "ratio_vs_plain": t_plain / t_proj,
             "cull_gain": t_nocull / t_proj,
-            "plain_ms": 1e3 * t_plain,
-            "project_ms": 1e3 * t_proj,
-            "project_nocull_ms": 1e3 * t_nocull,
-            "robust_ms": 1e3 * t_robust,
-            "robust_frames_per_s": 1 / t_robust,
+            "plain_cpu_ms": 1e3 * t_plain,
+            "project_cpu_ms": 1e3 * t_proj,
+            "project_nocull_cpu_ms": 1e3 * t_nocull,
+            "robust_cpu_ms": 1e3 * t_robust,
+            "robust_frames_per_cpu_s": 1 / t_robust,
             "robust_cost_vs_reference": robust_cost,
         }
         results["sizes"][kind] = row
         print(
-            f"{kind:<10}{n_points:>8}{n_boxes:>7.1f}{row['plain_frames_per_s']:>11.1f}{row['project_nocull_frames_per_s']:>12.1f}"
-            f"{row['project_frames_per_s']:>13.1f}{row['ratio_vs_plain']:>7.1f}x{row['cull_gain']:>10.2f}x"
-            f"{row['robust_frames_per_s']:>12.1f}{row['robust_cost_vs_reference']:>12.2f}x"
+            f"{kind:<10}{n_points:>8}{n_boxes:>7.1f}{row['plain_frames_per_cpu_s']:>11.1f}{row['project_nocull_frames_per_cpu_s']:>12.1f}"
+            f"{row['project_frames_per_cpu_s']:>13.1f}{row['ratio_vs_plain']:>7.1f}x{row['cull_gain']:>10.2f}x"
+            f"{row['robust_frames_per_cpu_s']:>12.1f}{row['robust_cost_vs_reference']:>12.2f}x"
         )
+    results["load_average_end"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=2) + "\n")
     print(f"results: {args.json}")

@@ -1,12 +1,18 @@
 """End-to-end benchmark of `te-label run` against a plain sequential loop, and peak memory.
 
-    .venv/bin/python benchmarks/bench_run.py [--frames 300] [--rss-frames 200,2000] [--out bench_out/run]
+    .venv/bin/python benchmarks/bench_run.py [--frames 300] [--rss-frames 200,2000] [--repeat 3]
+        [--image-check decode|header|both] [--out bench_out/run]
 
 1. Generates a base sample (nuScenes layout, ~27k-point sweeps) and tiles it into a dataroot of
-   N frames (new tokens and poses, the same sensor files) plus a boxes file of its TE boxes.
+   N frames (new tokens and poses, the same sensor files, hard-linked) plus a boxes file of its TE boxes.
 2. Times a plain sequential loop written here (read the tables, then per frame: check the image,
    read the sweep, project, per box the reference rule, back-project; one Parquet at the end)
-   and `te-label lift` with --workers 1 and 2 on the same frames: frames/s and the ratio.
+   and `te-label lift` with --workers 1 and 2 on the same frames, in --repeat alternated rounds
+   (the best of each kept, so that a busy machine skews all alike): wall seconds, CPU seconds
+   (user + system of every process of the run), frames/s, frames per CPU-second and the ratios.
+   Twice: with the image check that decodes the image (te-label as shipped; the plain loop
+   decodes too) and with a header-only check for both (te-label's check replaced by a launcher
+   here, to show the rest of the pipeline without the decode that dominates it).
 3. Peak RSS of `te-label lift` at each of --rss-frames, to show memory does not grow with the
    dataset. Results are printed and saved as JSON next to the run folders.
 """
@@ -14,6 +20,7 @@
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import platform
@@ -22,6 +29,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import pyarrow as pa
@@ -121,8 +129,12 @@ def tile_dataset(base: Path, dst: Path, frames: int) -> tuple[Path, Path]:
     return root, boxes
 
 
-def plain_loop(dataroot: Path, boxes_path: Path, out: Path) -> int:
-    """The obvious sequential implementation of the same job, step by step, box by box."""
+def plain_loop(dataroot: Path, boxes_path: Path, out: Path, decode: bool = True) -> int:
+    """The obvious sequential implementation of the same job, step by step, box by box.
+
+    ``decode``: the image check decodes the image (1/8 draft, as te-label's check does), else only
+    its header and JPEG end marker are read.
+    """
     version = next(p.name for p in dataroot.glob("v1.0-*"))
     t = {
         n: json.loads((dataroot / version / f"{n}.json").read_text())
@@ -154,11 +166,14 @@ def plain_loop(dataroot: Path, boxes_path: Path, out: Path) -> int:
     for s in sorted(t["sample"], key=lambda s: s["timestamp"]):
         cam, lid = by_sample[s["token"]]["CAM_FRONT"], by_sample[s["token"]]["LIDAR_TOP"]
         img = dataroot / cam["filename"]
-        with Image.open(img) as im:  # the same image check as te-label: header, size, JPEG end marker
+        with open(img, "rb") as fh:  # the same image check as te-label: header, size, JPEG end marker (and pixels)
+            data = fh.read()
+        with Image.open(io.BytesIO(data)) as im:
             assert im.size == (cam["width"], cam["height"])
-        with open(img, "rb") as fh:
-            fh.seek(os.path.getsize(img) - 64)
-            assert b"\xff\xd9" in fh.read()
+            if decode:
+                im.draft("RGB", (im.size[0] // 8, im.size[1] // 8))
+                im.load()
+        assert b"\xff\xd9" in data[-64:]
         pts = np.fromfile(dataroot / lid["filename"], dtype=np.float32).reshape(-1, 5)
         cc, lc = calib[cam["calibrated_sensor_token"]], calib[lid["calibrated_sensor_token"]]
         K = np.asarray(cc["camera_intrinsic"])
@@ -193,22 +208,63 @@ def plain_loop(dataroot: Path, boxes_path: Path, out: Path) -> int:
     return len(rows)
 
 
-def time_cli(args: list[str]) -> tuple[float, int]:
-    """Wall seconds and peak RSS (KiB) of a te-label run in a fresh child process."""
+# te-label with its image check reading the header only (no decode), for the "header" variant: a launcher that
+# replaces the labeller's check for this benchmark (inherited by forked workers); never part of te-label itself
+HEADER_ONLY_LAUNCHER = (
+    "import sys, te_label.pipeline.labeller as L; check = getattr(L, 'check_image', None); "
+    "assert check is not None, 'te_label.pipeline.labeller.check_image is gone: update bench_run.py'; "
+    "L.check_image = lambda view, token, decode=False: check(view, token, decode=False); "
+    "from te_label.cli import main; sys.argv[0] = 'te-label'; main()"
+)
+
+
+def time_cli(args: list[str], header_only: bool = False, tree: Optional[Path] = None) -> tuple[float, float, int]:
+    """Wall seconds, CPU seconds (user + system of the process and its workers) and peak RSS (KiB) of a te-label run."""
+    cmd = [sys.executable, "-c", HEADER_ONLY_LAUNCHER] if header_only else [str(TE_LABEL)]
     code = (
         "import resource, subprocess, sys, time; t = time.perf_counter(); "
         "subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL); "
-        "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)"
+        "u = resource.getrusage(resource.RUSAGE_CHILDREN); "
+        "print(time.perf_counter() - t, u.ru_utime + u.ru_stime, u.ru_maxrss)"
     )
-    res = subprocess.run([sys.executable, "-c", code, str(TE_LABEL), *args], check=True, capture_output=True, text=True)
-    wall, rss = res.stdout.split()
-    return float(wall), int(rss)
+    env = None if tree is None else {**os.environ, "PYTHONPATH": str(tree)}  # another checkout's te_label
+    res = subprocess.run([sys.executable, "-c", code, *cmd, *args], check=True, capture_output=True, text=True, env=env)
+    wall, cpu, rss = res.stdout.split()
+    return float(wall), float(cpu), int(rss)
+
+
+def lift_args(root: Path, boxes: Path, out: Path, workers: int, fusion: Optional[str] = "reference") -> list[str]:
+    args = ["lift", "--dataroot", str(root), "--boxes", str(boxes), "--out", str(out), "--force", "--no-progress"]
+    args += ["--no-aggregate", "--frames-per-shard", "100", "--workers", str(workers)]
+    return args + (["--fusion", fusion] if fusion else [])
+
+
+def load_average() -> Optional[float]:
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:
+        return None
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--rss-frames", default="200,2000")
+    ap.add_argument(
+        "--repeat", type=int, default=3, help="rounds of (plain, workers 1, workers 2), alternated; the best of each is kept"
+    )
+    ap.add_argument(
+        "--image-check",
+        choices=("decode", "header", "both"),
+        default="both",
+        help="decode: te-label as shipped (its image check decodes the image) against a plain loop that decodes too; "
+        "header: both read only the header and JPEG end marker; both: each",
+    )
+    ap.add_argument(
+        "--baseline",
+        type=Path,
+        help="another checkout of te-label (e.g. the previous commit) timed in the same rounds: before/after in one run",
+    )
     ap.add_argument("--out", type=Path, default=REPO / "bench_out" / "run")
     a = ap.parse_args()
     from te_label.sample import generate_sample
@@ -220,64 +276,56 @@ def main() -> None:
     report: dict = {
         "machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
         "frames": a.frames,
+        "repeat": a.repeat,
+        "load_average_start": load_average(),
+        "note": "best of --repeat alternated rounds; cpu_s: user + system seconds of all processes of the run "
+        "(te-label: its workers included); frames_per_cpu_s = frames / cpu_s",
     }
     root, boxes = tile_dataset(base, a.out / f"tiled{a.frames}", a.frames)
-    t0 = time.perf_counter()
-    n = plain_loop(root, boxes, a.out / "plain.parquet")
-    plain_s = time.perf_counter() - t0
-    report["plain_loop"] = {"seconds": round(plain_s, 3), "frames_per_s": round(n / plain_s, 2)}
-    print(f"plain sequential loop: {n} frames in {plain_s:.2f} s = {n / plain_s:.1f} frames/s")
-    for workers in (1, 2):
-        run_dir = a.out / f"te_label_w{workers}"
-        wall, rss = time_cli(
-            [
-                "lift",
-                "--dataroot",
-                str(root),
-                "--boxes",
-                str(boxes),
-                "--out",
-                str(run_dir),
-                "--force",
-                "--no-progress",
-                "--no-aggregate",
-                "--frames-per-shard",
-                "100",
-                "--workers",
-                str(workers),
-                "--fusion",
-                "reference",
-            ]
-        )  # the plain loop applies the reference rule
-        report[f"te_label_workers{workers}"] = {
-            "seconds": round(wall, 3),
-            "frames_per_s": round(a.frames / wall, 2),
-            "ratio_vs_plain": round(plain_s / wall, 3),
-            "peak_rss_mib": round(rss / 1024, 1),
+    variants = ("decode", "header") if a.image_check == "both" else (a.image_check,)
+    for variant in variants:
+        best: dict[str, dict] = {}
+        loads = []
+        for _ in range(a.repeat):
+            loads.append(load_average())
+            c0, t0 = time.process_time(), time.perf_counter()
+            n = plain_loop(root, boxes, a.out / "plain.parquet", decode=variant == "decode")
+            runs = {"plain_loop": (time.perf_counter() - t0, time.process_time() - c0)}
+            trees = {"te_label": None, **({"baseline": a.baseline} if a.baseline else {})}
+            for label, tree in trees.items():
+                for workers in (1, 2):  # the plain loop applies the reference rule
+                    args = lift_args(root, boxes, a.out / f"{label}_w{workers}", workers)
+                    wall, cpu, _ = time_cli(args, variant == "header", tree)
+                    runs[f"{label}_workers{workers}"] = (wall, cpu)
+            for name, (wall, cpu) in runs.items():
+                b = best.setdefault(name, {"seconds": wall, "cpu_s": cpu})
+                b["seconds"], b["cpu_s"] = min(b["seconds"], wall), min(b["cpu_s"], cpu)
+        plain_s = best["plain_loop"]["seconds"]
+        for b in best.values():
+            b["frames_per_s"] = round(n / b["seconds"], 2)
+            b["frames_per_cpu_s"] = round(n / b["cpu_s"], 2)
+            b["ratio_vs_plain"] = round(plain_s / b["seconds"], 3)
+            b["cpu_ratio_vs_plain"] = round(best["plain_loop"]["cpu_s"] / b["cpu_s"], 3)
+            b["seconds"], b["cpu_s"] = round(b["seconds"], 3), round(b["cpu_s"], 3)
+        best["workers2_vs_workers1"] = {
+            "wall": round(best["te_label_workers1"]["seconds"] / best["te_label_workers2"]["seconds"], 3)
         }
-        print(
-            f"te-label lift --workers {workers}: {wall:.2f} s = {a.frames / wall:.1f} frames/s, "
-            f"{plain_s / wall:.2f}x the plain loop (process start and imports included)"
-        )
+        best["load_average"] = loads
+        report[f"image_check_{variant}"] = best
+        print(f"image check: {variant} (load average at each round's start: {loads})")
+        for name in [k for k in best if k.endswith(("_loop", "workers1", "workers2"))]:
+            b = best[name]
+            print(
+                f"  {name:<18} {b['seconds']:7.2f} s = {b['frames_per_s']:6.1f} frames/s ({b['ratio_vs_plain']:.2f}x the plain loop); "
+                f"{b['cpu_s']:6.2f} CPU s = {b['frames_per_cpu_s']:6.1f} frames per CPU-second"
+            )
+        print(f"  workers 2 / workers 1: {best['workers2_vs_workers1']['wall']:.2f}x (wall)")
+        if a.baseline:
+            print(f"  baseline workers 2 / workers 1: {best['baseline_workers2_vs_workers1']['wall']:.2f}x (wall)")
     rss_report = {}
-    for n_frames in (int(x) for x in a.rss_frames.split(",")):
+    for n_frames in (int(x) for x in a.rss_frames.split(",") if x):
         root_n, boxes_n = tile_dataset(base, a.out / f"tiled{n_frames}", n_frames)
-        wall, rss = time_cli(
-            [
-                "lift",
-                "--dataroot",
-                str(root_n),
-                "--boxes",
-                str(boxes_n),
-                "--out",
-                str(a.out / f"rss{n_frames}"),
-                "--force",
-                "--no-progress",
-                "--no-aggregate",
-                "--frames-per-shard",
-                "100",
-            ]
-        )
+        wall, _, rss = time_cli(lift_args(root_n, boxes_n, a.out / f"rss{n_frames}", 1, None))
         rss_report[n_frames] = {"peak_rss_mib": round(rss / 1024, 1), "seconds": round(wall, 2)}
         print(f"peak RSS at {n_frames} frames: {rss / 1024:.0f} MiB ({wall:.1f} s)")
     sizes = sorted(rss_report)

@@ -14,8 +14,8 @@ import multiprocessing as mp
 import os
 import sys
 from collections import deque
-from concurrent.futures import Future, ProcessPoolExecutor
-from typing import Iterable, Iterator, Optional, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from typing import Callable, Iterable, Iterator, Optional, Sequence
 
 from te_label.foundation.errors import ConfigError
 from te_label.foundation.records import FrameKey
@@ -23,6 +23,8 @@ from te_label.pipeline.config import RunConfig
 from te_label.pipeline.labeller import FrameResult, Worker
 
 _WORKER: Optional[Worker] = None
+# the unit writer of a forked pool (set in the parent before the pool forks; see LocalExecutor.imap_units)
+_UNIT_WRITER: Optional[Callable[..., dict]] = None
 
 
 def _single_threaded_math() -> None:
@@ -49,6 +51,12 @@ def _init_worker(cfg: RunConfig, devices: "mp.Queue | None") -> None:
 def _label_in_worker(key: FrameKey) -> FrameResult:
     assert _WORKER is not None, "worker not initialised"
     return _WORKER.label(key)
+
+
+def _write_unit_in_worker(plan) -> dict:
+    """Label a whole unit and write its files here, in the worker (the parent only collects summaries)."""
+    assert _WORKER is not None and _UNIT_WRITER is not None, "worker not initialised for units"
+    return _UNIT_WRITER(plan, (Outcome(k, plan, *_safe(_WORKER, k)) for k in plan.keys))
 
 
 class Outcome:
@@ -84,6 +92,7 @@ class LocalExecutor:
         self.devices = devices
         self.window = self.workers * window_per_worker
         self._pool: Optional[ProcessPoolExecutor] = None
+        self._forked = False  # the pool's processes are forks of this one (they inherit _WORKER and _UNIT_WRITER)
         self._local: Optional[Worker] = None
 
     def _start(self) -> None:
@@ -98,6 +107,7 @@ class LocalExecutor:
                 _WORKER = Worker(self.cfg)
                 if "torch" not in sys.modules:
                     self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("fork"), initializer=_init_forked)
+                    self._forked = True
                     return
                 _WORKER = None  # something loaded torch: forking it is not safe, spawn instead
             ctx = mp.get_context("spawn")  # safe with threads and CUDA in the parent
@@ -107,6 +117,38 @@ class LocalExecutor:
                 for i in range(self.workers):
                     queue.put(self.devices[i % len(self.devices)])
             self._pool = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=_init_worker, initargs=(self.cfg, queue))
+            self._forked = False
+
+    def writes_units(self, num_units: int) -> bool:
+        """True when whole units go to the workers, each writing its own files (``imap_units``).
+
+        Only for a forked pool (no model: the unit writer is inherited, not pickled) and with at least
+        two units a worker; otherwise frames are spread one by one (``imap``) and this process writes.
+        Measured with 2 workers on 2,000 frames (2-core machine): per-frame tasks cost the parent a
+        pickled row and a future per frame and every shard write, which it does while both workers
+        run; with units that work is spread over the workers.
+        """
+        forks = not self.devices and _model_free(self.cfg) and "torch" not in sys.modules  # as _start decides
+        return self.workers > 1 and forks and num_units >= 2 * self.workers
+
+    def imap_units(
+        self, plans: Sequence, write_unit: Callable[..., dict]
+    ) -> Iterator[tuple[object, Optional[dict], Optional[BaseException]]]:
+        """(plan, summary, None) or (plan, None, exception) per unit, as they finish; the workers write."""
+        global _UNIT_WRITER
+        _UNIT_WRITER = write_unit  # before the pool forks: the workers inherit it
+        self._start()
+        if self._pool is None or _WORKER is None or not self._forked:
+            raise RuntimeError("imap_units needs a forked pool (see writes_units)")
+        pending = {self._pool.submit(_write_unit_in_worker, plan): plan for plan in plans}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                plan = pending.pop(fut)
+                try:
+                    yield plan, fut.result(), None
+                except Exception as exc:
+                    yield plan, None, exc
 
     def imap(self, items: Iterable[tuple[object, FrameKey]]) -> Iterator[Outcome]:
         """(tag, key) pairs in, outcomes out in the same order."""

@@ -287,13 +287,19 @@ class UnitFrameError(Exception):
         self.frame_token, self.cause = frame_token, cause
         super().__init__(f"on frame {frame_token}: {type(cause).__name__}: {cause}")
 
+    def __reduce__(self):  # raised in a worker that writes its unit: it travels back pickled
+        return (type(self), (self.frame_token, self.cause))
+
 
 class OutputWriteError(Exception):
     """Writing one of the run's files failed (disk full, permissions): not retried, it names the path."""
 
     def __init__(self, path: Path, cause: OSError) -> None:
-        self.path = path
+        self.path, self.cause = path, cause
         super().__init__(f"cannot write {path}: {cause.strerror or cause}")
+
+    def __reduce__(self):
+        return (type(self), (self.path, self.cause))
 
 
 def _group_by_plan(outcomes: Iterable[Outcome], plans: Sequence[ShardPlan]) -> Iterable[tuple[ShardPlan, list[Outcome]]]:
@@ -447,6 +453,18 @@ def _transient(exc: BaseException) -> bool:
     return isinstance(cause, _TRANSIENT)
 
 
+def _units_written_here(executor: LocalExecutor, pending: Sequence[ShardPlan], writer: UnitWriter, bar):
+    """Frames labelled by the executor, each unit written in this process: (plan, summary, None | exception)."""
+    items = ((plan, key) for plan in pending for key in plan.keys)
+    for plan, outcomes in _group_by_plan(executor.imap(items), pending):
+        try:
+            yield plan, writer(plan, outcomes, lambda: bar.update(1)), None
+        except (StrictModeError, KeyboardInterrupt, OutputWriteError):
+            raise
+        except Exception as exc:
+            yield plan, None, exc
+
+
 def _run_local(cfg: RunConfig, todo: Sequence[ShardPlan], writer: UnitWriter, bar, log) -> tuple[list[dict], list[dict]]:
     executor = LocalExecutor(cfg, cfg.workers)
     results: list[dict] = []
@@ -455,18 +473,23 @@ def _run_local(cfg: RunConfig, todo: Sequence[ShardPlan], writer: UnitWriter, ba
         final: list[tuple[ShardPlan, BaseException]] = []  # deterministic failures: reported, not retried
         for attempt in range(cfg.retries + 1):
             failed: list[tuple[ShardPlan, BaseException]] = []
-            items = ((plan, key) for plan in pending for key in plan.keys)
-            for plan, outcomes in _group_by_plan(executor.imap(items), pending):
-                try:
-                    results.append(writer(plan, outcomes, lambda: bar.update(1)))
-                except (StrictModeError, KeyboardInterrupt, OutputWriteError):
-                    raise
-                except Exception as exc:
-                    if _transient(exc):
-                        failed.append((plan, exc))
-                    else:
-                        final.append((plan, exc))
-                    log(f"unit {plan.shard_id} failed: {type(exc).__name__}: {exc}")
+            by_unit = executor.writes_units(len(pending))
+            # by_unit: whole units to the workers, each writes its own files, this process only collects
+            units = executor.imap_units(pending, writer) if by_unit else _units_written_here(executor, pending, writer, bar)
+            for plan, res, exc in units:
+                if exc is None:
+                    assert res is not None
+                    results.append(res)
+                    if by_unit:
+                        bar.update(res.get("frames", 0))
+                    continue
+                if isinstance(exc, (StrictModeError, KeyboardInterrupt, OutputWriteError)):
+                    raise exc
+                if _transient(exc):
+                    failed.append((plan, exc))
+                else:
+                    final.append((plan, exc))
+                log(f"unit {plan.shard_id} failed: {type(exc).__name__}: {exc}")
             if not failed:
                 break
             pending = [p for p, _ in failed]

@@ -8,11 +8,21 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 from te_label.pipeline.config import RunConfig
 from te_label.pipeline.runner import PostPass, RunSummary, run
-from te_label.runs.aggregate import aggregate_run
+
+
+def aggregate_run(out: Path, **kwargs: Any) -> Optional[dict]:
+    """``te_label.runs.aggregate.aggregate_run``, imported when a run aggregates.
+
+    Function-local: the aggregation pulls in scipy.optimize (~1-1.9 s of imports on the 2-core
+    machine), which a run with --no-aggregate (or one whose labelling fails) never needs.
+    """
+    from te_label.runs.aggregate import aggregate_run as run_aggregation
+
+    return run_aggregation(out, **kwargs)
 
 
 def _aggregate(out: Path, cfg: RunConfig, log: Callable[[str], None]) -> Optional[dict]:

@@ -116,7 +116,12 @@ class SE3:
 
     @classmethod
     def from_quat_wxyz(cls, q_wxyz: Sequence[float], translation_m: Sequence[float]) -> "SE3":
-        return cls(quat_wxyz_to_rotation(q_wxyz), np.asarray(translation_m, dtype=np.float64))
+        # the rotation of a normalised quaternion is orthonormal by construction: only the translation is
+        # checked here (the orthonormality test of __post_init__ was ~40 us of each frame's two poses)
+        t = np.array(translation_m, dtype=np.float64).reshape(-1)
+        if t.shape != (3,) or not np.all(np.isfinite(t)):
+            raise GeometryError(f"SE3 translation must be 3 finite numbers, got {np.asarray(translation_m).tolist()}")
+        return cls._trusted(quat_wxyz_to_rotation(q_wxyz), t)
 
     @property
     def matrix(self) -> np.ndarray:

@@ -6,6 +6,7 @@ value becomes that frame's error row instead of failing its whole unit.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import stat
@@ -76,9 +77,28 @@ def confined(root: Path, relpath: Any, frame_token: str, table: Path, what: str)
     if not isinstance(relpath, str) or not relpath:
         raise FrameError(frame_token, f"{what}: filename must be a relative path, got {relpath!r}", table, "load")
     path = root / relpath
-    if Path(relpath).is_absolute() or not path.resolve().is_relative_to(root.resolve()):
+    if Path(relpath).is_absolute() or not Path(_realpath(path)).is_relative_to(_realpath_dir(os.fspath(root))):
         raise FrameError(frame_token, f"{what}: filename {relpath!r} resolves outside the dataroot {root}", table, "load")
     return path
+
+
+def _realpath(path: Path) -> str:
+    """``os.path.realpath(path)`` with the folder part resolved once per folder.
+
+    Two frames' files share their folders (``samples/CAM_FRONT``): resolving every component of
+    every path again (an lstat each) cost ~0.1-0.4 ms a file, a tenth of the whole per-frame work
+    of a size-prior lift. The file itself is checked each time (one lstat): a symlink is resolved
+    in full.
+    """
+    folder, name = os.path.split(os.fspath(path))
+    if name in ("", ".", "..") or os.path.islink(path):
+        return os.path.realpath(path)
+    return os.path.join(_realpath_dir(folder), name)
+
+
+@functools.lru_cache(maxsize=1024)
+def _realpath_dir(folder: str) -> str:
+    return os.path.realpath(folder)
 
 
 def regular_file(path: Path, frame_token: str, stage: str, kind: str, max_bytes: int) -> int:

@@ -6,6 +6,8 @@ import json
 import os
 import re
 import socket
+import sys
+import threading
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -72,6 +74,46 @@ def write_records(
     return write_rows(path, [to_row(r) for r in records], schema, config_hash, shard_id, extra_metadata, schema_version)
 
 
+class _NoPandas:
+    """A meta-path finder that refuses ``pandas`` (used for one probe, see ``_arrow_without_pandas``)."""
+
+    def find_spec(self, name: str, path: object = None, target: object = None) -> None:
+        if name == "pandas" or name.startswith("pandas."):
+            raise ImportError("te-label: pandas is not needed to convert rows")
+        return None
+
+
+_PANDAS_PROBED = threading.Lock()
+_pandas_probe_done = False
+
+
+def _arrow_without_pandas() -> None:
+    """Let pyarrow convert Python rows without importing pandas (0.3-0.9 s once per process).
+
+    pyarrow's first conversion of Python values (``pa.array``, ``Table.from_pylist``) imports
+    pandas only to ask whether the values are pandas objects (``_is_array_like`` in pyarrow's
+    array.pxi); te-label never hands it any. One probe conversion with pandas refused makes
+    pyarrow note "no pandas" and go on; pandas stays importable, and pyarrow imports it when a
+    pandas method is called (``to_pandas``, ``from_pandas``). Nothing is done when pandas is
+    already loaded.
+    """
+    global _pandas_probe_done
+    with _PANDAS_PROBED:
+        if _pandas_probe_done:
+            return
+        _pandas_probe_done = True
+        if "pandas" in sys.modules:
+            return
+        blocker = _NoPandas()
+        sys.meta_path.insert(0, blocker)  # type: ignore[arg-type]
+        try:
+            pa.array([0])
+        except ImportError:
+            pass
+        finally:
+            sys.meta_path.remove(blocker)  # type: ignore[arg-type]
+
+
 def write_rows(
     path: Path,
     rows: Sequence[dict],
@@ -82,6 +124,7 @@ def write_rows(
     schema_version: str = SCHEMA_VERSION,
 ) -> Path:
     """Rows already converted with ``to_row`` (e.g. in a worker process), written atomically."""
+    _arrow_without_pandas()
     table = pa.Table.from_pylist(list(rows), schema=schema).replace_schema_metadata(
         shard_metadata(config_hash, shard_id, extra_metadata, schema_version)
     )

@@ -159,24 +159,23 @@ def _score_small(depths: list[float], uv: list[list[float]], reference_m: float,
     groups: list[list[tuple[float, float, float]]] = [[]]  # (z, u, v) per surface
     prev = None
     for z, i in pts:
-        if prev is not None and z - prev > max(SURFACE_GAP_M, SURFACE_GAP_REL * z):
+        gap = SURFACE_GAP_REL * z
+        if prev is not None and z - prev > (gap if gap > SURFACE_GAP_M else SURFACE_GAP_M):
             groups.append([])
-        groups[-1].append((z, uv[i][0], uv[i][1]))
+        p = uv[i]
+        groups[-1].append((z, p[0], p[1]))
         prev = z
     out = []
     for g in groups:
         n = len(g)
         inside = []
         su = sv = 0.0
-        umin = vmin = math.inf
-        umax = vmax = -math.inf
         for z, u, v in g:
             du, dv = (u - cx) / ax, (v - cy) / ay
-            if (du * du + dv * dv <= 1.0) if disc else (abs(du) <= 1.0 and abs(dv) <= 1.0):
+            if (du * du + dv * dv <= 1.0) if disc else (-1.0 <= du <= 1.0 and -1.0 <= dv <= 1.0):
                 inside.append(z)
             su += u
             sv += v
-            umin, umax, vmin, vmax = min(umin, u), max(umax, u), min(vmin, v), max(vmax, v)
         zu = inside if inside else [z for z, _, _ in g]
         m = len(zu)
         depth = 0.5 * (zu[(m - 1) // 2] + zu[m // 2])
@@ -189,8 +188,10 @@ def _score_small(depths: list[float], uv: list[list[float]], reference_m: float,
             + COUNT_WEIGHT * math.log(n)
             - CENTER_WEIGHT * (c_u * c_u + c_v * c_v)
         )
-        if w >= 8 and n >= 3 and umax - umin < 0.2 * w and vmax - vmin > 0.7 * h:
-            score -= STRIP_PENALTY
+        if w >= 8 and n >= 3:  # a pole: a thin vertical strip through the box
+            us, vs = [q[1] for q in g], [q[2] for q in g]
+            if max(us) - min(us) < 0.2 * w and max(vs) - min(vs) > 0.7 * h:
+                score -= STRIP_PENALTY
         plausible = abs(r) <= MAX_REFERENCE_SIGMAS and depth * k_hi >= lo and depth * k_lo <= hi
         out.append(Surface(depth, n, len(inside), score, plausible, spread))
     return out
