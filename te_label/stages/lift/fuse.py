@@ -91,12 +91,27 @@ def fuse_reference(
     depths = np.asarray(lidar_depths_m, dtype=np.float64)
     if depths.size == 0:
         return FusedDepth(float(reference_m), DEPTH_MONO, None, 0)
+    if depths.size <= SMALL_BOX_POINTS:
+        return _fuse_reference_small(depths.tolist(), float(reference_m), params)
     closest = float(depths[np.argmin(np.abs(depths - reference_m))])  # the LiDAR depth closest to the reference
     tolerance = max(params.tolerance_abs_m, params.tolerance_rel * reference_m)
     if abs(closest - reference_m) > tolerance:
         return FusedDepth(float(reference_m), DEPTH_MONO, closest, 0)
     band = np.abs(depths - closest) <= params.band_m
     return FusedDepth(_median(depths[band]), DEPTH_LIDAR, closest, int(band.sum()))
+
+
+SMALL_BOX_POINTS = 32  # up to this many points the reference rule runs in plain Python (numpy's per-call cost dominates)
+
+
+def _fuse_reference_small(depths: list[float], reference_m: float, params: FusionParams) -> FusedDepth:
+    """``fuse_reference`` on a few points, the same float64 arithmetic (the first closest point, as argmin)."""
+    closest = min(depths, key=lambda d: abs(d - reference_m))
+    if abs(closest - reference_m) > max(params.tolerance_abs_m, params.tolerance_rel * reference_m):
+        return FusedDepth(reference_m, DEPTH_MONO, closest, 0)
+    band = sorted(d for d in depths if abs(d - closest) <= params.band_m)
+    m = len(band)
+    return FusedDepth(0.5 * (band[(m - 1) // 2] + band[m // 2]), DEPTH_LIDAR, closest, m)
 
 
 def fuse_lidar_median(
