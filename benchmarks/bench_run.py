@@ -27,6 +27,7 @@ import platform
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Optional
@@ -218,19 +219,55 @@ HEADER_ONLY_LAUNCHER = (
 )
 
 
-def time_cli(args: list[str], header_only: bool = False, tree: Optional[Path] = None) -> tuple[float, float, int]:
-    """Wall seconds, CPU seconds (user + system of the process and its workers) and peak RSS (KiB) of a te-label run."""
+CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def _cpu_of(pid: int) -> Optional[float]:
+    """User + system CPU seconds of a live process so far (Linux /proc), None when it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime, stime (fields 14 and 15 of stat)
+
+
+def _children_of(pid: int) -> list[int]:
+    out: list[int] = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            out += [int(c) for c in (task / "children").read_text().split()]
+        except OSError:
+            pass
+    return out
+
+
+def time_cli(args: list[str], header_only: bool = False, tree: Optional[Path] = None) -> dict:
+    """One te-label run in a child process: wall seconds, CPU seconds (user + system of it and its workers),
+    peak RSS (KiB), and the CPU seconds of the parent and of each worker process (sampled from /proc every
+    50 ms: a worker's last <50 ms may be missed), which show what runs serially."""
     cmd = [sys.executable, "-c", HEADER_ONLY_LAUNCHER] if header_only else [str(TE_LABEL)]
-    code = (
-        "import resource, subprocess, sys, time; t = time.perf_counter(); "
-        "subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL); "
-        "u = resource.getrusage(resource.RUSAGE_CHILDREN); "
-        "print(time.perf_counter() - t, u.ru_utime + u.ru_stime, u.ru_maxrss)"
-    )
     env = None if tree is None else {**os.environ, "PYTHONPATH": str(tree)}  # another checkout's te_label
-    res = subprocess.run([sys.executable, "-c", code, *cmd, *args], check=True, capture_output=True, text=True, env=env)
-    wall, cpu, rss = res.stdout.split()
-    return float(wall), float(cpu), int(rss)
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile() as err:
+        proc = subprocess.Popen([*cmd, *args], stdout=subprocess.DEVNULL, stderr=err, env=env)
+        workers: dict[int, float] = {}
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)  # reaps it with its rusage (workers included)
+            if pid:
+                break
+            for child in _children_of(proc.pid):
+                c = _cpu_of(child)
+                if c is not None:
+                    workers[child] = max(workers.get(child, 0.0), c)
+            time.sleep(0.05)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode:
+            err.seek(0)
+            raise RuntimeError(f"te-label failed ({proc.returncode}): {err.read().decode()[-2000:]}")
+    cpu = usage.ru_utime + usage.ru_stime
+    per_worker = sorted(workers.values(), reverse=True)
+    return {"wall": wall, "cpu": cpu, "rss": usage.ru_maxrss, "parent_cpu": cpu - sum(per_worker), "worker_cpu": per_worker}
 
 
 def lift_args(root: Path, boxes: Path, out: Path, workers: int, fusion: Optional[str] = "reference") -> list[str]:
@@ -286,20 +323,24 @@ def main() -> None:
     for variant in variants:
         best: dict[str, dict] = {}
         loads = []
+        names = ["plain_loop"]
         for _ in range(a.repeat):
             loads.append(load_average())
             c0, t0 = time.process_time(), time.perf_counter()
             n = plain_loop(root, boxes, a.out / "plain.parquet", decode=variant == "decode")
-            runs = {"plain_loop": (time.perf_counter() - t0, time.process_time() - c0)}
+            runs = {"plain_loop": {"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0}}
             trees = {"te_label": None, **({"baseline": a.baseline} if a.baseline else {})}
             for label, tree in trees.items():
                 for workers in (1, 2):  # the plain loop applies the reference rule
                     args = lift_args(root, boxes, a.out / f"{label}_w{workers}", workers)
-                    wall, cpu, _ = time_cli(args, variant == "header", tree)
-                    runs[f"{label}_workers{workers}"] = (wall, cpu)
-            for name, (wall, cpu) in runs.items():
-                b = best.setdefault(name, {"seconds": wall, "cpu_s": cpu})
-                b["seconds"], b["cpu_s"] = min(b["seconds"], wall), min(b["cpu_s"], cpu)
+                    runs[f"{label}_workers{workers}"] = time_cli(args, variant == "header", tree)
+            names = list(runs)
+            for name, r in runs.items():
+                b = best.setdefault(name, {"seconds": r["wall"], "cpu_s": r["cpu"]})
+                b["seconds"], b["cpu_s"] = min(b["seconds"], r["wall"]), min(b["cpu_s"], r["cpu"])
+                if "parent_cpu" in r and r["cpu"] <= b["cpu_s"]:  # the split of the run with the least CPU
+                    b["parent_cpu_s"] = round(r["parent_cpu"], 3)
+                    b["worker_cpu_s"] = [round(x, 3) for x in r["worker_cpu"]]
         plain_s = best["plain_loop"]["seconds"]
         for b in best.values():
             b["frames_per_s"] = round(n / b["seconds"], 2)
@@ -307,25 +348,40 @@ def main() -> None:
             b["ratio_vs_plain"] = round(plain_s / b["seconds"], 3)
             b["cpu_ratio_vs_plain"] = round(best["plain_loop"]["cpu_s"] / b["cpu_s"], 3)
             b["seconds"], b["cpu_s"] = round(b["seconds"], 3), round(b["cpu_s"], 3)
-        best["workers2_vs_workers1"] = {
-            "wall": round(best["te_label_workers1"]["seconds"] / best["te_label_workers2"]["seconds"], 3)
-        }
+            if b.get("worker_cpu_s"):
+                # on two free cores a run takes at least its serial part (the parent) plus its busiest worker
+                b["critical_path_cpu_s"] = round(b["parent_cpu_s"] + b["worker_cpu_s"][0], 3)
+        for label in ("te_label", "baseline"):
+            w1, w2 = best.get(f"{label}_workers1"), best.get(f"{label}_workers2")
+            if w1 and w2:
+                best[f"{label}_workers2_vs_workers1"] = {
+                    "wall": round(w1["seconds"] / w2["seconds"], 3),
+                    # workers 1's CPU over workers 2's critical path: the speed-up two free cores would give
+                    "cpu_critical_path": round(w1["cpu_s"] / w2["critical_path_cpu_s"], 3)
+                    if "critical_path_cpu_s" in w2
+                    else None,
+                }
         best["load_average"] = loads
+        if a.baseline:
+            report["baseline"] = str(a.baseline)
         report[f"image_check_{variant}"] = best
         print(f"image check: {variant} (load average at each round's start: {loads})")
-        for name in [k for k in best if k.endswith(("_loop", "workers1", "workers2"))]:
+        for name in names:
             b = best[name]
+            split = f"; parent {b['parent_cpu_s']:.2f} + workers {b['worker_cpu_s']} CPU s" if b.get("worker_cpu_s") else ""
             print(
                 f"  {name:<18} {b['seconds']:7.2f} s = {b['frames_per_s']:6.1f} frames/s ({b['ratio_vs_plain']:.2f}x the plain loop); "
-                f"{b['cpu_s']:6.2f} CPU s = {b['frames_per_cpu_s']:6.1f} frames per CPU-second"
+                f"{b['cpu_s']:6.2f} CPU s = {b['frames_per_cpu_s']:6.1f} frames per CPU-second ({b['cpu_ratio_vs_plain']:.2f}x){split}"
             )
-        print(f"  workers 2 / workers 1: {best['workers2_vs_workers1']['wall']:.2f}x (wall)")
-        if a.baseline:
-            print(f"  baseline workers 2 / workers 1: {best['baseline_workers2_vs_workers1']['wall']:.2f}x (wall)")
+        for label in ("te_label", "baseline"):
+            r = best.get(f"{label}_workers2_vs_workers1")
+            if r:
+                print(f"  {label} workers 2 / workers 1: {r['wall']:.2f}x wall, {r['cpu_critical_path']}x by CPU critical path")
     rss_report = {}
     for n_frames in (int(x) for x in a.rss_frames.split(",") if x):
         root_n, boxes_n = tile_dataset(base, a.out / f"tiled{n_frames}", n_frames)
-        wall, _, rss = time_cli(lift_args(root_n, boxes_n, a.out / f"rss{n_frames}", 1, None))
+        r = time_cli(lift_args(root_n, boxes_n, a.out / f"rss{n_frames}", 1, None))
+        wall, rss = r["wall"], r["rss"]
         rss_report[n_frames] = {"peak_rss_mib": round(rss / 1024, 1), "seconds": round(wall, 2)}
         print(f"peak RSS at {n_frames} frames: {rss / 1024:.0f} MiB ({wall:.1f} s)")
     sizes = sorted(rss_report)
