@@ -43,7 +43,7 @@ def test_units_go_to_workers_only_when_there_are_enough(sample20, tmp_path, monk
     assert not ex.writes_units(10)
 
 
-# run in a fresh interpreter: argv = sample, out, flaky token ("" for none), broken token, flag file
+# run in a fresh interpreter: argv = sample, out, flaky token ("" for none), broken token, flag file, error token
 _RUN = r"""
 import json, sys
 from pathlib import Path
@@ -54,8 +54,13 @@ from te_label.pipeline.executors import LocalExecutor
 from te_label.runs.job import run_job
 
 sample, out, flaky, broken, flag = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3], sys.argv[4], Path(sys.argv[5])
+flagged = sys.argv[6]
 real = labeller_mod.Worker.label
 def label(self, key):
+    if key.frame_token == flagged:  # reported as a frame error (its row unchanged): the writer logs it
+        r = real(self, key)
+        r.status, r.error = "error", f"frame {flagged}: injected for the log"
+        return r
     if key.frame_token == flaky and not flag.exists():
         flag.touch()  # a file: the worker processes share no memory
         raise OSError("transient read failure")
@@ -80,13 +85,13 @@ print(json.dumps({**result, "logs": logs, "unit_calls": modes}))
 """
 
 
-def _run_fresh(sample, out, tmp_path, flaky="", broken=""):
+def _run_fresh(sample, out, tmp_path, flaky="", broken="", flagged=""):
     env = {
         **os.environ,
         "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")]),
     }
     proc = subprocess.run(
-        [sys.executable, "-c", _RUN, str(sample), str(out), flaky, broken, str(tmp_path / "flaky-failed-once")],
+        [sys.executable, "-c", _RUN, str(sample), str(out), flaky, broken, str(tmp_path / "flaky-failed-once"), flagged],
         capture_output=True,
         text=True,
         env=env,
@@ -99,9 +104,12 @@ def _run_fresh(sample, out, tmp_path, flaky="", broken=""):
 
 def test_two_workers_writing_units_give_the_shards_of_one(sample20, tmp_path, local1):
     out = tmp_path / "run"
-    r = _run_fresh(sample20, out, tmp_path)
+    flagged = read_table(local1).column("frame_token").to_pylist()[6]
+    r = _run_fresh(sample20, out, tmp_path, flagged=flagged)
     assert r["ok"] and r["shards_written"] == 5 and r["frames"] == 20
     assert r["unit_calls"] == [5]  # the five units went to the workers whole
+    # what a worker's unit writer logged reaches the caller's log, once
+    assert sum(f"error: frame {flagged}: injected for the log" in m for m in r["logs"]) == 1
     a, b = shard_tables(local1), shard_tables(out)
     assert sorted(a) == sorted(b)
     for name in a:

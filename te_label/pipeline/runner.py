@@ -453,6 +453,21 @@ def _transient(exc: BaseException) -> bool:
     return isinstance(cause, _TRANSIENT)
 
 
+def _logging_to_parent(writer: UnitWriter) -> Callable[..., dict]:
+    """The unit writer as a worker runs it: its log lines come back in the unit's summary (``log``).
+
+    The worker holds a forked copy of the writer, whose ``log`` (e.g. a list's append in a caller of
+    ``run``) would keep them in that process.
+    """
+
+    def write(plan: ShardPlan, outcomes: Iterable[Outcome]) -> dict:
+        lines: list[str] = []
+        writer.log = lines.append  # the worker's copy
+        return {**writer(plan, outcomes), "log": lines}
+
+    return write
+
+
 def _units_written_here(executor: LocalExecutor, pending: Sequence[ShardPlan], writer: UnitWriter, bar):
     """Frames labelled by the executor, each unit written in this process: (plan, summary, None | exception)."""
     items = ((plan, key) for plan in pending for key in plan.keys)
@@ -475,10 +490,16 @@ def _run_local(cfg: RunConfig, todo: Sequence[ShardPlan], writer: UnitWriter, ba
             failed: list[tuple[ShardPlan, BaseException]] = []
             by_unit = executor.writes_units(len(pending))
             # by_unit: whole units to the workers, each writes its own files, this process only collects
-            units = executor.imap_units(pending, writer) if by_unit else _units_written_here(executor, pending, writer, bar)
+            units = (
+                executor.imap_units(pending, _logging_to_parent(writer))
+                if by_unit
+                else _units_written_here(executor, pending, writer, bar)
+            )
             for plan, res, exc in units:
                 if exc is None:
                     assert res is not None
+                    for line in res.pop("log", ()):  # what the unit's writer logged in its worker
+                        log(line)
                     results.append(res)
                     if by_unit:
                         bar.update(res.get("frames", 0))
