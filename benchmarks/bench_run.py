@@ -249,7 +249,8 @@ def time_cli(args: list[str], header_only: bool = False, tree: Optional[Path] = 
     env = None if tree is None else {**os.environ, "PYTHONPATH": str(tree)}  # another checkout's te_label
     t0 = time.perf_counter()
     with tempfile.TemporaryFile() as err:
-        proc = subprocess.Popen([*cmd, *args], stdout=subprocess.DEVNULL, stderr=err, env=env)
+        # cwd: `python -c` puts the working folder first on sys.path, which must not be another checkout
+        proc = subprocess.Popen([*cmd, *args], stdout=subprocess.DEVNULL, stderr=err, env=env, cwd=tree or REPO)
         workers: dict[int, float] = {}
         while True:
             pid, status, usage = os.wait4(proc.pid, os.WNOHANG)  # reaps it with its rusage (workers included)
@@ -304,6 +305,7 @@ def main() -> None:
     )
     ap.add_argument("--out", type=Path, default=REPO / "bench_out" / "run")
     a = ap.parse_args()
+    a.out = a.out.resolve()  # the te-label runs start in the checkout they time
     from te_label.sample import generate_sample
 
     a.out.mkdir(parents=True, exist_ok=True)
