@@ -74,7 +74,7 @@ clean:
 
 # end-to-end: `te-label lift` with 1 and 2 workers vs a plain sequential loop, peak RSS at 200 / 2,000 frames
 bench-run: $(STAMP)
-	$(PY) benchmarks/bench_run.py --frames 2000 --rss-frames 200,2000 --out bench_out/run
+	$(PY) benchmarks/bench_run.py --frames 2000 --rss-frames 200,2000 --repeat 2 --out bench_out/run
 
 # every benchmark (minutes; not part of `make test`)
 bench: bench-run bench-lift bench-detect
