@@ -21,7 +21,7 @@ import pytest
 
 from te_label.foundation.geometry import SE3, PinholeCamera
 from te_label.foundation.geometry.se3 import rotation_from_rpy
-from te_label.foundation.records import CameraView, Detection2D, Frame, FrameKey, LidarSweep, te_class
+from te_label.foundation.records import CameraView, Detection2D, Frame, FrameKey, LidarSweep
 from te_label.foundation.records.boxes import Box2D
 from te_label.stages.depth.size_prior import SizePriorDepth
 from te_label.stages.lift import FUSION_METHODS, FusionParams, lift_frame
@@ -57,7 +57,9 @@ def make_frame(seed: int, dtype) -> tuple[Frame, list[Detection2D], np.ndarray]:
             x0, y0 = float(uv[0, 0] - 0.2 * h), float(uv[0, 1] - 0.5 * h)
             box = Box2D(max(x0, 0.0), max(y0, 0.0), min(x0 + 0.4 * h, 1600.0), min(y0 + h, 900.0))
             if box.width_px > 1 and box.height_px > 1:
-                dets.append(Detection2D(cam.name, box, int(rng.integers(0, 5)), 0.9, f"{cam.name}-{i}"))
+                # every third box carries the source's kind (an OpenLane-V2 category), which overrides the class's
+                kind = ("road_sign", "traffic_light")[i % 2] if i % 3 == 0 else None
+                dets.append(Detection2D(cam.name, box, int(rng.integers(0, 5)), 0.9, f"{cam.name}-{i}", kind=kind))
         dets.append(Detection2D(cam.name, Box2D(0.0, 0.0, 30.0, 60.0), 1, 0.5, f"{cam.name}-corner"))  # at the border
     n = 20_000
     az, r = rng.uniform(-np.pi, np.pi, n), rng.uniform(2, 80, n)
@@ -88,7 +90,9 @@ def reference_lift(frame: Frame, detections: list[Detection2D], backend, params:
     for cam_name, idx in by_cam.items():
         view = frame.camera(cam_name)
         dets = [
-            Detection2D(d.camera, d.box.validated(view.camera.width_px, view.camera.height_px), d.class_id, d.score, d.te_id)
+            Detection2D(
+                d.camera, d.box.validated(view.camera.width_px, view.camera.height_px), d.class_id, d.score, d.te_id, kind=d.kind
+            )
             for d in (detections[i] for i in idx)
         ]
         for i, r in zip(idx, backend.estimate(frame, view, dets)):
@@ -121,7 +125,7 @@ def reference_lift(frame: Frame, detections: list[Detection2D], backend, params:
                     proj.uv_px[inside],
                     cam.fx_px,
                     cam.fy_px,
-                    te_class(det.class_id).kind,
+                    det.element_kind,
                     reference_sigma_log(backend),
                     1.0 / ray_z,
                 )
@@ -133,6 +137,7 @@ def reference_lift(frame: Frame, detections: list[Detection2D], backend, params:
         out.append(
             {
                 "te_id": det.te_id,
+                "kind": det.element_kind,
                 "depth_m": float(z_m),
                 "depth_source": source,
                 "num_support_points": support,

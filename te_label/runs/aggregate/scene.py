@@ -8,8 +8,9 @@ element's association covariance (tight across the viewing ray, loose along it: 
 distance to the back-projected ray is what discriminates, also where the monocular depth is
 poor) plus ``assoc_floor_m``; pairs of another kind (light vs sign) or beyond ``gate_chi2`` are
 never matched, and unmatched elements start tracks. After the pass, tracks of one kind that were
-never seen in the same step and whose positions agree (``merge_chi2``) are merged. Then each
-track's position is estimated (``estimate.estimate_track``), light states are smoothed
+never seen in the same step and whose positions agree (``merge_chi2``) are merged, and views whose
+ray misses their track (``Estimate.missed``: another element's) are split off into tracks of their
+own. Then each track's position is estimated (``estimate.estimate_track``), light states are smoothed
 (``states.LightHMM``), and every element gets its track's position in its own frame.
 """
 
@@ -59,6 +60,7 @@ class AggregateStats:
     track_methods: Counter = field(default_factory=Counter)
     outliers: int = 0  # observations not supporting their track's position
     merges: int = 0
+    split_observations: int = 0  # observations whose ray missed their track's position, given tracks of their own
     lights_smoothed: int = 0  # light observations whose smoothed state differs from the raw one
     # annotation ids: consecutive observations of a track with the same te_id; consecutive frames'
     # elements sharing a te_id that are in the same track
@@ -82,6 +84,7 @@ class AggregateStats:
             "track_methods": dict(sorted(self.track_methods.items())),
             "outlier_observations": self.outliers,
             "track_merges": self.merges,
+            "observations_split_off": self.split_observations,
             "lights_changed_by_smoothing": self.lights_smoothed,
             "annotation_id_agreement": {
                 "consecutive_track_pairs": self.track_pairs,
@@ -149,7 +152,8 @@ def _observation(
     p_cam = np.asarray(te["center_cam_m"], dtype=np.float64)
     range_m = float(np.linalg.norm(p_cam))
     ref, depth = te.get("reference_depth_m"), float(te["depth_m"])
-    p_mono_cam = p_cam * (float(ref) / depth) if ref is not None and depth > 0 and np.isfinite(ref) and ref > 0 else p_cam
+    has_reference = ref is not None and depth > 0 and bool(np.isfinite(ref)) and ref > 0
+    p_mono_cam = p_cam * (float(ref) / depth) if has_reference else p_cam
     if view is not None:
         p_world = view.world_SE3_cam.transform_points(p_cam)
         p_mono = view.world_SE3_cam.transform_points(p_mono_cam)
@@ -186,6 +190,7 @@ def _observation(
         sigma_assoc_along_m=max(along, cfg.assoc_depth_sigma_rel * range_m),
         sigma_consensus_m=plain,
         error_bound_90_m=float(te["error_bound_90_m"]) if te.get("error_bound_90_m") is not None else None,
+        has_reference=has_reference and view is not None,
     )
 
 
@@ -195,6 +200,10 @@ def _mahalanobis2(r: np.ndarray, s: np.ndarray) -> np.ndarray:
 
 
 def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
+    return _split_missed(_merge(_associate_steps(observations, cfg), cfg, stats), cfg, stats)
+
+
+def _associate_steps(observations: Sequence[Observation], cfg: AggregateConfig) -> list[_Track]:
     by_step: dict[int, list[Observation]] = {}
     for o in observations:
         by_step.setdefault(o.step, []).append(o)
@@ -224,7 +233,29 @@ def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats:
                 t.estimate = estimate_track(t.obs, cfg)
             else:
                 tracks.append(_Track(o.kind, [o], {step}, estimate_track([o], cfg)))
-    return _merge(tracks, cfg, stats)
+    return tracks
+
+
+def _split_missed(tracks: list[_Track], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
+    """Observations whose ray misses their track's position belong to another element: tracks of their own.
+
+    One pass: they are removed, the track re-estimated, and they are associated among themselves (the
+    same gates, in time order), so that two views of a neighbouring element stay together.
+    """
+    out: list[_Track] = []
+    missed: list[Observation] = []
+    for t in tracks:
+        drop = set(t.estimate.missed)
+        if not drop or len(drop) >= len(t.obs):
+            out.append(t)
+            continue
+        keep = [o for o in t.obs if o.index not in drop]
+        missed += [o for o in t.obs if o.index in drop]
+        out.append(_Track(t.kind, keep, {o.step for o in keep}, estimate_track(keep, cfg)))
+    if missed:
+        stats.split_observations += len(missed)
+        out += _merge(_associate_steps(sorted(missed, key=lambda o: o.index), cfg), cfg, stats)
+    return out
 
 
 def _merge(tracks: list[_Track], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
