@@ -15,7 +15,7 @@ import os
 import sys
 from collections import deque
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from typing import Callable, Iterable, Iterator, Optional, Sequence
+from typing import Callable, Iterable, Iterator, Optional, Sequence, TypeVar
 
 from te_label.foundation.errors import ConfigError
 from te_label.foundation.records import FrameKey
@@ -23,6 +23,7 @@ from te_label.pipeline.config import RunConfig
 from te_label.pipeline.labeller import FrameResult, Worker
 
 _WORKER: Optional[Worker] = None
+_Plan = TypeVar("_Plan")
 # the unit writer of a forked pool (set in the parent before the pool forks; see LocalExecutor.imap_units)
 _UNIT_WRITER: Optional[Callable[..., dict]] = None
 
@@ -132,8 +133,8 @@ class LocalExecutor:
         return self.workers > 1 and forks and num_units >= 2 * self.workers
 
     def imap_units(
-        self, plans: Sequence, write_unit: Callable[..., dict]
-    ) -> Iterator[tuple[object, Optional[dict], Optional[BaseException]]]:
+        self, plans: Sequence[_Plan], write_unit: Callable[..., dict]
+    ) -> Iterator[tuple[_Plan, Optional[dict], Optional[BaseException]]]:
         """(plan, summary, None) or (plan, None, exception) per unit, as they finish; the workers write."""
         global _UNIT_WRITER
         _UNIT_WRITER = write_unit  # before the pool forks: the workers inherit it

@@ -17,7 +17,7 @@ import time
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Optional, Sequence
+from typing import Any, Callable, Iterable, Iterator, Optional, Sequence
 
 import pyarrow.parquet as pq
 from tqdm import tqdm
@@ -468,7 +468,9 @@ def _logging_to_parent(writer: UnitWriter) -> Callable[..., dict]:
     return write
 
 
-def _units_written_here(executor: LocalExecutor, pending: Sequence[ShardPlan], writer: UnitWriter, bar):
+def _units_written_here(
+    executor: LocalExecutor, pending: Sequence[ShardPlan], writer: UnitWriter, bar: Any
+) -> Iterator[tuple[ShardPlan, Optional[dict], Optional[Exception]]]:
     """Frames labelled by the executor, each unit written in this process: (plan, summary, None | exception)."""
     items = ((plan, key) for plan in pending for key in plan.keys)
     for plan, outcomes in _group_by_plan(executor.imap(items), pending):
