@@ -73,3 +73,24 @@ def test_detect_without_the_models_extra_says_how_to_install_it(tmp_path):
     assert "pip install 'te-label[models]'" in proc.stderr and "No module named 'ultralytics'" in proc.stderr
     assert "Traceback" not in proc.stderr and "ModuleNotFoundError" not in proc.stderr
     assert not out.exists() and not out.with_name(out.name + ".partial").exists()
+
+
+def test_train_detector_without_the_models_extra_fails_before_reading_the_annotations(tmp_path):
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(MISSING_ULTRALYTICS)
+    out = tmp_path / "det"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    # an empty sample folder: were the check after reading the annotations, the error would be about those
+    argv = ["train-detector", "--sample", str(tmp_path / "site"), "--out", str(out), "--epochs", "1"]
+    proc = subprocess.run(
+        [sys.executable, "-c", "from te_label.cli import main; main()", *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert "pip install 'te-label[models]'" in proc.stderr and "Traceback" not in proc.stderr
+    assert "annotations:" not in proc.stderr
+    assert not (out / "dataset").exists()

@@ -280,6 +280,8 @@ def train_detector(
     s = settings.validate()
     if (openlanev2 is None) == (sample is None):
         raise ConfigError("give exactly one annotation source: --openlanev2 DIR or --sample DIR")
+    # before the dataset is built (minutes on a large root): without Ultralytics nothing can be trained
+    ultralytics_module("train-detector")
     t0 = time.perf_counter()
     out = Path(out_dir).expanduser().resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -306,7 +308,6 @@ def train_detector(
         json.dumps({"factors": factors, "settings": asdict(s.repeat), **ds.counts}, indent=2) + "\n"
     )
 
-    ultralytics_module("train-detector")
     ref = resolve_model(s.model)
     if ref.lower().endswith((".yaml", ".yml")):
         model_yaml = te_model_yaml(s.model, out)
