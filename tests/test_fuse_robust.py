@@ -21,6 +21,7 @@ from te_label.stages.lift.robust import (
     _score_small,
     split_surfaces,
 )
+from te_label.stages.lift.uncertainty import CALIBRATION, range_bin
 
 F_PX = 1266.0
 CX, CY = 800.0, 450.0
@@ -130,7 +131,9 @@ def test_fallback_and_quality_say_what_happened():
     out = fuse_robust(
         np.array([30.0, 30.0, 32.0, 32.0]), ref, FusionParams(), context=BoxContext(box, uv, F_PX, F_PX, "traffic_light")
     )
-    assert out.quality == QUALITY_LIDAR_AMBIGUOUS and out.error_bound_90_m >= 2.0
+    # the other surface's distance (2 m) enters the bound before its range bin's calibration factor
+    assert out.quality == QUALITY_LIDAR_AMBIGUOUS
+    assert out.error_bound_90_m >= 2.0 * CALIBRATION[("lidar", range_bin(out.depth_m))]
     uv = _at(box, np.array([0.5, 0.5, 0.5]), np.array([0.3, 0.5, 0.7]))
     out = fuse_robust(
         np.array([30.0, 30.01, 29.99]), ref, FusionParams(), context=BoxContext(box, uv, F_PX, F_PX, "traffic_light")

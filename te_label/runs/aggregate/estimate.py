@@ -49,10 +49,11 @@ A track whose observations do not agree is flagged rather than trusted (``qualit
 - ``single``: one observation; ``ok`` otherwise.
 
 ``error_bound_90_m`` is a 90% bound of the position's 3D error: ``1.645`` sigma along the worst axis
-of the covariance, scaled per method and range bin (``BOUND_CALIBRATION``, fitted on the realistic
-sample), for an inconsistent track at least the distance to each competing hypothesis plus that
-one's own 90% spread (the rival may be the truth; flagged by the monocular depths: the distance to
-each rejected LiDAR point), and for a mono-fused track at least the smallest single-frame bound of
+of the covariance, scaled per method and range bin (``BOUND_CALIBRATION``, fitted on realistic samples
+disjoint from the reported ones: one factor for lidar-fused tracks, 1.0 for the too few others), for
+an inconsistent track at least the distance to each competing hypothesis plus that one's own 90%
+spread (the rival may be the truth; flagged by the monocular depths: the distance to each rejected
+LiDAR point), and for a mono-fused track at least the smallest single-frame bound of
 its observations.
 
 ``missed``: the observations whose ray misses the position even with ``assoc_floor_m`` added to its
@@ -88,12 +89,14 @@ RIDGE_PER_M2 = 1e-9  # keeps the normal equations regular where a hypothesis has
 Z90 = 1.645
 RANGE_BINS_M = (15.0, 30.0, 60.0)
 # (method, range bin of the mean observation range) -> factor on 1.645 sigma_max. Fitted with
-# scripts/fit_bound_calibration.py on the realistic sample, seed 1, 200 frames (robust fusion): lidar-fused
-# tracks one factor for all bins (per bin, whole tracks move the 90% point in steps: 0.95-1.57 on that seed);
-# triangulated and mono-fused tracks are too few there (under 20 observations per bin) and keep 1.0
+# scripts/fit_bound_calibration.py on the realistic sample at seed 1 x 200 and seeds 4-9 x 100 frames (robust fusion;
+# disjoint from the samples docs/depth.md reports on), after CALIBRATION (the single-frame bounds feed the tracks'
+# sigmas). Lidar-fused tracks: one factor pooled over the bins (636 independent elements): no bin's bootstrap 95%
+# interval excludes it (per bin, whole tracks move the 90% point in steps: 0.80-1.18, intervals 0.36-1.83).
+# Triangulated and mono-fused tracks are too few there (8 and 11 elements, under the 30 a factor needs) and keep 1.0
 BOUND_CALIBRATION: dict[tuple[str, int], float] = {
     **{(m, b): 1.0 for m in (METHOD_TRIANGULATED, METHOD_MONO, METHOD_SINGLE) for b in range(4)},
-    **{(METHOD_LIDAR, b): 0.96 for b in range(4)},
+    **{(METHOD_LIDAR, b): 1.07 for b in range(4)},
 }
 
 

@@ -13,12 +13,20 @@ and range bin (``CALIBRATION``), so that about 90% of true errors fall below it:
 - **monocular depth**: the reference's spread, ``z (exp(1.645 sigma) - 1)`` with the backend's
   ``reference_sigma_log`` (the upper side, the wider one), along the ray.
 
-``CALIBRATION`` was fitted on the realistic sample (``te-label sample --realism realistic``, seed 1,
-200 frames, size-prior reference) with ``scripts/fit_bound_calibration.py``: per source and bin the
-90th percentile of error over the uncalibrated bound (monocular under 15 m: too few elements, the
-factor of all monocular ones). It is checked on other seeds (``te-label eval-3d`` prints the share
-of errors under the bound per source and range bin; docs/depth.md has the figures). The factors are
-the sample's, not the world's: recalibrate on data with truth before trusting them elsewhere.
+``CALIBRATION`` was fitted on the realistic sample (``te-label sample --realism realistic``, size-prior
+reference, OpenLane-V2 boxes) at seed 1 x 200 frames and seeds 4-9 x 100 frames, disjoint from the
+samples docs/depth.md reports on (seeds 0, 2, 3), with ``scripts/fit_bound_calibration.py``: the 90th
+percentile of error over the uncalibrated bound, one factor per depth source pooled over the range
+bins, and a bin's own factor only where it holds at least 30 independent elements (distinct truth
+elements, not frames: one element's frames share its size against the prior and its surface) and the
+pooled factor lies outside that bin's bootstrap 95% interval. The monocular bound is the prior's
+relative spread, which does not depend on range, hence one factor; beyond 60 m the monocular labels
+are mostly elements smaller than the prior (the larger ones come out nearer), whose errors are
+smaller: that bin keeps its own. The LiDAR bound's terms change with range (range noise, the other
+surfaces' distance, the share of the reference's), so its bins differ: 15-30 m and 60 m+ have their
+own, 0-15 m (too few elements apart) and 30-60 m the pool's. ``te-label eval-3d`` prints the share of
+errors under the bound per source and range bin (docs/depth.md has the figures). The factors are the
+sample's, not the world's: recalibrate on data with truth before trusting them elsewhere.
 
 The networks' ``reference_sigma_log`` (0.25, ``te_label.stages.depth.dense.DenseDepthBackend``) is
 a stated assumption, not calibrated: no network's weights are available offline where te-label is
@@ -40,16 +48,17 @@ LIDAR_FLOOR_M = 0.03
 BOX_CENTER_SIGMA_PX = 1.0
 DISPUTE_SHARE = 0.5
 RANGE_BINS_M = (15.0, 30.0, 60.0)  # by the element's depth: 0-15, 15-30, 30-60, 60+ m
-# (source, range bin index) -> factor
+# (source, range bin index) -> factor. Fitted on seed 1 x 200 and seeds 4-9 x 100 (see the module text): a source's
+# pooled factor where a bin shows no clear difference from it, else the bin's own
 CALIBRATION: dict[tuple[str, int], float] = {
-    ("lidar", 0): 0.62,
-    ("lidar", 1): 0.46,
-    ("lidar", 2): 1.0,
-    ("lidar", 3): 2.31,
-    ("mono", 0): 0.79,  # too few elements under 15 m (9): the factor of all monocular elements
-    ("mono", 1): 0.97,
-    ("mono", 2): 0.85,
-    ("mono", 3): 0.48,
+    ("lidar", 0): 0.916,  # pooled with 30-60 m (107 elements, interval 0.28-1.00)
+    ("lidar", 1): 0.573,  # own: 347 elements, interval 0.48-0.72
+    ("lidar", 2): 0.916,  # pooled with 0-15 m (506 elements, own 0.965, interval 0.75-1.01)
+    ("lidar", 3): 2.345,  # own: 252 elements, interval 2.09-2.55
+    ("mono", 0): 0.913,  # pooled over 0-60 m (the prior's relative spread is range-independent)
+    ("mono", 1): 0.913,
+    ("mono", 2): 0.913,
+    ("mono", 3): 0.528,  # own: 169 elements, interval 0.48-0.61 (mostly elements smaller than the prior)
 }
 
 
