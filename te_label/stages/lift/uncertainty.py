@@ -21,12 +21,13 @@ bins, and a bin's own factor only where it holds at least 30 independent element
 elements, not frames: one element's frames share its size against the prior and its surface) and the
 pooled factor lies outside that bin's bootstrap 95% interval. The monocular bound is the prior's
 relative spread, which does not depend on range, hence one factor; beyond 60 m the monocular labels
-are mostly elements smaller than the prior (the larger ones come out nearer), whose errors are
-smaller: that bin keeps its own. The LiDAR bound's terms change with range (range noise, the other
-surfaces' distance, the share of the reference's), so its bins differ: 15-30 m and 60 m+ have their
-own, 0-15 m (too few elements apart) and 30-60 m the pool's. ``te-label eval-3d`` prints the share of
-errors under the bound per source and range bin (docs/depth.md has the figures). The factors are the
-sample's, not the world's: recalibrate on data with truth before trusting them elsewhere.
+are those of size ratios nearer 1 (the depth is the true one over the ratio: larger elements come
+out nearer), whose errors are smaller: that bin keeps its own. The LiDAR bound's terms change with
+range (range noise, the other surfaces' distance, the share of the reference's), and its bins
+differ: 15-30 m and 60 m+ have their own, 0-15 and 30-60 m the pool's (their intervals hold it).
+``te-label eval-3d`` prints the share of errors under the bound per source and range bin
+(docs/depth.md has the figures). The factors are the sample's, not the world's: recalibrate on data
+with truth before trusting them elsewhere.
 
 The networks' ``reference_sigma_log`` (0.25, ``te_label.stages.depth.dense.DenseDepthBackend``) is
 a stated assumption, not calibrated: no network's weights are available offline where te-label is
@@ -58,7 +59,7 @@ CALIBRATION: dict[tuple[str, int], float] = {
     ("mono", 0): 0.913,  # pooled over 0-60 m (the prior's relative spread is range-independent)
     ("mono", 1): 0.913,
     ("mono", 2): 0.913,
-    ("mono", 3): 0.528,  # own: 169 elements, interval 0.48-0.61 (mostly elements smaller than the prior)
+    ("mono", 3): 0.528,  # own: 169 elements, interval 0.48-0.61 (size ratios nearer 1 there)
 }
 
 
