@@ -17,7 +17,7 @@ import time
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Optional, Sequence
+from typing import Any, Callable, Iterable, Iterator, Optional, Sequence
 
 import pyarrow.parquet as pq
 from tqdm import tqdm
@@ -287,13 +287,19 @@ class UnitFrameError(Exception):
         self.frame_token, self.cause = frame_token, cause
         super().__init__(f"on frame {frame_token}: {type(cause).__name__}: {cause}")
 
+    def __reduce__(self):  # raised in a worker that writes its unit: it travels back pickled
+        return (type(self), (self.frame_token, self.cause))
+
 
 class OutputWriteError(Exception):
     """Writing one of the run's files failed (disk full, permissions): not retried, it names the path."""
 
     def __init__(self, path: Path, cause: OSError) -> None:
-        self.path = path
+        self.path, self.cause = path, cause
         super().__init__(f"cannot write {path}: {cause.strerror or cause}")
+
+    def __reduce__(self):
+        return (type(self), (self.path, self.cause))
 
 
 def _group_by_plan(outcomes: Iterable[Outcome], plans: Sequence[ShardPlan]) -> Iterable[tuple[ShardPlan, list[Outcome]]]:
@@ -447,6 +453,35 @@ def _transient(exc: BaseException) -> bool:
     return isinstance(cause, _TRANSIENT)
 
 
+def _logging_to_parent(writer: UnitWriter) -> Callable[..., dict]:
+    """The unit writer as a worker runs it: its log lines come back in the unit's summary (``log``).
+
+    The worker holds a forked copy of the writer, whose ``log`` (e.g. a list's append in a caller of
+    ``run``) would keep them in that process.
+    """
+
+    def write(plan: ShardPlan, outcomes: Iterable[Outcome]) -> dict:
+        lines: list[str] = []
+        writer.log = lines.append  # the worker's copy
+        return {**writer(plan, outcomes), "log": lines}
+
+    return write
+
+
+def _units_written_here(
+    executor: LocalExecutor, pending: Sequence[ShardPlan], writer: UnitWriter, bar: Any
+) -> Iterator[tuple[ShardPlan, Optional[dict], Optional[Exception]]]:
+    """Frames labelled by the executor, each unit written in this process: (plan, summary, None | exception)."""
+    items = ((plan, key) for plan in pending for key in plan.keys)
+    for plan, outcomes in _group_by_plan(executor.imap(items), pending):
+        try:
+            yield plan, writer(plan, outcomes, lambda: bar.update(1)), None
+        except (StrictModeError, KeyboardInterrupt, OutputWriteError):
+            raise
+        except Exception as exc:
+            yield plan, None, exc
+
+
 def _run_local(cfg: RunConfig, todo: Sequence[ShardPlan], writer: UnitWriter, bar, log) -> tuple[list[dict], list[dict]]:
     executor = LocalExecutor(cfg, cfg.workers)
     results: list[dict] = []
@@ -455,18 +490,29 @@ def _run_local(cfg: RunConfig, todo: Sequence[ShardPlan], writer: UnitWriter, ba
         final: list[tuple[ShardPlan, BaseException]] = []  # deterministic failures: reported, not retried
         for attempt in range(cfg.retries + 1):
             failed: list[tuple[ShardPlan, BaseException]] = []
-            items = ((plan, key) for plan in pending for key in plan.keys)
-            for plan, outcomes in _group_by_plan(executor.imap(items), pending):
-                try:
-                    results.append(writer(plan, outcomes, lambda: bar.update(1)))
-                except (StrictModeError, KeyboardInterrupt, OutputWriteError):
-                    raise
-                except Exception as exc:
-                    if _transient(exc):
-                        failed.append((plan, exc))
-                    else:
-                        final.append((plan, exc))
-                    log(f"unit {plan.shard_id} failed: {type(exc).__name__}: {exc}")
+            by_unit = executor.writes_units(len(pending))
+            # by_unit: whole units to the workers, each writes its own files, this process only collects
+            units = (
+                executor.imap_units(pending, _logging_to_parent(writer))
+                if by_unit
+                else _units_written_here(executor, pending, writer, bar)
+            )
+            for plan, res, exc in units:
+                if exc is None:
+                    assert res is not None
+                    for line in res.pop("log", ()):  # what the unit's writer logged in its worker
+                        log(line)
+                    results.append(res)
+                    if by_unit:
+                        bar.update(res.get("frames", 0))
+                    continue
+                if isinstance(exc, (StrictModeError, KeyboardInterrupt, OutputWriteError)):
+                    raise exc
+                if _transient(exc):
+                    failed.append((plan, exc))
+                else:
+                    final.append((plan, exc))
+                log(f"unit {plan.shard_id} failed: {type(exc).__name__}: {exc}")
             if not failed:
                 break
             pending = [p for p, _ in failed]
