@@ -52,7 +52,7 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
             None, "--depth-cache", help="Cache dense depth maps here (float16) so re-lifting skips the network."
         ),
         fusion: Optional[str] = typer.Option(
-            None, "--fusion", help="Fusion rule: reference (default), lidar-cluster, lidar-median, mono."
+            None, "--fusion", help="Fusion rule: robust (default), reference, lidar-cluster, lidar-median, mono."
         ),
         frames_per_shard: Optional[int] = typer.Option(
             None, "--frames-per-shard", help="Frames per Parquet shard (default 500)."
