@@ -52,9 +52,12 @@ def te_label(*args: object) -> None:
     subprocess.run(cmd, check=True)
 
 
+REALISM = "realistic"  # element sizes, occluders, box jitter as real data has them (te-label sample --realism)
+
+
 def sample(path: Path, frames: int, seed: int, style: str) -> Path:
     if not (path / "truth.parquet").is_file():
-        te_label("sample", path, "--frames", frames, "--seed", seed, "--style", style, "--overwrite")
+        te_label("sample", path, "--frames", frames, "--seed", seed, "--style", style, "--realism", REALISM, "--overwrite")
     return path
 
 
@@ -211,7 +214,13 @@ def main() -> int:
     card.update(
         {
             "note": NOTE,
-            "trained_on": {"sample_seed": TRAIN_SEED, "frames": TRAIN_FRAMES, "generator": "te-label sample", "style": a.style},
+            "trained_on": {
+                "sample_seed": TRAIN_SEED,
+                "frames": TRAIN_FRAMES,
+                "generator": "te-label sample",
+                "style": a.style,
+                "realism": REALISM,
+            },
             "rounds": {
                 "from_yaml_epochs": a.epochs,
                 "finetune_epochs": a.finetune_epochs,

@@ -112,7 +112,11 @@ def test_calibrate_writes_the_card_and_detect_uses_it(sample6, tmp_path):
 
     model = tmp_path / "m.pt"
     shutil.copyfile(builtin_model_path("te-label-sample"), model)
-    shutil.copyfile(card_path(builtin_model_path("te-label-sample")), card_path(model))
+    # the built-in card without its thresholds (the shipped card has them since the rebuild)
+    card0 = json.loads(card_path(builtin_model_path("te-label-sample")).read_text())
+    card0.pop("class_thresholds", None)
+    card0.pop("class_thresholds_calibration", None)
+    card_path(model).write_text(json.dumps(card0))
     boxes = tmp_path / "val.jsonl"
     common = ["--dataroot", sample6 / "nuscenes", "--model", model, "--no-progress", "--limit", "2"]
     run_cli("detect", *common, "--out", boxes, "--conf", "0.05", check=True)
