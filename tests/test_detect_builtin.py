@@ -16,6 +16,7 @@ from conftest import REPO, need, run_cli
 from detect_common import boxes_rows, recall
 
 from te_label.foundation.errors import ConfigError
+from te_label.foundation.records.classes import TE_CLASSES
 from te_label.io.shards.reader import read_table
 
 # measured when the shipped model was built (torch 2.14.1 CPU, Ultralytics 8.4.190) on the easy sample6
@@ -24,11 +25,15 @@ from te_label.io.shards.reader import read_table
 # boxes), which the model, trained on easy scenes, never saw: 78 TEs, 88 boxes, recall 0.94, class-aware
 # 0.89, precision 0.83. The bounds say what the test is about, not either measurement: the model finds
 # most TEs of a world it never saw (recall 0.8), mostly with the right class (0.65), with few spurious
-# boxes (precision 0.7).
+# boxes (precision 0.7). The model rebuilt for issue 18 (18 epochs from the previous weights on the
+# realistic sample in randomised looks) gives eval-detect mAP50 0.77 / DET_t 0.82 on sample6 (the
+# previous model 0.88 / 0.92) and 0.70 / 0.74 on the held-out look (the previous model 0.38 / 0.40);
+# on sample6 at conf 0.25: 99 boxes, recall 0.96, class-aware 0.86, precision 0.76.
 RECALL_BOUND = 0.8  # class-agnostic, IoU >= 0.5 one-to-one, conf 0.25, on sample6
 CLASS_RECALL_BOUND = 0.65  # class-aware, same matching
 PRECISION_BOUND = 0.7  # matched boxes / boxes, class-agnostic
 HELD_OUT_MAP50_BOUND = 0.7  # the card's own held-out measurement (eval-detect on seed 21)
+HELD_OUT_STYLE_MAP50_BOUND = 0.6  # the same on the held-out look (--style holdout), which training never drew
 
 need("ultralytics", "cv2", extra="models")
 
@@ -45,6 +50,12 @@ def test_the_builtin_model_ships_in_the_package_with_its_card():
     assert "generated sample" in card["note"] and "OpenLane-V2" in card["note"]
     assert card["trained_on"]["sample_seed"] not in (0, 3)  # not the worlds the tests and demo detect on
     assert card["held_out"]["gt"] > 100 and card["held_out"]["mAP50"] >= HELD_OUT_MAP50_BOUND  # measured when it was built
+    style = card["held_out_style"]
+    assert style["style"] == "holdout" and style["gt"] > 100 and style["mAP50"] >= HELD_OUT_STYLE_MAP50_BOUND
+    assert card["trained_on"]["style"] == "random"  # the held-out look is not the training look
+    # per-class thresholds for `detect --threshold card`, chosen on a validation sample
+    assert sorted(card["class_thresholds"]) == sorted(c.name for c in TE_CLASSES)
+    assert all(0.0 < t < 1.0 for t in card["class_thresholds"].values())
     # the package data declaration ships it in a wheel too
     pyproject = (REPO / "pyproject.toml").read_text()
     assert '"stages/detect/weights/*.pt"' in pyproject and '"stages/detect/weights/*.json"' in pyproject
@@ -187,3 +198,16 @@ def test_letterbox_geometry_round_trips(shape, imgsz):
     found = np.array([[xs.min(), ys.min(), xs.max() + 1, ys.max() + 1]], dtype=float)
     back = lb.to_image(found)[0]
     assert np.abs(back - [x0, y0, x1, y1]).max() <= 1.0 / min(lb.ratio_x, lb.ratio_y) + 0.5  # a network pixel
+
+
+def test_detect_with_the_builtin_cards_thresholds_keeps_only_boxes_above_them(sample6, tmp_path):
+    from te_label.stages.detect.yolo import builtin_model_path, read_model_card
+
+    th = read_model_card(builtin_model_path("te-label-sample"))["class_thresholds"]
+    common = ["detect", "--dataroot", sample6 / "nuscenes", "--no-progress", "--limit", "2"]
+    run_cli(*common, "--out", tmp_path / "all.jsonl", "--conf", "0.05", check=True)
+    run_cli(*common, "--out", tmp_path / "card.jsonl", "--threshold", "card", check=True)
+    every = [r for r in boxes_rows(tmp_path / "all.jsonl") if r["class_id"] is not None]
+    kept = [r for r in boxes_rows(tmp_path / "card.jsonl") if r["class_id"] is not None]
+    assert kept and all(r["score"] >= th[r["class_name"]] - 1e-9 for r in kept)
+    assert len(kept) == sum(r["score"] >= th[r["class_name"]] for r in every) < len(every)
