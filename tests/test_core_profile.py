@@ -55,19 +55,23 @@ sys.meta_path.insert(0, _Absent())
 """
 
 
-def test_detect_without_the_models_extra_says_how_to_install_it(tmp_path):
+def _cli_without_ultralytics(tmp_path, *argv: str) -> subprocess.CompletedProcess:
     site = tmp_path / "site"
     site.mkdir()
     (site / "sitecustomize.py").write_text(MISSING_ULTRALYTICS)
-    out = tmp_path / "boxes.jsonl"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), *filter(None, [os.environ.get("PYTHONPATH")])]))
-    proc = subprocess.run(
-        [sys.executable, "-c", "from te_label.cli import main; main()", "detect", "--dataroot", str(tmp_path), "--out", str(out)],
+    return subprocess.run(
+        [sys.executable, "-c", "from te_label.cli import main; main()", *argv],
         capture_output=True,
         text=True,
         timeout=120,
         env=env,
     )
+
+
+def test_detect_without_the_models_extra_says_how_to_install_it(tmp_path):
+    out = tmp_path / "boxes.jsonl"
+    proc = _cli_without_ultralytics(tmp_path, "detect", "--dataroot", str(tmp_path), "--out", str(out))
     assert proc.returncode == 2, proc.stderr[-3000:]  # ConfigError, as docs/cli.md lists it
     assert "error: the YOLO detector needs Ultralytics and torch" in proc.stderr
     assert "pip install 'te-label[models]'" in proc.stderr and "No module named 'ultralytics'" in proc.stderr
@@ -76,20 +80,10 @@ def test_detect_without_the_models_extra_says_how_to_install_it(tmp_path):
 
 
 def test_train_detector_without_the_models_extra_fails_before_reading_the_annotations(tmp_path):
-    site = tmp_path / "site"
-    site.mkdir()
-    (site / "sitecustomize.py").write_text(MISSING_ULTRALYTICS)
-    out = tmp_path / "det"
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(site), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    out, empty = tmp_path / "det", tmp_path / "empty"
+    empty.mkdir()
     # an empty sample folder: were the check after reading the annotations, the error would be about those
-    argv = ["train-detector", "--sample", str(tmp_path / "site"), "--out", str(out), "--epochs", "1"]
-    proc = subprocess.run(
-        [sys.executable, "-c", "from te_label.cli import main; main()", *argv],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        env=env,
-    )
+    proc = _cli_without_ultralytics(tmp_path, "train-detector", "--sample", str(empty), "--out", str(out), "--epochs", "1")
     assert proc.returncode == 2, proc.stderr[-3000:]
     assert "pip install 'te-label[models]'" in proc.stderr and "Traceback" not in proc.stderr
     assert "annotations:" not in proc.stderr
