@@ -457,3 +457,22 @@ def write_holdout_log(
     boxes = root / "boxes.jsonl"
     boxes.write_text("".join(json.dumps(r) + "\n" for r in rows))
     return HoldoutLog(root, boxes, truth, lidar_on)
+
+
+def run_argv(dataroot: Path, boxes: Path, out: Path, *extra: object) -> list:
+    """`te-label run` of pipelines/navsim.yaml on a fixture with its boxes file, no aggregation."""
+    pipeline = Path(__file__).resolve().parents[1] / "pipelines" / "navsim.yaml"
+    return [
+        "run",
+        "--pipeline",
+        pipeline,
+        "--dataroot",
+        dataroot,
+        "--boxes",
+        boxes,
+        "--out",
+        out,
+        "--no-progress",
+        "--no-aggregate",
+        *extra,
+    ]

@@ -529,20 +529,7 @@ def test_missing_pcd_is_lifted_mono_only_and_flagged(fixture, fixture_copy, tmp_
     a.load_frame(victim).lidar.path.unlink()
     boxes = fixture.write_boxes(tmp_path / "boxes.jsonl")
     out = tmp_path / "run"
-    run_cli(
-        "run",
-        "--pipeline",
-        REPO / "pipelines" / "navsim.yaml",
-        "--dataroot",
-        fixture_copy,
-        "--boxes",
-        boxes,
-        "--out",
-        out,
-        "--no-progress",
-        "--no-aggregate",
-        check=True,
-    )
+    run_cli(*nf.run_argv(fixture_copy, boxes, out), check=True)
     rows = {r["frame_token"]: r for r in read_table(out).to_pylist()}
     r = rows[victim.frame_token]
     assert r["status"] == "ok" and r["lidar_status"] == "missing" and r["num_tes"] == 2

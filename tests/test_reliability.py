@@ -129,6 +129,15 @@ def test_a_corrected_boxes_file_is_refused_not_kept_stale(sample, tmp_path):
     assert _cfg(sample, tmp_path / "a").config_hash() == _cfg(other, tmp_path / "b").config_hash()
 
 
+def _rows_rewritten(before: dict, after: dict) -> list[tuple[dict, dict]]:
+    """The (old, new) rows that changed, checking that one shard only was rewritten, same frames in it."""
+    changed = [n for n in after if not after[n].equals(before[n])]
+    assert len(changed) == 1  # only the unit holding the repaired frame was rewritten
+    old_rows, new_rows = before[changed[0]].to_pylist(), after[changed[0]].to_pylist()
+    assert [r["frame_token"] for r in old_rows] == [r["frame_token"] for r in new_rows]
+    return [(o, n) for o, n in zip(old_rows, new_rows) if o != n]
+
+
 def test_retry_errors_relabels_only_the_error_frames(sample, tmp_path):
     out = tmp_path / "run"
     images = sorted((sample / "nuscenes" / "samples" / "CAM_FRONT").glob("*.jpg"))
@@ -143,12 +152,7 @@ def test_retry_errors_relabels_only_the_error_frames(sample, tmp_path):
     summary = run_job(_cfg(sample, out, retry_errors=True), **QUIET)
     assert summary.frames_labelled == 1
     assert _counts(out, 20) == {"kept": 20, "flagged": 0, "lost": 0}
-    after = shard_tables(out)
-    changed = [n for n in after if not after[n].equals(before[n])]
-    assert len(changed) == 1  # only the unit holding the repaired frame was rewritten
-    old_rows, new_rows = before[changed[0]].to_pylist(), after[changed[0]].to_pylist()
-    assert [r["frame_token"] for r in old_rows] == [r["frame_token"] for r in new_rows]
-    assert sum(o != n for o, n in zip(old_rows, new_rows)) == 1
+    assert len(_rows_rewritten(before, shard_tables(out))) == 1
 
 
 @pytest.mark.slow  # starts a Ray cluster
@@ -172,12 +176,7 @@ def test_retry_errors_with_the_ray_executor_relabels_only_the_error_frame(sample
         ray.shutdown()
     assert summary.frames_labelled == 1
     assert _counts(out, 20) == {"kept": 20, "flagged": 0, "lost": 0}
-    after = shard_tables(out)
-    changed = [n for n in after if not after[n].equals(before[n])]
-    assert len(changed) == 1  # only the unit holding the repaired frame was rewritten
-    old_rows, new_rows = before[changed[0]].to_pylist(), after[changed[0]].to_pylist()
-    assert [r["frame_token"] for r in old_rows] == [r["frame_token"] for r in new_rows]
-    diff = [(o, n) for o, n in zip(old_rows, new_rows) if o != n]
+    diff = _rows_rewritten(before, shard_tables(out))
     assert len(diff) == 1 and diff[0][0]["frame_token"] == bad[0]["frame_token"] and diff[0][1]["status"] == "ok"
 
 

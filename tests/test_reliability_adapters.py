@@ -102,20 +102,7 @@ def test_a_short_pcd_in_a_run_is_that_frames_error_row(tmp_path, monkeypatch):
     pcd.write_bytes(data[: len(data) - 24 * 7])  # 7 whole points fewer than POINTS
     out = tmp_path / "run"
     boxes = fx.write_boxes(tmp_path / "boxes.jsonl")
-    run_cli(
-        "run",
-        "--pipeline",
-        REPO / "pipelines" / "navsim.yaml",
-        "--dataroot",
-        fx.root,
-        "--boxes",
-        boxes,
-        "--out",
-        out,
-        "--no-progress",
-        "--no-aggregate",
-        check=True,
-    )
+    run_cli(*nf.run_argv(fx.root, boxes, out), check=True)
     rows = {r["frame_token"]: r for f in shard_files(out) for r in pq.read_table(f).to_pylist()}
     bad = rows[victim.frame_token]
     assert bad["status"] == "error", bad
