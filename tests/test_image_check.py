@@ -114,6 +114,31 @@ def test_check_image_default_and_strict(tmp_path, jpeg):
             check_image(view, "f0", decode=decode)
 
 
+def test_decoding_for_a_model_runs_the_same_guards(tmp_path, jpeg):
+    """decode_bgr (detector, depth network) refuses what check_image refuses, though libjpeg decodes it."""
+    pytest.importorskip("cv2", reason="decoding for a model uses OpenCV (te-label[models])")
+    import os
+
+    from te_label.io.datasets.images import decode_bgr, decode_image_bytes
+
+    path = tmp_path / "cam.jpg"
+    view = probe_lib.view_of(path, Image.open(io.BytesIO(jpeg)).size)
+    path.write_bytes(jpeg)
+    assert decode_bgr(view, "f0").shape[:2] == (360, 640)
+    rng = np.random.default_rng(0)
+    garbled = bytearray(jpeg)
+    mid = len(garbled) // 2
+    garbled[mid : mid + 1024] = rng.integers(0, 256, 1024, dtype=np.uint8).tobytes()
+    assert decode_image_bytes(bytes(garbled)) is not None  # OpenCV alone decodes it
+    path.write_bytes(bytes(garbled))
+    with pytest.raises(FrameError, match=f"frame f0: CAM image cannot be decoded: JPEG data is damaged.*{path.name}"):
+        decode_bgr(view, "f0")
+    fifo = tmp_path / "fifo.jpg"
+    os.mkfifo(fifo)  # reading it would block forever
+    with pytest.raises(FrameError, match="not a regular file"):
+        decode_bgr(probe_lib.view_of(fifo, (640, 360)), "f0")
+
+
 def test_strict_images_reaches_the_labeller_and_only_then_changes_the_hash(sample20, tmp_path):
     from conftest import run_cli, sample_config
 

@@ -228,16 +228,23 @@ def decode_bgr(view: CameraView, frame_token: str) -> np.ndarray:
     """The camera image as a BGR uint8 array; FrameError naming the frame and file when it is bad.
 
     One read and one OpenCV decode (which releases the GIL, so decode threads overlap the
-    model); a JPEG must end with its end-of-image marker, which catches truncated files, and
-    the decoded size must be the calibrated one.
+    model); the file must be a regular one of plausible size, a JPEG's or PNG's structure whole
+    (``structure_problem``, as ``check_image``), and the decoded size the calibrated one.
     """
     path = view.image_path
+    # the guards of check_image, which a frame whose pixels are decoded does not run: a FIFO would block the
+    # read, and libjpeg decodes a block of garbage in a JPEG with a warning only
+    regular_file(path, frame_token, "image", f"{view.name} image", MAX_IMAGE_BYTES)
     try:
         data = Path(path).read_bytes()
     except FileNotFoundError:
         raise FrameError(frame_token, f"{view.name} image is missing", path, "image") from None
     except OSError as exc:
         raise FrameError(frame_token, f"{view.name} image cannot be read: {exc}", path, "image") from None
+    problem = structure_problem(data)
+    if problem:
+        fmt = "JPEG" if data[:2] == _JPEG_SOI else "PNG"
+        raise FrameError(frame_token, f"{view.name} image cannot be decoded: {fmt} data is damaged ({problem})", path, "image")
     try:
         img = decode_image_bytes(data)
     except ValueError as exc:
