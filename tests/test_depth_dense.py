@@ -108,6 +108,36 @@ def test_frustum_cull_selects_the_same_points_as_the_plain_projection(dtype):
     np.testing.assert_allclose(window.points_cam_m[:, 2], window.depth_m)
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_cull_to_the_boxes_keeps_every_point_of_every_box(dtype):
+    """``boxes_px``: a coarse grid of cells in float32 drops points between the boxes, never one inside a box."""
+    rng = np.random.default_rng(11)
+    cam_SE3_lidar = SE3(np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]) @ rotation_from_rpy(0.02, -0.01, 0.03), [0.01, -0.3, -0.9])
+    boxes = [
+        (float(x), float(y), float(x + w), float(y + h))
+        for x, y, w, h in zip(*rng.uniform([0, 0, 1, 1], [1500, 800, 90, 90], (40, 4)).T)
+    ]
+    boxes += [(0.0, 0.0, 6.0, 9.0), (1590.0, 880.0, 1600.0, 900.0), (799.5, 400.25, 800.5, 401.0)]  # corners, a 1 px box
+    # the sweep plus points exactly on the boxes' edges and corners, near and far (ties of the box test)
+    edge_uv = np.array([[x, y] for b in boxes for x in (b[0], b[2]) for y in (b[1], b[3], 0.5 * (b[1] + b[3]))])
+    edge_uv = np.clip(edge_uv, 0.0, [1599.999, 899.999])
+    edge_z = rng.choice([1.0 + 1e-6, 2.0, 35.0, 89.0], len(edge_uv))
+    on_edges = cam_SE3_lidar.inverse().transform_points(CAM.backproject(edge_uv, edge_z))
+    sweep = _sweep(60_000, 5, dtype)
+    extra = np.concatenate([on_edges, np.zeros((len(on_edges), 2))], axis=1).astype(dtype)
+    pts = np.concatenate([sweep, extra])
+    plain = project_to_camera(pts, cam_SE3_lidar, CAM, 1.0, cull=False)
+    culled = project_to_camera(pts, cam_SE3_lidar, CAM, 1.0, boxes_px=boxes)
+    region = project_to_camera(pts, cam_SE3_lidar, CAM, 1.0, region_px=(0.0, 0.0, 1600.0, 900.0))
+    assert len(culled) < len(region) / 3  # most points between the boxes are gone
+    hits = 0
+    for got, want in zip(culled.in_boxes(boxes), plain.in_boxes(boxes)):
+        np.testing.assert_array_equal(culled.index[got], plain.index[want])
+        np.testing.assert_allclose(culled.uv_px[got], plain.uv_px[want], rtol=0, atol=1e-9)
+        hits += len(want)
+    assert hits > 200
+
+
 def test_points_on_the_frustum_border_are_kept_exactly():
     # points that project right at the image border / near plane: the cull must not drop the kept ones
     uv = np.array([[0.001, 0.001], [1599.999, 899.999], [0.0005, 450.0], [800.0, 899.9999], [3.0, 3.0]])

@@ -25,6 +25,7 @@ from te_label.foundation.records import CameraView, Detection2D, Frame, FrameKey
 from te_label.foundation.records.boxes import Box2D
 from te_label.stages.depth.size_prior import SizePriorDepth
 from te_label.stages.lift import FUSION_METHODS, FusionParams, lift_frame
+from te_label.stages.lift import project as project_mod
 from te_label.stages.lift.project import ProjectedPoints
 from te_label.stages.lift.robust import BoxContext, reference_sigma_log
 
@@ -183,12 +184,19 @@ def test_lift_equals_the_plain_lift(method, dtype):
     assert checked > 60 and with_points > 30  # the frames exercise boxes with and without points
 
 
-def test_in_boxes_selects_what_in_box_selects():
+_BROADCAST_MAX = project_mod.BROADCAST_MAX
+
+
+@pytest.mark.parametrize("broadcast_max", [0, _BROADCAST_MAX])  # the column-sorted search; every box at once
+def test_in_boxes_selects_what_in_box_selects(monkeypatch, broadcast_max):
+    monkeypatch.setattr(project_mod, "BROADCAST_MAX", broadcast_max)
     rng = np.random.default_rng(7)
     uv = np.stack([rng.uniform(0, 1600, 5000), rng.uniform(0, 900, 5000)], axis=1)
     uv[:50, 0] = np.round(uv[:50, 0])  # integer columns: on the edges of integer boxes
     proj = ProjectedPoints(uv, rng.uniform(1, 80, 5000), np.arange(5000))
     boxes = [(float(x), float(y), float(x + w), float(y + h)) for x, y, w, h in rng.uniform(0, 700, (200, 4))]
     boxes += [(float(uv[k, 0]), 0.0, float(uv[k, 0]), 900.0) for k in range(10)]  # zero-width boxes on a point
+    assert len(boxes) * len(uv) <= _BROADCAST_MAX  # the default takes the broadcast
     for box, rows in zip(boxes, proj.in_boxes(boxes)):
         np.testing.assert_array_equal(rows, np.flatnonzero(proj.in_box(*box)))
+    assert proj.in_boxes([]) == []

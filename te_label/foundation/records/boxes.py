@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import isfinite
 from typing import Optional
 
 from te_label.foundation.records.classes import KINDS, te_class
@@ -39,14 +40,16 @@ class Box2D:
 
     def validated(self, width_px: int, height_px: int, tolerance_px: float = 1.0) -> "Box2D":
         """This box clipped to the image, or BoxError when it is not finite, empty or outside."""
-        vals = (self.x_min_px, self.y_min_px, self.x_max_px, self.y_max_px)
-        if not all(v == v and abs(v) != float("inf") for v in vals):
+        x0, y0, x1, y1 = vals = (self.x_min_px, self.y_min_px, self.x_max_px, self.y_max_px)
+        if not (isfinite(x0) and isfinite(y0) and isfinite(x1) and isfinite(y1)):
             raise BoxError(f"box {vals} is not finite")
-        if self.x_max_px <= self.x_min_px or self.y_max_px <= self.y_min_px:
+        if x1 <= x0 or y1 <= y0:
             raise BoxError(f"box {vals} has zero area")
         t = tolerance_px
-        if self.x_min_px < -t or self.y_min_px < -t or self.x_max_px > width_px + t or self.y_max_px > height_px + t:
+        if x0 < -t or y0 < -t or x1 > width_px + t or y1 > height_px + t:
             raise BoxError(f"box {vals} lies outside the {width_px}x{height_px} image")
+        if x0 >= 0.0 and y0 >= 0.0 and x1 <= width_px and y1 <= height_px:
+            return self  # inside already (the usual case): no new record per box and frame
         return Box2D(
             max(self.x_min_px, 0.0),
             max(self.y_min_px, 0.0),

@@ -106,8 +106,12 @@ SMALL_BOX_POINTS = 32  # up to this many points the reference rule runs in plain
 
 def _fuse_reference_small(depths: list[float], reference_m: float, params: FusionParams) -> FusedDepth:
     """``fuse_reference`` on a few points, the same float64 arithmetic (the first closest point, as argmin)."""
-    closest = min(depths, key=lambda d: abs(d - reference_m))
-    if abs(closest - reference_m) > max(params.tolerance_abs_m, params.tolerance_rel * reference_m):
+    closest, off = depths[0], abs(depths[0] - reference_m)
+    for d in depths:  # the first of the closest (a loop: ~2x faster than min() with a key function)
+        e = abs(d - reference_m)
+        if e < off:
+            closest, off = d, e
+    if off > max(params.tolerance_abs_m, params.tolerance_rel * reference_m):
         return FusedDepth(reference_m, DEPTH_MONO, closest, 0)
     band = sorted(d for d in depths if abs(d - closest) <= params.band_m)
     m = len(band)

@@ -119,8 +119,11 @@ def lift_frame(
                 te_class(det.class_id)
             except (BoxError, ValueError) as exc:
                 raise FrameError(token, f"{cam_name} box {i} (te_id {det.te_id!r}): {exc}", view.image_path, "boxes") from None
-            te_id = det.te_id if det.te_id is not None else f"{cam_name}:{i}"
-            dets.append(Detection2D(det.camera, box, det.class_id, det.score, te_id, kind=det.kind))
+            if box is det.box and det.te_id is not None:
+                dets.append(det)  # valid as given: the same record
+            else:
+                te_id = det.te_id if det.te_id is not None else f"{cam_name}:{i}"
+                dets.append(Detection2D(det.camera, box, det.class_id, det.score, te_id, kind=det.kind))
         items.append((view, dets))
 
     refs_per_camera = _references(frame, backend, items, images)
@@ -130,15 +133,22 @@ def lift_frame(
         cam_name = view.name
         projected: Optional[ProjectedPoints] = None
         lidar_SE3_cam = None
+        boxes_px = [(d.box.x_min_px, d.box.y_min_px, d.box.x_max_px, d.box.y_max_px) for d in dets]
         if points_lidar is not None and frame.lidar is not None:
             cam_SE3_lidar = frame.cam_SE3_lidar(cam_name)
             lidar_SE3_cam = cam_SE3_lidar.inverse()
+            # culled to the boxes' union: only their points are used below
             projected = project_to_camera(
-                points_lidar, cam_SE3_lidar, cam, params.min_depth_m, region_px=_region(dets), keep_points_cam=want_points
+                points_lidar,
+                cam_SE3_lidar,
+                cam,
+                params.min_depth_m,
+                region_px=_region(dets),
+                keep_points_cam=want_points,
+                boxes_px=boxes_px,
             )
         centers_uv = np.array([d.box.center_px for d in dets], dtype=np.float64).reshape(-1, 2)
         rays_z = cam.ray_dirs_cam(centers_uv)[:, 2]
-        boxes_px = [(d.box.x_min_px, d.box.y_min_px, d.box.x_max_px, d.box.y_max_px) for d in dets]
         # each box's points by binary search over the points sorted by u, not a mask over all of them per box
         members = projected.in_boxes(boxes_px) if projected is not None else None
         sigma_log = reference_sigma_log(backend) if want_context else 0.0

@@ -10,6 +10,11 @@ the survivors then go through exactly the same double-precision transform, near 
 projection and image test as without the cull. The selected points are therefore the same, and their pixels and depths equal
 to the last bit but for BLAS rounding differences of order 1e-15.
 
+The lift passes its boxes too (``boxes_px``): of the frustum's survivors, only those whose float32
+pixel lands in a coarse grid cell touched by a box (grown by the side margin) go on, so the points
+between the boxes are never transformed in double precision; every point inside a box is kept, with
+the same pixel and depth as without the cull.
+
 A camera with lens distortion is culled by the same planes around the window of the ideal pinhole
 image that holds the (region of the) stored image undistorted (``PinholeCamera.undistorted_region_px``,
 a superset by construction); where that window cannot be found reliably the cull is skipped.
@@ -25,6 +30,8 @@ import numpy as np
 from te_label.foundation.geometry import SE3, PinholeCamera
 
 NEAR_MARGIN_M = 0.01
+# boxes x points up to which ``in_boxes`` tests every box against every point in one broadcast (~2 MB of masks)
+BROADCAST_MAX = 1 << 21
 SIDE_MARGIN_PX = 2.0
 
 
@@ -53,6 +60,17 @@ class ProjectedPoints:
         """
         u, v = self.uv_px[:, 0], self.uv_px[:, 1]
         b = np.asarray(boxes_px, dtype=np.float64).reshape(-1, 4)
+        if len(b) == 0:
+            return []
+        if len(b) * len(u) <= BROADCAST_MAX:
+            # few points (the sweep culled to the boxes' union): every box against every point at once, in ~10
+            # numpy calls, not ~10 per box; np.nonzero lists each box's points in ascending order
+            inside = u >= b[:, 0:1]
+            inside &= u <= b[:, 2:3]
+            inside &= v >= b[:, 1:2]
+            inside &= v <= b[:, 3:4]
+            box_of, point = np.nonzero(inside)
+            return np.split(point, np.searchsorted(box_of, np.arange(1, len(b))))
         if len(u) == 0 or not (u.min() >= 0 and u.max() < 32767):  # not image pixels: one mask per box
             return [np.flatnonzero(self.in_box(*box)) for box in b.tolist()]
         col = u.astype(np.int16)  # floor(u) for u >= 0; u >= x_min gives col >= floor(x_min), likewise x_max
@@ -101,36 +119,69 @@ def frustum_cull(
     camera: PinholeCamera,
     min_depth_m: float,
     region_px: Optional[tuple[float, float, float, float]] = None,
+    boxes_px: Optional[Sequence[tuple[float, float, float, float]]] = None,
 ) -> np.ndarray:
-    """Rows of the sweep that may project into the image (or region) in front of the camera (a superset)."""
+    """Rows of the sweep that may project into the image (or region) in front of the camera (a superset).
+
+    ``boxes_px`` (x_min, y_min, x_max, y_max): keep (a superset of) the points in these boxes only (a
+    pinhole camera; with distortion the region cull alone applies).
+    """
     if camera.distortion is not None:
         region_px = camera.undistorted_region_px(region_px)
         if region_px is None:  # no reliable window: keep every point (the plain path decides)
             return np.arange(len(points_lidar))
     G, g = frustum_planes_lidar(cam_SE3_lidar, camera, min_depth_m, region_px)
     dtype = np.float32 if points_lidar.dtype == np.float32 else np.float64
-    G, g = G.astype(dtype), g.astype(dtype)
-
-    def inside(x: np.ndarray, y: np.ndarray, z: np.ndarray, plane: int) -> np.ndarray:
-        # column arithmetic, not a BLAS product: thin products are slow and thread-hungry on a busy machine
-        f = x * G[0, plane]
-        f += y * G[1, plane]
-        f += z * G[2, plane]
-        return f > -g[plane]
-
-    # The cost per point is what matters (a 200k-point sweep, ~5% of it survives). Measured, best of 7 on the
-    # 2-core machine, one frame of benchmarks/bench_lift.py: contiguous column copies, three planes over all
-    # points, the last two over the survivors took 1.38 ms (200k points) / 0.21 ms (35k) against 3.0 / 0.56 ms
-    # for the planes over strided (N, 5) rows gathered with ``points[rows, :3]`` (a slow fancy index).
-    x, y, z = (np.ascontiguousarray(points_lidar[:, k]) for k in range(3))
-    keep = inside(x, y, z, 0)  # near: drops the half behind the camera
-    keep &= inside(x, y, z, 1)  # left and right: a camera sees about a sixth of a 360-degree sweep
-    keep &= inside(x, y, z, 2)
+    # The cost per point is what matters (a 200k-point sweep, ~5% of it survives). One transposed copy of
+    # the coordinates (3, N), then one wide (5, 3) x (3, N) product for the five planes. Measured on the
+    # 2-core machine, 200k points: with the sweep in cache 0.32 ms for the copy (three column copies: 0.47)
+    # and 0.51 ms for the planes (column arithmetic: 0.82; an (N, 5) x (5, 5) product of the rows as
+    # stored: 2.5); on benchmarks/bench_lift.py's frames, which come from memory, 1.64 ms in all against
+    # 1.75 ms for column arithmetic: reading the sweep is most of it.
+    xyz: np.ndarray = np.ascontiguousarray(points_lidar[:, :3].T, dtype=dtype)
+    f: np.ndarray = G.T.astype(dtype) @ xyz
+    f += g.astype(dtype)[:, None]
+    keep = f[0] > 0
+    for plane in range(1, 5):
+        keep &= f[plane] > 0
     rows = np.flatnonzero(keep)
-    x, y, z = x[rows], y[rows], z[rows]
-    keep = inside(x, y, z, 3)
-    keep &= inside(x, y, z, 4)
-    return rows[keep]
+    if boxes_px is None or camera.distortion is not None or not len(boxes_px) or min_depth_m <= 2 * NEAR_MARGIN_M:
+        return rows
+    # Then only the boxes' union: the survivors' pixels in float32 (good to ~1e-2 px, far inside the
+    # SIDE_MARGIN_PX margin), tested against a coarse grid of cells that cover every box grown by the margin.
+    # A point of a box always lands in a marked cell; points between the boxes mostly do not, and are not
+    # transformed in double precision. On benchmarks/bench_lift.py's NAVSIM-size frames (20 boxes) ~5,000
+    # region survivors become ~500.
+    q: np.ndarray = cam_SE3_lidar.rotation.astype(dtype) @ xyz[:, rows]
+    q += cam_SE3_lidar.translation.astype(dtype)[:, None]
+    inv_z = 1.0 / q[2]  # > 0: the near plane holds (z_cam > min_depth_m - NEAR_MARGIN_M > 0)
+    grid = _box_cells(boxes_px, camera.width_px, camera.height_px)
+    col = q[0] * inv_z
+    col *= dtype(camera.fx_px / CELL_PX)
+    col += dtype(camera.cx_px / CELL_PX)
+    row = q[1] * inv_z
+    row *= dtype(camera.fy_px / CELL_PX)
+    row += dtype(camera.cy_px / CELL_PX)
+    # a point outside the image falls in an edge cell when clipped (kept only where that cell is marked; the exact
+    # test drops it); truncation is the floor for the clipped, non-negative values
+    ci = np.clip(col, 0, grid.shape[1] - 1).astype(np.intp)
+    ri = np.clip(row, 0, grid.shape[0] - 1).astype(np.intp)
+    return rows[grid[ri, ci]]
+
+
+CELL_PX = 8.0
+
+
+def _box_cells(boxes_px: Sequence[tuple[float, float, float, float]], width_px: int, height_px: int) -> np.ndarray:
+    """A boolean grid of CELL_PX cells over the image, True where a box (grown by SIDE_MARGIN_PX) overlaps the cell."""
+    n_cols, n_rows = int(width_px // CELL_PX) + 1, int(height_px // CELL_PX) + 1
+    grid = np.zeros((n_rows, n_cols), dtype=bool)
+    m = SIDE_MARGIN_PX
+    for x_min, y_min, x_max, y_max in boxes_px:
+        c0, c1 = max(int((x_min - m) // CELL_PX), 0), min(int((x_max + m) // CELL_PX), n_cols - 1)
+        r0, r1 = max(int((y_min - m) // CELL_PX), 0), min(int((y_max + m) // CELL_PX), n_rows - 1)
+        grid[r0 : r1 + 1, c0 : c1 + 1] = True
+    return grid
 
 
 def project_to_camera(
@@ -141,15 +192,17 @@ def project_to_camera(
     region_px: Optional[tuple[float, float, float, float]] = None,
     keep_points_cam: bool = False,
     cull: bool = True,
+    boxes_px: Optional[Sequence[tuple[float, float, float, float]]] = None,
 ) -> ProjectedPoints:
     """Points in front of the camera (z > min_depth_m) that land in the image.
 
     ``region_px`` (x_min, y_min, x_max, y_max) culls further to a window of the image (e.g. the union
     of the boxes): points outside it may be dropped, points inside are all kept. ``cull=False`` skips
-    the frustum cull (the plain path; same result, slower).
+    the frustum cull (the plain path; same result, slower). ``boxes_px``: only the points in these boxes
+    are needed; others may be dropped (the lift's per-box membership is unchanged).
     """
     if cull and len(points_lidar):
-        rows = frustum_cull(points_lidar, cam_SE3_lidar, camera, min_depth_m, region_px)
+        rows = frustum_cull(points_lidar, cam_SE3_lidar, camera, min_depth_m, region_px, boxes_px)
         xyz = np.asarray(np.take(points_lidar, rows, axis=0)[:, :3], dtype=np.float64)  # take: faster than [rows, :3]
     else:
         rows = None
