@@ -124,3 +124,30 @@ def test_unknown_boxes_format_is_a_config_error(sample6, tmp_path):
     p.write_text("frame_token\n")
     proc = run_cli("lift", "--dataroot", sample6 / "nuscenes", "--boxes", p, "--out", tmp_path / "o")
     assert proc.returncode == 2 and "unknown format '.csv'" in proc.stderr
+
+
+def test_jsonl_rows_are_read_one_object_per_line(tmp_path):
+    """The one-parse fast path returns what a line-by-line parse does, and refuses what it refuses, by line."""
+    import pytest
+
+    from te_label.foundation.errors import DatasetError
+    from te_label.stages.detect.boxes_file import read_rows
+
+    rows = [{"frame_token": f"f{i}", "x_min": 1.5 * i, "class_id": i % 13, "te_id": None} for i in range(50)]
+    good = tmp_path / "good.jsonl"
+    good.write_text("\n".join(json.dumps(r) for r in rows[:25]) + "\n\n  \n" + "\n".join(json.dumps(r) for r in rows[25:]) + "\n")
+    assert read_rows(good) == rows
+    lines = [json.dumps(r) for r in rows[:4]]
+    bad_files = {
+        3: [*lines[:2], lines[2] + ", " + lines[3]],  # two objects on one line: a valid list when joined, not JSON lines
+        2: [lines[0], '{"frame_token": "a", "x": [1', "2]}"],  # one object split over two lines
+        4: [*lines[:3], "[1, 2]"],  # a line that is JSON but not an object: read as given (rows are checked later)
+    }
+    for line_no, content in bad_files.items():
+        path = tmp_path / f"bad{line_no}.jsonl"
+        path.write_text("\n".join(content) + "\n")
+        if line_no == 4:
+            assert read_rows(path)[-1] == [1, 2]
+            continue
+        with pytest.raises(DatasetError, match=f"line {line_no}: not JSON"):
+            read_rows(path)

@@ -119,3 +119,23 @@ def test_other_configuration_is_refused_in_the_same_folder(sample20, tmp_path):
         "--no-progress",
     )
     assert proc.returncode == 6 and "--force" in proc.stderr
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_run_opens_its_sources_once(sample20, tmp_path, monkeypatch, reference, workers):
+    """The sources opened to index the frames label them too (in this process, or forked from it): tables read once,
+    models loaded once. Same rows as the reference run."""
+    from te_label.pipeline import labeller as labeller_mod
+
+    real_open = runner_mod.open_sources
+    opened = []
+
+    def counting(cfg):
+        opened.append(cfg.dataroot)
+        return real_open(cfg)
+
+    monkeypatch.setattr(runner_mod, "open_sources", counting)
+    monkeypatch.setattr(labeller_mod, "open_sources", counting)
+    run_job(_cfg(sample20, tmp_path / "run", workers=workers), log=lambda m: None)
+    assert len(opened) == 1
+    _assert_same(tmp_path / "run", reference)

@@ -21,6 +21,7 @@ from te_label.foundation.errors import ConfigError
 from te_label.foundation.records import FrameKey
 from te_label.pipeline.config import RunConfig
 from te_label.pipeline.labeller import FrameResult, Worker
+from te_label.pipeline.sources import Sources
 
 _WORKER: Optional[Worker] = None
 _Plan = TypeVar("_Plan")
@@ -86,8 +87,11 @@ def devices_of(cfg: RunConfig) -> list[str]:
 class LocalExecutor:
     """Labels frames in order with ``workers`` processes (1: in this process)."""
 
-    def __init__(self, cfg: RunConfig, workers: int = 1, window_per_worker: int = 8) -> None:
+    def __init__(self, cfg: RunConfig, workers: int = 1, window_per_worker: int = 8, sources: Optional[Sources] = None) -> None:
         self.cfg = cfg
+        # already opened sources (the runner's, from indexing): the worker built in this process (one worker) or
+        # forked from it uses them instead of opening its own; a worker on a device of its own opens its own
+        self.sources = sources if not devices_of(cfg) else None
         devices = devices_of(cfg)
         self.workers = max(1, workers, len(devices))
         self.devices = devices
@@ -99,13 +103,13 @@ class LocalExecutor:
     def _start(self) -> None:
         if self.workers == 1:
             if self._local is None:
-                self._local = Worker(self.cfg, self.devices[0] if self.devices else None)
+                self._local = Worker(self.cfg, self.devices[0] if self.devices else None, self.sources)
             return
         if self._pool is None:
             global _WORKER
             if not self.devices and _model_free(self.cfg):
                 # No model in the parent: build the worker once here (tables read once) and fork it.
-                _WORKER = Worker(self.cfg)
+                _WORKER = Worker(self.cfg, sources=self.sources)
                 if "torch" not in sys.modules:
                     self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("fork"), initializer=_init_forked)
                     self._forked = True

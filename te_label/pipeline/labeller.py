@@ -28,7 +28,7 @@ from te_label.io.datasets import DatasetAdapter
 from te_label.io.datasets.images import FrameImages, check_image
 from te_label.pipeline.components import COMPONENTS, FrameComponent, open_component
 from te_label.pipeline.config import RunConfig
-from te_label.pipeline.sources import open_sources
+from te_label.pipeline.sources import Sources, open_sources
 from te_label.pipeline.timers import StageTimers
 from te_label.stages.depth import DepthBackend
 from te_label.stages.detect import BoxSource
@@ -193,9 +193,10 @@ def open_components(cfg: RunConfig) -> list[FrameComponent]:
 class Worker:
     """Opened sources + components; labels frames one at a time."""
 
-    def __init__(self, cfg: RunConfig, device: Optional[str] = None) -> None:
+    def __init__(self, cfg: RunConfig, device: Optional[str] = None, sources: Optional[Sources] = None) -> None:
+        """``sources``: the (adapter, box source, depth backend) already opened for ``cfg`` (not for another device)."""
         cfg = with_device(cfg, device)
-        adapter, boxes, depth = open_sources(cfg)
+        adapter, boxes, depth = sources if sources is not None and not device else open_sources(cfg)
         self.components = open_components(cfg)
         self.labeller = FrameLabeller(
             adapter, boxes, depth, FusionParams(**vars(cfg.fusion)), StageTimers(), cfg.require_lidar, cfg.strict_images

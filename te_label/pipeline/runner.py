@@ -323,8 +323,8 @@ def run(
     timers = StageTimers()
     config_hash = cfg.config_hash()
     with timers("index"):
-        adapter, _, _ = open_sources(cfg)  # fails fast on a bad dataroot or option
-        keys = adapter.frame_keys()
+        sources = open_sources(cfg)  # fails fast on a bad dataroot or option
+        keys = sources[0].frame_keys()
     all_keys = keys  # the selection before --limit: the dataroot's identity
     if cfg.limit is not None:
         keys = keys[: cfg.limit]
@@ -344,13 +344,15 @@ def run(
         except OSError as exc:
             raise UnitsFailedError(f"cannot write {folder.config_path}: {exc.strerror or exc}") from None
         lock.prepared()
-        return _label_and_summarize(cfg, folder, config_hash, keys, mine, components, retry_errors, timers, t0, log, post_passes)
+        return _label_and_summarize(
+            cfg, folder, config_hash, keys, mine, components, retry_errors, timers, t0, log, post_passes, sources
+        )
     finally:
         lock.release()
 
 
 def _label_and_summarize(
-    cfg, folder, config_hash, keys, mine, components, retry_errors, timers, t0, log, post_passes
+    cfg, folder, config_hash, keys, mine, components, retry_errors, timers, t0, log, post_passes, sources=None
 ) -> RunSummary:
     out, shard_dir = folder.path, folder.shards_dir
     slice_i, slice_n = cfg.shard_slice()
@@ -383,7 +385,7 @@ def _label_and_summarize(
             results = run_shards_on_ray(cfg, todo, writer, cfg.retries, log)
             bar.update(sum(r.get("frames", 0) for r in results))
         else:
-            results, failed = _run_local(cfg, todo, writer, bar, log)
+            results, failed = _run_local(cfg, todo, writer, bar, log, sources)
     except OutputWriteError as exc:
         write_error = exc
         failed = [{"shard_id": "(output)", "failed": str(exc)}]
@@ -482,8 +484,11 @@ def _units_written_here(
             yield plan, None, exc
 
 
-def _run_local(cfg: RunConfig, todo: Sequence[ShardPlan], writer: UnitWriter, bar, log) -> tuple[list[dict], list[dict]]:
-    executor = LocalExecutor(cfg, cfg.workers)
+def _run_local(
+    cfg: RunConfig, todo: Sequence[ShardPlan], writer: UnitWriter, bar, log, sources=None
+) -> tuple[list[dict], list[dict]]:
+    # the sources opened for the index serve the in-process or forked worker too (opened once, models loaded once)
+    executor = LocalExecutor(cfg, cfg.workers, sources=sources)
     results: list[dict] = []
     try:
         pending = list(todo)

@@ -31,7 +31,11 @@ def open_dataset(
     return open_adapter(dataset, dataroot, version=version, scenes=tuple(scenes) if scenes else None, **selection, **options)
 
 
-def open_sources(cfg: RunConfig) -> tuple[DatasetAdapter, BoxSource, DepthBackend]:
+# what a run reads, opened: (dataset adapter, box source, depth backend)
+Sources = tuple[DatasetAdapter, BoxSource, DepthBackend]
+
+
+def open_sources(cfg: RunConfig) -> Sources:
     adapter = open_dataset(
         cfg.dataset, cfg.dataroot, cfg.version, cfg.cameras, cfg.scenes, cfg.logs, cfg.tokens, subset=cfg.subset
     )

@@ -34,7 +34,11 @@ def load_nuscenes_bin(path: Path, frame_token: str) -> np.ndarray:
 
 def check_points(points: np.ndarray, frame_token: str, path: Path) -> np.ndarray:
     xyz = points[:, :3]
-    if np.isfinite(xyz.sum(dtype=np.float64)):  # fast path: NaN and inf propagate through the sum
+    # fast path: NaN and inf propagate through a sum. Of every field of a contiguous array (one SIMD pass: 0.04
+    # against 0.16 ms for a float64 sum of the strided x, y, z of 27k points); a non-finite intensity, or an
+    # overflow of the float32 sum, only sends the sweep to the exact test of x, y, z below
+    whole = points if points.flags.c_contiguous else xyz
+    if np.isfinite(whole.sum()):
         return points
     bad = ~np.all(np.isfinite(xyz), axis=1)
     if bad.any():

@@ -39,6 +39,11 @@ def integer(row: Mapping[str, Any], name: str, frame_token: str, table: Path, wh
 def numbers(row: Mapping[str, Any], name: str, shape: tuple[int, ...], frame_token: str, table: Path, what: str) -> np.ndarray:
     """A finite float array of ``shape`` (e.g. a 3x3 intrinsic matrix); bools and text are refused."""
     value = field(row, name, frame_token, table, what)
+    if type(value) is list and len(shape) == 1 and len(value) == shape[0]:
+        # the usual case, a flat list of plain numbers (a pose's rotation or translation): checked in Python, ~4x
+        # faster than the general path below for 3-4 values (two poses a frame)
+        if all((type(v) is float or type(v) is int) and math.isfinite(v) for v in value):
+            return np.array(value, dtype=np.float64)
     try:
         if isinstance(value, (str, bytes, bool)):
             raise ValueError
@@ -77,7 +82,9 @@ def confined(root: Path, relpath: Any, frame_token: str, table: Path, what: str)
     if not isinstance(relpath, str) or not relpath:
         raise FrameError(frame_token, f"{what}: filename must be a relative path, got {relpath!r}", table, "load")
     path = root / relpath
-    if Path(relpath).is_absolute() or not Path(_realpath(path)).is_relative_to(_realpath_dir(os.fspath(root))):
+    # string tests, not pathlib's (which parses each path again): the real path is the root's or below it
+    real, real_root = _realpath(path), _realpath_dir(os.fspath(root))
+    if os.path.isabs(relpath) or not (real == real_root or real.startswith(real_root.rstrip(os.sep) + os.sep)):
         raise FrameError(frame_token, f"{what}: filename {relpath!r} resolves outside the dataroot {root}", table, "load")
     return path
 
