@@ -10,9 +10,9 @@
    and `te-label lift` with --workers 1 and 2 on the same frames, in --repeat alternated rounds
    (the best of each kept, so that a busy machine skews all alike): wall seconds, CPU seconds
    (user + system of every process of the run), frames/s, frames per CPU-second and the ratios.
-   Twice: with the image check that decodes the image (te-label as shipped; the plain loop
-   decodes too) and with a header-only check for both (te-label's check replaced by a launcher
-   here, to show the rest of the pipeline without the decode that dominates it).
+   Twice: with the image check that decodes the image (te-label with --strict-images, the plain
+   loop decodes too) and without a decode (te-label as shipped: the header and a walk of the JPEG's
+   structure; the plain loop: the header and the JPEG end marker).
 3. Peak RSS of `te-label lift` at each of --rss-frames, to show memory does not grow with the
    dataset. Results are printed and saved as JSON next to the run folders.
 """
@@ -209,16 +209,6 @@ def plain_loop(dataroot: Path, boxes_path: Path, out: Path, decode: bool = True)
     return len(rows)
 
 
-# te-label with its image check reading the header only (no decode), for the "header" variant: a launcher that
-# replaces the labeller's check for this benchmark (inherited by forked workers); never part of te-label itself
-HEADER_ONLY_LAUNCHER = (
-    "import sys, te_label.pipeline.labeller as L; check = getattr(L, 'check_image', None); "
-    "assert check is not None, 'te_label.pipeline.labeller.check_image is gone: update bench_run.py'; "
-    "L.check_image = lambda view, token, decode=False: check(view, token, decode=False); "
-    "from te_label.cli import main; sys.argv[0] = 'te-label'; main()"
-)
-
-
 CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
 
@@ -241,11 +231,11 @@ def _children_of(pid: int) -> list[int]:
     return out
 
 
-def time_cli(args: list[str], header_only: bool = False, tree: Optional[Path] = None) -> dict:
+def time_cli(args: list[str], tree: Optional[Path] = None) -> dict:
     """One te-label run in a child process: wall seconds, CPU seconds (user + system of it and its workers),
     peak RSS (KiB), and the CPU seconds of the parent and of each worker process (sampled from /proc every
     50 ms: a worker's last <50 ms may be missed), which show what runs serially."""
-    cmd = [sys.executable, "-c", HEADER_ONLY_LAUNCHER] if header_only else [str(TE_LABEL)]
+    cmd = [str(TE_LABEL)]
     env = None if tree is None else {**os.environ, "PYTHONPATH": str(tree)}  # another checkout's te_label
     t0 = time.perf_counter()
     with tempfile.TemporaryFile() as err:
@@ -295,8 +285,9 @@ def main() -> None:
         "--image-check",
         choices=("decode", "header", "both"),
         default="both",
-        help="decode: te-label as shipped (its image check decodes the image) against a plain loop that decodes too; "
-        "header: both read only the header and JPEG end marker; both: each",
+        help="decode: te-label --strict-images (its image check decodes the image) against a plain loop that decodes "
+        "too; header: te-label as shipped (header and JPEG structure, no decode) against a plain loop reading the "
+        "header and JPEG end marker; both: each",
     )
     ap.add_argument(
         "--baseline",
@@ -338,7 +329,9 @@ def main() -> None:
             for label, tree in trees.items():
                 for workers in (1, 2):  # the plain loop applies the reference rule
                     args = lift_args(root, boxes, a.out / f"{label}_w{workers}", workers)
-                    runs[f"{label}_workers{workers}"] = time_cli(args, variant == "header", tree)
+                    if variant == "decode":
+                        args.append("--strict-images")  # te-label decodes every image too (1/8 draft)
+                    runs[f"{label}_workers{workers}"] = time_cli(args, tree)
             names = list(runs)
             for name, r in runs.items():
                 b = best.setdefault(name, {"seconds": r["wall"], "cpu_s": r["cpu"]})

@@ -10,6 +10,7 @@ rule as a local run.
 
 from __future__ import annotations
 
+import gc
 import multiprocessing as mp
 import os
 import sys
@@ -104,6 +105,7 @@ class LocalExecutor:
         if self.workers == 1:
             if self._local is None:
                 self._local = Worker(self.cfg, self.devices[0] if self.devices else None, self.sources)
+                gc.freeze()  # the opened sources (tables, boxes) live for the run: not traversed by every full collection
             return
         if self._pool is None:
             global _WORKER
@@ -111,6 +113,7 @@ class LocalExecutor:
                 # No model in the parent: build the worker once here (tables read once) and fork it.
                 _WORKER = Worker(self.cfg, sources=self.sources)
                 if "torch" not in sys.modules:
+                    gc.freeze()  # the parent's objects out of the collector: the forks do not touch (copy) their pages
                     self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("fork"), initializer=_init_forked)
                     self._forked = True
                     return

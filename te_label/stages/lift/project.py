@@ -30,6 +30,7 @@ import numpy as np
 from te_label.foundation.geometry import SE3, PinholeCamera
 
 NEAR_MARGIN_M = 0.01
+CULL_CHUNK = 32768  # points per step of the frustum test
 # boxes x points up to which ``in_boxes`` tests every box against every point in one broadcast (~2 MB of masks)
 BROADCAST_MAX = 1 << 21
 SIDE_MARGIN_PX = 2.0
@@ -70,7 +71,8 @@ class ProjectedPoints:
             inside &= v >= b[:, 1:2]
             inside &= v <= b[:, 3:4]
             box_of, point = np.nonzero(inside)
-            return np.split(point, np.searchsorted(box_of, np.arange(1, len(b))))
+            ends = np.searchsorted(box_of, np.arange(len(b) + 1)).tolist()  # slices, not np.split (5x its cost here)
+            return [point[lo:hi] for lo, hi in zip(ends[:-1], ends[1:])]
         if len(u) == 0 or not (u.min() >= 0 and u.max() < 32767):  # not image pixels: one mask per box
             return [np.flatnonzero(self.in_box(*box)) for box in b.tolist()]
         col = u.astype(np.int16)  # floor(u) for u >= 0; u >= x_min gives col >= floor(x_min), likewise x_max
@@ -138,13 +140,18 @@ def frustum_cull(
     # and 0.51 ms for the planes (column arithmetic: 0.82; an (N, 5) x (5, 5) product of the rows as
     # stored: 2.5); on benchmarks/bench_lift.py's frames, which come from memory, 1.64 ms in all against
     # 1.75 ms for column arithmetic: reading the sweep is most of it.
-    xyz: np.ndarray = np.ascontiguousarray(points_lidar[:, :3].T, dtype=dtype)
-    f: np.ndarray = G.T.astype(dtype) @ xyz
-    f += g.astype(dtype)[:, None]
-    keep = f[0] > 0
-    for plane in range(1, 5):
-        keep &= f[plane] > 0
-    rows = np.flatnonzero(keep)
+    Gt, gc = G.T.astype(dtype), g.astype(dtype)[:, None]
+    found = []
+    # in chunks whose temporaries stay in a core's cache (1 MiB here): 1.52 against 1.65 ms for 200k points
+    for start in range(0, len(points_lidar), CULL_CHUNK):
+        xyz: np.ndarray = np.ascontiguousarray(points_lidar[start : start + CULL_CHUNK, :3].T, dtype=dtype)
+        f: np.ndarray = Gt @ xyz
+        f += gc
+        keep = f[0] > 0
+        for plane in range(1, 5):
+            keep &= f[plane] > 0
+        found.append(np.flatnonzero(keep) + start)
+    rows = found[0] if len(found) == 1 else np.concatenate(found) if found else np.zeros(0, dtype=np.intp)
     if boxes_px is None or camera.distortion is not None or not len(boxes_px) or min_depth_m <= 2 * NEAR_MARGIN_M:
         return rows
     # Then only the boxes' union: the survivors' pixels in float32 (good to ~1e-2 px, far inside the
@@ -152,7 +159,8 @@ def frustum_cull(
     # A point of a box always lands in a marked cell; points between the boxes mostly do not, and are not
     # transformed in double precision. On benchmarks/bench_lift.py's NAVSIM-size frames (20 boxes) ~5,000
     # region survivors become ~500.
-    q: np.ndarray = cam_SE3_lidar.rotation.astype(dtype) @ xyz[:, rows]
+    xyz = np.ascontiguousarray(np.take(points_lidar, rows, axis=0)[:, :3].T, dtype=dtype)
+    q: np.ndarray = cam_SE3_lidar.rotation.astype(dtype) @ xyz
     q += cam_SE3_lidar.translation.astype(dtype)[:, None]
     inv_z = 1.0 / q[2]  # > 0: the near plane holds (z_cam > min_depth_m - NEAR_MARGIN_M > 0)
     grid = _box_cells(boxes_px, camera.width_px, camera.height_px)
