@@ -2,7 +2,7 @@
 
     .venv/bin/python scripts/build_sample_detector.py [--work DIR] [--epochs 30] [--finetune-epochs 30]
         [--style random] [--copy-paste 2] [--init WEIGHTS] [--install]
-    .venv/bin/python scripts/build_sample_detector.py --measure WEIGHTS [--work DIR]   # measure only
+    .venv/bin/python scripts/build_sample_detector.py --measure WEIGHTS [--work DIR] [--update-card]   # measure only
 
 1. generate a training sample (seed 11, 160 frames, 16 scenes: a world no test or demo uses) in
    ``--style`` (``random``: domain randomisation; ``default``: the fixed look);
@@ -11,9 +11,12 @@
    ``--copy-paste``, ``--preset cpu-tiny``; then a second ``train-detector`` from those weights,
    same recipe (a warm restart of the schedule);
 3. measure (``te-label detect`` at the card's input size, ``te-label eval-detect``) on
-   - the in-style held-out sample (seed 21, 20 frames, default style: another world),
-   - the held-out style (seed 21, 20 frames, ``--style holdout``: a look training never drew),
-   and choose per-class thresholds for precision 0.95 on a validation sample (seed 31, 20
+   - the in-style held-out sample (seed 21, 80 frames in 8 scenes, default style: another world),
+   - the held-out style (seed 21, 80 frames, ``--style holdout``: a look training never drew),
+   once at one scale and once with the recipe's multi-scale TTA (0.7, 1.0, 1.4), every detection
+   down to score 0.001 kept (average precision is the area under the whole precision-recall curve,
+   as Ultralytics' val and the OpenLane-V2 devkit compute it: a score floor of 0.25 cuts the curve
+   and lowers AP); and choose per-class thresholds for precision 0.95 on a validation sample (seed 31, 20
    frames, the training style) with ``te-label calibrate-detect``, then report precision and
    recall at those thresholds on both held-out sets;
 4. with ``--install``: copy the weights to ``te_label/stages/detect/weights/te-yolo26n-sample.pt`` and
@@ -36,7 +39,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 TRAIN_SEED, TRAIN_FRAMES = 11, 160
-HELD_OUT_SEED, HELD_OUT_FRAMES = 21, 20
+# 8 scenes of 10 frames: with 2 scenes (20 frames) a class's AP was one or two physical signs seen in a few frames
+HELD_OUT_SEED, HELD_OUT_FRAMES = 21, 80
+AP_CONF = 0.001  # the score floor of the detections average precision is computed on
+TTA_SCALES = "0.7,1.0,1.4"  # the recipe's multi-scale test-time augmentation
 VAL_SEED, VAL_FRAMES = 31, 20
 TARGET_PRECISION = 0.95
 NAME = "te-label-sample"
@@ -71,14 +77,15 @@ def evaluate(weights: Path, data: Path, out: Path, *extra: object) -> dict:
     return json.loads(report.read_text())
 
 
-def figures(report: dict, seed: int, frames: int, style: str, imgsz: int) -> dict:
+def figures(report: dict, seed: int, frames: int, style: str, imgsz: int, tta: str | None = None) -> dict:
     o = report["overall"]
     return {
         "sample_seed": seed,
         "frames": frames,
         "style": style,
         "imgsz": imgsz,
-        "conf": 0.25,
+        "conf": AP_CONF,
+        "tta_scales": tta,
         **{k: o[k] for k in ("gt", "mAP50", "mAP50_95", "precision", "recall", "DET_t") if k in o},
         "AP50_per_class": {r["class_name"]: r["mAP50"] for r in report["per_class"] if r["mAP50"] is not None},
         "recall_by_size": report.get("recall_by_size"),
@@ -103,8 +110,12 @@ def measure(weights: Path, work: Path, card: dict, train_style: str) -> dict:
     holdout = sample(work / "held-out-style", HELD_OUT_FRAMES, HELD_OUT_SEED, "holdout")
     val = sample(work / f"val-{train_style}", VAL_FRAMES, VAL_SEED, train_style)
     tag = weights.parent.name
-    a = evaluate(weights, in_style, work / f"{tag}-in-style")
-    b = evaluate(weights, holdout, work / f"{tag}-holdout-style")
+    floor = ("--conf", AP_CONF)
+    tta = (*floor, "--tta-scales", TTA_SCALES)
+    a = evaluate(weights, in_style, work / f"{tag}-in-style", *floor)
+    b = evaluate(weights, holdout, work / f"{tag}-holdout-style", *floor)
+    a_tta = evaluate(weights, in_style, work / f"{tag}-in-style-tta", *tta)
+    b_tta = evaluate(weights, holdout, work / f"{tag}-holdout-style-tta", *tta)
     # per-class thresholds on validation detections at a low floor, then P/R at them on the held-out sets
     vboxes = work / f"{tag}-val.jsonl"
     if not vboxes.is_file():
@@ -127,6 +138,8 @@ def measure(weights: Path, work: Path, card: dict, train_style: str) -> dict:
     return {
         "held_out": figures(a, HELD_OUT_SEED, HELD_OUT_FRAMES, "default", imgsz),
         "held_out_style": figures(b, HELD_OUT_SEED, HELD_OUT_FRAMES, "holdout", imgsz),
+        "held_out_tta": figures(a_tta, HELD_OUT_SEED, HELD_OUT_FRAMES, "default", imgsz, TTA_SCALES),
+        "held_out_style_tta": figures(b_tta, HELD_OUT_SEED, HELD_OUT_FRAMES, "holdout", imgsz, TTA_SCALES),
         "class_thresholds": cal["class_thresholds"],
         "class_thresholds_calibration": {
             **cal["class_thresholds_calibration"],
@@ -146,6 +159,9 @@ def main() -> int:
     ap.add_argument("--copy-paste", type=int, default=2, help="elements pasted onto each background window")
     ap.add_argument("--init", type=Path, default=None, help="start round 1 from these weights instead of yolo26n.yaml")
     ap.add_argument("--measure", type=Path, default=None, help="only measure these weights (with their card)")
+    ap.add_argument(
+        "--update-card", action="store_true", help="with --measure: write the figures and thresholds into the weights' card"
+    )
     ap.add_argument("--install", action="store_true", help="copy the weights and card into te_label/stages/detect/weights/")
     a = ap.parse_args()
 
@@ -160,6 +176,10 @@ def main() -> int:
         m = measure(weights, work, card, train_style)
         print(json.dumps({k: v for k, v in m.items() if k != "class_thresholds"}, indent=2))
         (work / f"{weights.parent.name}-measure.json").write_text(json.dumps(m, indent=2) + "\n")
+        if a.update_card:
+            card.update(m)
+            card_path(weights).write_text(json.dumps(card, indent=2) + "\n")
+            print(f"updated {card_path(weights)}")
         return 0
 
     train, det = work / "train", work / "det"
