@@ -89,14 +89,14 @@ RIDGE_PER_M2 = 1e-9  # keeps the normal equations regular where a hypothesis has
 Z90 = 1.645
 RANGE_BINS_M = (15.0, 30.0, 60.0)
 # (method, range bin of the mean observation range) -> factor on 1.645 sigma_max. Fitted with
-# scripts/fit_bound_calibration.py on the realistic sample at seed 1 x 200 and seeds 4-9 x 100 frames (robust fusion;
+# scripts/fit_bound_calibration.py on the realistic sample at seed 1 x 200 and seeds 4-14 x 100 frames (robust fusion;
 # disjoint from the samples docs/depth.md reports on), after CALIBRATION (the single-frame bounds feed the tracks'
-# sigmas). Lidar-fused tracks: one factor pooled over the bins (636 independent elements): no bin's bootstrap 95%
-# interval excludes it (per bin, whole tracks move the 90% point in steps: 0.80-1.18, intervals 0.36-1.83).
-# Triangulated and mono-fused tracks are too few there (8 and 11 elements, under the 30 a factor needs) and keep 1.0
+# sigmas). Lidar-fused tracks: one factor pooled over the bins (1,052 independent elements): no bin's bootstrap 95%
+# interval excludes it (per bin 0.72-1.10, intervals 0.58-1.08 beyond 60 m, 0.66-1.57 and 0.89-1.41 at 15-60 m).
+# Triangulated and mono-fused tracks are too few there (under the 30 elements a factor needs) and keep 1.0
 BOUND_CALIBRATION: dict[tuple[str, int], float] = {
     **{(m, b): 1.0 for m in (METHOD_TRIANGULATED, METHOD_MONO, METHOD_SINGLE) for b in range(4)},
-    **{(METHOD_LIDAR, b): 1.07 for b in range(4)},
+    **{(METHOD_LIDAR, b): 1.02 for b in range(4)},
 }
 
 

@@ -14,17 +14,18 @@ and range bin (``CALIBRATION``), so that about 90% of true errors fall below it:
   ``reference_sigma_log`` (the upper side, the wider one), along the ray.
 
 ``CALIBRATION`` was fitted on the realistic sample (``te-label sample --realism realistic``, size-prior
-reference, OpenLane-V2 boxes) at seed 1 x 200 frames and seeds 4-9 x 100 frames, disjoint from the
-samples docs/depth.md reports on (seeds 0, 2, 3), with ``scripts/fit_bound_calibration.py``: the 90th
-percentile of error over the uncalibrated bound, one factor per depth source pooled over the range
-bins, and a bin's own factor only where it holds at least 30 independent elements (distinct truth
-elements, not frames: one element's frames share its size against the prior and its surface) and the
-pooled factor lies outside that bin's bootstrap 95% interval. The monocular bound is the prior's
-relative spread, which does not depend on range, hence one factor; beyond 60 m the monocular labels
-are those of size ratios nearer 1 (the depth is the true one over the ratio: larger elements come
-out nearer), whose errors are smaller: that bin keeps its own. The LiDAR bound's terms change with
-range (range noise, the other surfaces' distance, the share of the reference's), and its bins
-differ: 15-30 m and 60 m+ have their own, 0-15 and 30-60 m the pool's (their intervals hold it).
+reference, OpenLane-V2 boxes) at seed 1 x 200 frames and seeds 4-14 x 100 frames (1,300 frames),
+disjoint from the samples docs/depth.md reports on (seeds 0, 2, 3 and 15-19), with
+``scripts/fit_bound_calibration.py``: the 90th percentile of error over the uncalibrated bound, one
+factor per depth source pooled over the range bins, and a bin's own factor only where it holds at
+least 30 independent elements (distinct truth elements, not frames: one element's frames share its
+size against the prior and its surface) and the pooled factor lies outside that bin's bootstrap 95%
+interval. The monocular bound is the prior's relative spread, which does not depend on range, hence
+one factor; beyond 60 m the monocular labels are those of size ratios nearer 1 (the depth is the true
+one over the ratio: larger elements come out nearer), whose errors are smaller: that bin keeps its
+own. The LiDAR bound's terms change with range (range noise, the other surfaces' distance, the share
+of the reference's), and its bins differ: 15-30 m and 60 m+ have their own, 0-15 and 30-60 m the
+pool's (their intervals hold it).
 ``te-label eval-3d`` prints the share of errors under the bound per source and range bin
 (docs/depth.md has the figures). The factors are the sample's, not the world's: recalibrate on data
 with truth before trusting them elsewhere.
@@ -49,17 +50,17 @@ LIDAR_FLOOR_M = 0.03
 BOX_CENTER_SIGMA_PX = 1.0
 DISPUTE_SHARE = 0.5
 RANGE_BINS_M = (15.0, 30.0, 60.0)  # by the element's depth: 0-15, 15-30, 30-60, 60+ m
-# (source, range bin index) -> factor. Fitted on seed 1 x 200 and seeds 4-9 x 100 (see the module text): a source's
+# (source, range bin index) -> factor. Fitted on seed 1 x 200 and seeds 4-14 x 100 (see the module text): a source's
 # pooled factor where a bin shows no clear difference from it, else the bin's own
 CALIBRATION: dict[tuple[str, int], float] = {
-    ("lidar", 0): 0.916,  # pooled with 30-60 m (107 elements, interval 0.28-1.00)
-    ("lidar", 1): 0.573,  # own: 347 elements, interval 0.48-0.72
-    ("lidar", 2): 0.916,  # pooled with 0-15 m (506 elements, own 0.965, interval 0.75-1.01)
-    ("lidar", 3): 2.345,  # own: 252 elements, interval 2.09-2.55
-    ("mono", 0): 0.913,  # pooled over 0-60 m (the prior's relative spread is range-independent)
-    ("mono", 1): 0.913,
-    ("mono", 2): 0.913,
-    ("mono", 3): 0.528,  # own: 169 elements, interval 0.48-0.61 (size ratios nearer 1 there)
+    ("lidar", 0): 0.816,  # pooled with 30-60 m (183 elements, own 0.44, interval 0.31-1.00)
+    ("lidar", 1): 0.591,  # own: 602 elements, interval 0.52-0.72
+    ("lidar", 2): 0.816,  # pooled with 0-15 m (847 elements, own 0.855, interval 0.75-1.00)
+    ("lidar", 3): 2.285,  # own: 402 elements, interval 2.00-2.42
+    ("mono", 0): 0.927,  # pooled over 0-60 m (the prior's relative spread is range-independent)
+    ("mono", 1): 0.927,
+    ("mono", 2): 0.927,
+    ("mono", 3): 0.521,  # own: 274 elements, interval 0.48-0.59 (size ratios nearer 1 there)
 }
 
 
