@@ -31,9 +31,27 @@ from PIL import Image
 from te_label.foundation.errors import FrameError
 from te_label.foundation.geometry import SE3, PinholeCamera
 from te_label.foundation.records import CameraView
-from te_label.io.datasets.images import _JPEG_EOI, check_image, jpeg_scan_problem
+from te_label.io.datasets.images import check_image
 
 COPIES = 20
+JPEG_EOI = b"\xff\xd9"
+# the old check's "bytes that may follow 0xFF after the first scan's header" (stuffing, fill, RST0-7, EOI, and
+# the DHT / SOS / DQT / DRI of progressive JPEGs), kept here to time and count the check this change replaced
+_SCAN_OK = np.zeros(256, dtype=bool)
+_SCAN_OK[[0x00, 0xFF, 0xC4, 0xD9, 0xDA, 0xDB, 0xDD, *range(0xD0, 0xD8)]] = True
+
+
+def jpeg_scan_problem(data: bytes) -> str | None:
+    """The old check: a marker after the first scan's header that cannot be there, or None."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    sos = data.find(b"\xff\xda")
+    if sos < 0:
+        return "no start-of-scan marker"
+    start = sos + 2 + (int(buf[sos + 2]) << 8 | int(buf[sos + 3]) if sos + 3 < len(buf) else 0)
+    scan = buf[start:]
+    ff = np.flatnonzero(scan[:-1] == 0xFF)
+    bad = ff[~_SCAN_OK[scan[ff + 1]]]
+    return f"impossible marker at byte {start + int(bad[0])}" if len(bad) else None
 
 
 def decode_check(view: CameraView, token: str) -> None:
@@ -45,7 +63,7 @@ def decode_check(view: CameraView, token: str) -> None:
             im.draft("RGB", (max(1, size[0] // 8), max(1, size[1] // 8)))
             im.load()
         if fmt == "JPEG":
-            if _JPEG_EOI not in data[-64:]:
+            if JPEG_EOI not in data[-64:]:
                 raise OSError("JPEG is truncated")
             if jpeg_scan_problem(data):
                 raise OSError("garbled")

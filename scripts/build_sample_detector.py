@@ -157,6 +157,10 @@ def main() -> int:
     ap.add_argument("--finetune-epochs", type=int, default=30, help="second round from the first weights (0: none)")
     ap.add_argument("--style", default="random", choices=("random", "default"), help="look of the training sample")
     ap.add_argument("--copy-paste", type=int, default=2, help="elements pasted onto each background window")
+    ap.add_argument("--train-frames", type=int, default=TRAIN_FRAMES, help="frames of the training sample (10 a scene)")
+    ap.add_argument(
+        "--init-label", default=None, help="how the card names the --init weights (default: their path on this machine)"
+    )
     ap.add_argument("--init", type=Path, default=None, help="start round 1 from these weights instead of yolo26n.yaml")
     ap.add_argument("--measure", type=Path, default=None, help="only measure these weights (with their card)")
     ap.add_argument(
@@ -183,7 +187,7 @@ def main() -> int:
         return 0
 
     train, det = work / "train", work / "det"
-    sample(train, TRAIN_FRAMES, TRAIN_SEED, a.style)
+    sample(train, a.train_frames, TRAIN_SEED, a.style)
     recipe = [
         "--crop",
         128,
@@ -236,7 +240,7 @@ def main() -> int:
             "note": NOTE,
             "trained_on": {
                 "sample_seed": TRAIN_SEED,
-                "frames": TRAIN_FRAMES,
+                "frames": a.train_frames,
                 "generator": "te-label sample",
                 "style": a.style,
                 "realism": REALISM,
@@ -244,7 +248,7 @@ def main() -> int:
             "rounds": {
                 "from_yaml_epochs": a.epochs,
                 "finetune_epochs": a.finetune_epochs,
-                "init": str(a.init) if a.init else None,
+                "init": a.init_label or (str(a.init) if a.init else None),
             },
             "copy_paste": a.copy_paste,
             "rebuild": "python scripts/build_sample_detector.py --install",

@@ -114,6 +114,33 @@ def test_check_image_default_and_strict(tmp_path, jpeg):
             check_image(view, "f0", decode=decode)
 
 
+def test_a_progressive_jpeg_with_segments_between_its_scans_passes_both_checks(tmp_path):
+    """T.81 (B.2.4) allows tables and misc segments (COM, APPn) between scans: both checks accept them, and so
+    does the decoder. The strict check once also ran a scan for impossible markers that refused them."""
+    good = _jpeg(progressive=True)
+    sos = [i for i in range(len(good) - 1) if good[i : i + 2] == b"\xff\xda"]
+    assert len(sos) >= 3  # several scans
+    com = b"\xff\xfe\x00\x07hello"
+    app = b"\xff\xe5\x00\x06ab\x00\x01"
+    data = good[: sos[1]] + com + good[sos[1] : sos[2]] + app + good[sos[2] :]
+    assert jpeg_structure_problem(data) is None
+    assert Image.open(io.BytesIO(data)).convert("RGB").size == (96, 64)  # libjpeg decodes it
+    path = tmp_path / "cam.jpg"
+    path.write_bytes(data)
+    view = probe_lib.view_of(path, (96, 64))
+    check_image(view, "f0")
+    check_image(view, "f0", decode=True)
+    garbled = bytearray(data)
+    at = [i for i in range(len(data) - 1) if data[i : i + 2] == b"\xff\xda"]
+    mid = (at[1] + at[2]) // 2  # inside the second scan's data
+    garbled[mid], garbled[mid + 1] = 0xFF, 0x12  # a marker that cannot be there
+    path.write_bytes(bytes(garbled))
+    with pytest.raises(FrameError, match="impossible marker 0xFF12"):
+        check_image(view, "f0")
+    with pytest.raises(FrameError, match="cannot be decoded"):  # here the decoder fails first
+        check_image(view, "f0", decode=True)
+
+
 def test_decoding_for_a_model_runs_the_same_guards(tmp_path, jpeg):
     """decode_bgr (detector, depth network) refuses what check_image refuses, though libjpeg decodes it."""
     pytest.importorskip("cv2", reason="decoding for a model uses OpenCV (te-label[models])")

@@ -22,31 +22,6 @@ from te_label.io.datasets.values import MAX_IMAGE_BYTES, regular_file
 
 _JPEG_EOI = b"\xff\xd9"
 _JPEG_SOI = b"\xff\xd8"
-# bytes that may follow 0xFF inside a JPEG's scans: stuffing (00), fill (FF), restart markers (D0-D7), end of
-# image (D9), and between the scans of a progressive JPEG: DHT (C4), SOS (DA), DRI (DD), APPn/COM are never there
-_JPEG_SCAN_OK = np.zeros(256, dtype=bool)
-_JPEG_SCAN_OK[[0x00, 0xFF, 0xC4, 0xD9, 0xDA, 0xDB, 0xDD, *range(0xD0, 0xD8)]] = True
-
-
-def jpeg_scan_problem(data: bytes) -> str | None:
-    """A marker that cannot occur inside a JPEG's entropy-coded data (garbled bytes), or None.
-
-    PIL (libjpeg) decodes such a file without an error, only a warning; the check is ours for that
-    reason. It cannot see every garbled byte (entropy-coded data carries no checksum), only those that
-    make an impossible marker, which is what a block of overwritten bytes nearly always does.
-    """
-    buf = np.frombuffer(data, dtype=np.uint8)
-    sos = data.find(b"\xff\xda")
-    if sos < 0:
-        return "no start-of-scan marker"
-    seg_len = int(buf[sos + 2]) << 8 | int(buf[sos + 3]) if sos + 3 < len(buf) else 0
-    start = sos + 2 + seg_len
-    scan = buf[start:]
-    ff = np.flatnonzero(scan[:-1] == 0xFF)
-    bad = ff[~_JPEG_SCAN_OK[scan[ff + 1]]]
-    if len(bad):
-        return f"impossible marker 0xFF{scan[bad[0] + 1]:02X} at byte {start + int(bad[0])} of the image data"
-    return None
 
 
 def check_image(view: CameraView, frame_token: str, decode: bool = False) -> None:
@@ -55,7 +30,9 @@ def check_image(view: CameraView, frame_token: str, decode: bool = False) -> Non
     By default (the cheap check) the header gives the size and ``structure_problem`` checks a JPEG's
     or PNG's structure without decoding it (a cut file, a block of garbage, a changed PNG byte);
     other formats are decoded. ``decode=True`` (``--strict-images``) decodes every image as well
-    (JPEGs in draft mode, 1/8 scale) and runs the structure check too.
+    (JPEGs in draft mode, 1/8 scale) and runs the structure check too; the walk is the JPEG check in both
+    (it supersedes an end-marker test and a scan for impossible markers after the first scan, which also
+    refused the APPn / COM segments T.81 allows between the scans of a progressive JPEG).
     """
     path = view.image_path
     regular_file(path, frame_token, "image", f"{view.name} image", MAX_IMAGE_BYTES)  # a FIFO would block open()
@@ -71,12 +48,6 @@ def check_image(view: CameraView, frame_token: str, decode: bool = False) -> Non
                 im.load()
         if problem:
             raise OSError(f"{fmt} data is damaged ({problem})")
-        if fmt == "JPEG" and decode:
-            if _JPEG_EOI not in data[-64:]:
-                raise OSError("JPEG is truncated (no end-of-image marker)")
-            problem = jpeg_scan_problem(data)
-            if problem:
-                raise OSError(f"JPEG data is garbled ({problem})")
     except FileNotFoundError:
         raise FrameError(frame_token, f"{view.name} image is missing", path, "image") from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
