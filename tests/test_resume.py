@@ -124,7 +124,7 @@ def test_other_configuration_is_refused_in_the_same_folder(sample20, tmp_path):
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_run_opens_its_sources_once(sample20, tmp_path, monkeypatch, reference, workers):
     """The sources opened to index the frames label them too (in this process, or forked from it): tables read once,
-    models loaded once. Same rows as the reference run."""
+    models loaded once. Same rows as the reference run; the collector is as it was afterwards."""
     from te_label.pipeline import labeller as labeller_mod
 
     real_open = runner_mod.open_sources
@@ -136,6 +136,10 @@ def test_a_run_opens_its_sources_once(sample20, tmp_path, monkeypatch, reference
 
     monkeypatch.setattr(runner_mod, "open_sources", counting)
     monkeypatch.setattr(labeller_mod, "open_sources", counting)
+    import gc
+
+    frozen_before = gc.get_freeze_count()
     run_job(_cfg(sample20, tmp_path / "run", workers=workers), log=lambda m: None)
     assert len(opened) == 1
     _assert_same(tmp_path / "run", reference)
+    assert gc.get_freeze_count() == frozen_before  # the run's gc.freeze() is undone when it ends

@@ -99,6 +99,7 @@ class LocalExecutor:
         self.window = self.workers * window_per_worker
         self._pool: Optional[ProcessPoolExecutor] = None
         self._forked = False  # the pool's processes are forks of this one (they inherit _WORKER and _UNIT_WRITER)
+        self._frozen = False  # gc.freeze() was called for this run (undone by close)
         self._local: Optional[Worker] = None
 
     def _start(self) -> None:
@@ -106,6 +107,7 @@ class LocalExecutor:
             if self._local is None:
                 self._local = Worker(self.cfg, self.devices[0] if self.devices else None, self.sources)
                 gc.freeze()  # the opened sources (tables, boxes) live for the run: not traversed by every full collection
+                self._frozen = True
             return
         if self._pool is None:
             global _WORKER
@@ -114,6 +116,7 @@ class LocalExecutor:
                 _WORKER = Worker(self.cfg, sources=self.sources)
                 if "torch" not in sys.modules:
                     gc.freeze()  # the parent's objects out of the collector: the forks do not touch (copy) their pages
+                    self._frozen = True
                     self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("fork"), initializer=_init_forked)
                     self._forked = True
                     return
@@ -186,6 +189,9 @@ class LocalExecutor:
             return Outcome(key, tag, None, exc)
 
     def close(self) -> None:
+        if self._frozen:  # a process that runs again (a notebook, the tests) collects this run's cycles after all
+            gc.unfreeze()
+            self._frozen = False
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
