@@ -150,6 +150,16 @@ def measure(weights: Path, work: Path, card: dict, train_style: str) -> dict:
     }
 
 
+def rebuild_command(a: argparse.Namespace) -> str:
+    """The command that rebuilds these weights, without this machine's paths (--init names the previous weights)."""
+    cmd = ["python scripts/build_sample_detector.py"]
+    if a.init:
+        cmd.append("--init PREVIOUS_BUILTIN.pt")
+    cmd += [f"--train-frames {a.train_frames}", f"--epochs {a.epochs}", f"--finetune-epochs {a.finetune_epochs}"]
+    cmd += [f"--style {a.style}", f"--copy-paste {a.copy_paste}", "--install"]
+    return " ".join(cmd)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=None)
@@ -251,7 +261,7 @@ def main() -> int:
                 "init": a.init_label or (str(a.init) if a.init else None),
             },
             "copy_paste": a.copy_paste,
-            "rebuild": "python scripts/build_sample_detector.py --install",
+            "rebuild": rebuild_command(a),
         }
     )
     card_path(det / "model.pt").write_text(json.dumps(card, indent=2) + "\n")

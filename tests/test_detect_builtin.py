@@ -28,7 +28,9 @@ from te_label.io.shards.reader import read_table
 # boxes (precision 0.7). The model rebuilt for issue 18 (18 epochs from the previous weights on the
 # realistic sample in randomised looks) gives eval-detect mAP50 0.77 / DET_t 0.82 on sample6 (the
 # previous model 0.88 / 0.92) and 0.70 / 0.74 on the held-out look (the previous model 0.38 / 0.40);
-# on sample6 at conf 0.25: 99 boxes, recall 0.96, class-aware 0.86, precision 0.76.
+# on sample6 at conf 0.25: 99 boxes, recall 0.96, class-aware 0.86, precision 0.76. Its next round (9 epochs on
+# twice the scenes; held-out look with TTA 0.82 / DET_t 0.83 on 80 frames): 90 boxes, recall 0.97, class-aware
+# 0.92, precision 0.84.
 RECALL_BOUND = 0.8  # class-agnostic, IoU >= 0.5 one-to-one, conf 0.25, on sample6
 CLASS_RECALL_BOUND = 0.65  # class-aware, same matching
 PRECISION_BOUND = 0.7  # matched boxes / boxes, class-agnostic
