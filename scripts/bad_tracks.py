@@ -9,7 +9,8 @@ observation counts and bound, then per observation the truth (element, type, mou
 the prior, occluded fraction, own / foreground / background points in the box, true depth), what the
 lift chose (depth source and quality, depth, reference, support points, bound, single-frame error)
 and what the aggregation did with it (role, aggregated error). Reads the built-in sample's truth
-columns where present. Used to find why the remaining bad tracks of issue 12 were wrong.
+columns where present. Elements are joined to the truth as ``te-label eval-3d`` joins them (by te_id, else
+by 2D box), so detector runs work too. Used to find why the remaining bad tracks of issue 12 were wrong.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import pyarrow.parquet as pq
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from te_label.consumers.evaluation.lift3d import assign_truth  # noqa: E402
 from te_label.io.shards.reader import run_folder_shards  # noqa: E402
 from te_label.pipeline.run_folder import AGGREGATE_DIR, RunFolder  # noqa: E402
 
@@ -42,7 +44,8 @@ def main(argv=None) -> int:
     ap.add_argument("--threshold-m", type=float, default=0.5)
     ap.add_argument("--all", action="store_true", help="also observations without LiDAR returns of their own")
     args = ap.parse_args(argv)
-    truth = {(r["frame_token"], str(r["te_id"])): r for r in pq.read_table(args.truth).to_pylist()}
+    # eval-3d's join: by (frame, te_id), and by 2D box for elements whose te_id the truth does not know (a detector's)
+    truth, _ = assign_truth(run_folder_shards(args.run)[1], pq.read_table(args.truth).to_pylist())
     frames = {}
     for f in run_folder_shards(args.run)[1]:
         for row in pq.read_table(f, columns=["frame_token", "tes"]).to_pylist():
@@ -51,7 +54,7 @@ def main(argv=None) -> int:
     for f in RunFolder(args.run).table_files(AGGREGATE_DIR):
         for row in pq.read_table(f, columns=["frame_token", "scene_token", "timestamp_us", "tes"]).to_pylist():
             for te in row["tes"]:
-                t = truth.get((row["frame_token"], str(te["te_id"])))
+                t = truth.get((row["frame_token"], te["te_id"]))
                 if t is not None:
                     tracks[(row["scene_token"], te["track_id"])].append((row, te, frames[row["frame_token"]][te["te_id"]], t))
     bad_obs = 0
