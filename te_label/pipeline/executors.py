@@ -91,8 +91,8 @@ class LocalExecutor:
     def __init__(self, cfg: RunConfig, workers: int = 1, window_per_worker: int = 8, sources: Optional[Sources] = None) -> None:
         self.cfg = cfg
         # already opened sources (the runner's, from indexing): the worker built in this process (one worker) or
-        # forked from it uses them instead of opening its own; a worker on a device of its own opens its own
-        self.sources = sources if not devices_of(cfg) else None
+        # forked from it uses them instead of opening its own (Worker opens its own on a device of its own)
+        self.sources = sources
         devices = devices_of(cfg)
         self.workers = max(1, workers, len(devices))
         self.devices = devices

@@ -93,8 +93,8 @@ def _summarize_file(s: ShardSummary, f: Path, scenes: set, labelled_scenes: set,
         schema = pf.schema_arrow
         s.config_hashes.add((schema.metadata or {}).get(b"te_label.config_hash", b"").decode())
         has_lidar_status = "lidar_status" in schema.names  # shards written before it have none
-        # of the elements only the two fields counted below: reading all ~25 of them was most of a run's serial
-        # tail (0.48 of 0.56 s for 20 shards of 100 frames); ParquetFile, not read_table, which imports pandas
+        # of the elements only the two fields counted below (ParquetFile.read takes nested leaf paths): reading all
+        # ~25 of them was most of a run's serial tail (0.48 of 0.56 s for 20 shards of 100 frames)
         columns = ["dataset", "scene_token", "status", "error", "num_tes"] + (["lidar_status"] if has_lidar_status else [])
         columns += [f"tes.list.element.{name}" for name in ("class_name", "depth_source")]
         t = pf.read(columns=columns)

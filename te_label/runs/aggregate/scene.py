@@ -243,7 +243,8 @@ class _TrackTable:
 
     def set(self, t: int, track: _Track) -> None:
         self.tracks[t] = track
-        self.x[t], self.c[t] = track.estimate.position_world_m, track.estimate.cov_m2
+        e = track.estimate  # once: a track of one observation computes it when read
+        self.x[t], self.c[t] = e.position_world_m, e.cov_m2
         self.index.changed(t, self.c[t])
 
 

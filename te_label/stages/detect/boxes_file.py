@@ -44,9 +44,9 @@ def read_rows(path: Path) -> list[dict]:
                 raise DatasetError(f"boxes file {path} must hold a JSON list of rows")
             return rows
         if suffix in (".jsonl", ".ndjson"):
-            text = path.read_text()
-            lines = [line.strip() for line in text.splitlines()]
-            lines = [line for line in lines if line]
+            text = path.read_text()  # universal newlines, as iterating the open file splits them
+            numbered = [(n, line.strip()) for n, line in enumerate(text.split("\n"), 1)]
+            lines = [line for _, line in numbered if line]
             # One parse of all the lines as a JSON list (15k rows: 0.05 s against 0.16 s line by line), accepted only
             # when every line is one object: each starts with "{" and ends with "}" and the list has one dict per
             # line. Anything else is parsed line by line, which names the first line that is not JSON.
@@ -58,13 +58,12 @@ def read_rows(path: Path) -> list[dict]:
                 if rows is not None and len(rows) == len(lines) and all(type(r) is dict for r in rows):
                     return rows
             rows = []
-            with path.open() as fh:
-                for line_no, line in enumerate(fh, 1):
-                    if line.strip():
-                        try:
-                            rows.append(json.loads(line))
-                        except ValueError as exc:
-                            raise DatasetError(f"boxes file {path} line {line_no}: not JSON ({exc})") from None
+            for line_no, line in numbered:
+                if line:
+                    try:
+                        rows.append(json.loads(line))
+                    except ValueError as exc:
+                        raise DatasetError(f"boxes file {path} line {line_no}: not JSON ({exc})") from None
             return rows
     except OSError as exc:
         raise DatasetError(f"boxes file {path} cannot be read: {exc}") from None

@@ -151,7 +151,7 @@ def frustum_cull(
         for plane in range(1, 5):
             keep &= f[plane] > 0
         found.append(np.flatnonzero(keep) + start)
-    rows = found[0] if len(found) == 1 else np.concatenate(found) if found else np.zeros(0, dtype=np.intp)
+    rows = np.concatenate(found) if found else np.zeros(0, dtype=np.intp)
     if boxes_px is None or camera.distortion is not None or not len(boxes_px) or min_depth_m <= 2 * NEAR_MARGIN_M:
         return rows
     # Then only the boxes' union: the survivors' pixels in float32 (good to ~1e-2 px, far inside the
