@@ -29,6 +29,7 @@ from te_label.consumers.evaluation.lift3d import (
     _truth_support,
     assign_truth,
     bound_calibration,
+    element_key,
     format_bound_calibration,
     read_truth,
 )
@@ -91,7 +92,7 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
     rows = read_truth(
         truth_path,
         ("frame_token", "te_id", "center_ego_m"),
-        ("element_id", "num_lidar_hits", "num_points_in_box", "num_other_points_in_box"),
+        ("element_id", "scene_token", "num_lidar_hits", "num_points_in_box", "num_other_points_in_box"),
     )
     files = RunFolder(run_dir).table_files(AGGREGATE_DIR)
     if not files:
@@ -129,7 +130,9 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
                     calibration.append(
                         Matched(row["frame_token"], str(te["te_id"]), te["kind"], te["method"], e_agg, 0.0, r,
                                 error_bound_90_m=te["error_bound_90_m"],
-                                label_range_m=float(np.linalg.norm(te["agg_center_ego_m"])))
+                                label_range_m=float(np.linalg.norm(te["agg_center_ego_m"])),
+                                element=element_key(t)
+                                or (f"{row['scene_token']}:track:{te['track_id']}" if te["track_id"] is not None else None))
                     )  # fmt: skip
                 methods[te["method"]][0].append(e_single)
                 methods[te["method"]][1].append(e_agg)

@@ -56,6 +56,9 @@ class Matched:
     truth_lidar_hits: Optional[int] = None  # the element's own returns in the sweep (truth), when known
     error_bound_90_m: Optional[float] = None  # the element's stated 90% bound, when the shard has one
     label_range_m: Optional[float] = None  # the labelled center's distance from the ego origin (what a user sees)
+    element: Optional[str] = (
+        None  # the truth element (scene:element_id) when the truth names it: frames of one are not independent
+    )
 
 
 def range_bin_name(lo: float, hi: float) -> str:
@@ -114,7 +117,7 @@ def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple
     truth = read_truth(
         truth_path,
         ("frame_token", "te_id", "center_ego_m", "depth_m"),
-        ("has_background_points", "num_lidar_hits", "num_points_in_box", "num_other_points_in_box"),
+        ("has_background_points", "num_lidar_hits", "num_points_in_box", "num_other_points_in_box", "scene_token", "element_id"),
     )
     matched: list[Matched] = []
     labelled_frames: set[str] = set()
@@ -140,6 +143,7 @@ def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple
                     _truth_support(t),
                     te.get("error_bound_90_m"),
                     float(np.linalg.norm(p)),
+                    element_key(t),
                 )
             )
     n_truth = sum(1 for t in truth if t["frame_token"] in labelled_frames)
@@ -151,6 +155,13 @@ def _truth_support(t: dict) -> Optional[int]:
     if t.get("num_points_in_box") is not None and t.get("num_other_points_in_box") is not None:
         return int(t["num_points_in_box"] - t["num_other_points_in_box"])
     return t.get("num_lidar_hits")
+
+
+def element_key(t: dict) -> Optional[str]:
+    """``scene_token:element_id`` of a truth row that names its element (the sample's truth does), else None."""
+    if t.get("element_id") is None:
+        return None
+    return f"{t.get('scene_token')}:{t['element_id']}"
 
 
 def _box_iou(a: dict, t: dict) -> float:
@@ -203,41 +214,124 @@ def _calibration(items: list[Matched]) -> dict:
     return {"with_bound": len(pairs), "within_bound_90": float(np.mean(e <= b)), "median_bound_90_m": float(np.median(b))}
 
 
+CALIBRATION_BAND = (0.85, 0.95)  # "about 90%": the share of errors within a 90% bound a cell should show
+_BOOTSTRAP = 2000
+
+
+def _exact_interval(k: float, n: float, level: float = 0.95) -> tuple[float, float]:
+    """Clopper-Pearson interval of a share ``k / n`` (beta quantiles; ``k`` may be fractional)."""
+    from scipy.stats import beta
+
+    a = (1.0 - level) / 2
+    lo = 0.0 if k <= 0 else float(beta.ppf(a, k, n - k + 1))
+    hi = 1.0 if k >= n else float(beta.ppf(1 - a, k + 1, n - k))
+    return lo, hi
+
+
+def _cell(within: np.ndarray, units: list) -> dict:
+    """One calibration cell: the share within the bound and its 95% interval over independent units.
+
+    Observations of one truth element are not independent (its size against the prior, its surface
+    and what stands behind it are the same in every frame), so the interval is over the cell's
+    elements: the wider of a bootstrap over elements (each resampled with all its observations) and
+    the exact (Clopper-Pearson) interval of the share with the elements as the sample size. The
+    bootstrap alone has no spread where all or all but one element give the same answer (a share
+    near 0 or 1); the exact interval alone ignores how unevenly the elements' frames fall.
+    """
+    n = int(within.size)
+    share = float(within.mean())
+    keys = sorted(set(units), key=str)
+    index = {k: i for i, k in enumerate(keys)}
+    u = np.array([index[k] for k in units])
+    hits = np.bincount(u, weights=within.astype(np.float64), minlength=len(keys))
+    sizes = np.bincount(u, minlength=len(keys)).astype(np.float64)
+    lo, hi = _exact_interval(share * len(keys), len(keys))
+    if 0.0 < share < 1.0 and len(keys) > 1:
+        draw = np.random.default_rng(0).integers(0, len(keys), size=(_BOOTSTRAP, len(keys)))
+        shares = hits[draw].sum(axis=1) / sizes[draw].sum(axis=1)
+        b_lo, b_hi = np.percentile(shares, [2.5, 97.5])
+        lo, hi = min(lo, float(b_lo)), max(hi, float(b_hi))
+    band_lo, band_hi = CALIBRATION_BAND
+    if band_lo <= share <= band_hi:
+        verdict = "in band"
+    elif hi < band_lo:
+        verdict = "under-covered"
+    elif lo > band_hi:
+        verdict = "over-covered"
+    else:
+        verdict = "consistent"  # outside the band, but within what the cell's few elements can tell
+    return {"n": n, "within_bound_90": share, "elements": len(keys), "interval_95": [lo, hi], "verdict": verdict}
+
+
 def bound_calibration(matched: list[Matched]) -> dict:
     """Per depth source (``lidar``, ``mono``) and range bin: elements with a bound, and the share within it.
 
     The bin is the label's own range (``label_range_m``, the truth's where a caller has no other): a
     user filtering labels at 70 m by their bound has only the label, and binning by the truth's range
     would select, among monocular elements, those whose depth came out short. Calibrated means about
-    0.9 in every cell (issue 12's target: 0.85-0.95); a cell of a few elements says little (its ``n``).
+    0.9 in every cell (``CALIBRATION_BAND``, 0.85-0.95). A cell also gives its independent elements,
+    the share's 95% interval over them (``_cell``) and a verdict: ``in band``; ``consistent`` (outside
+    the band, but the interval reaches it: the cell's elements are too few to tell); ``under-covered``
+    or ``over-covered`` (the whole interval below or above the band: the bound is miscalibrated there).
     """
     out: dict = {}
     for source in sorted({m.depth_source for m in matched if m.error_bound_90_m is not None}):
         cells = {}
         for lo, hi in RANGE_BINS_M:
-            pairs = [
-                (m.error_m, m.error_bound_90_m)
+            group = [
+                m
                 for m in matched
                 if m.depth_source == source
                 and m.error_bound_90_m is not None
                 and lo <= (m.range_m if m.label_range_m is None else m.label_range_m) < hi
             ]
-            e, b = np.array(pairs).T if pairs else (np.zeros(0), np.zeros(0))
-            cells[range_bin_name(lo, hi)] = {"n": len(pairs), "within_bound_90": float(np.mean(e <= b)) if pairs else None}
+            if not group:
+                cells[range_bin_name(lo, hi)] = {"n": 0, "within_bound_90": None}
+                continue
+            within = np.array([m.error_m <= m.error_bound_90_m for m in group])  # type: ignore[operator]
+            # an observation without an element is its own unit
+            units = [m.element if m.element is not None else ("observation", i) for i, m in enumerate(group)]
+            cells[range_bin_name(lo, hi)] = _cell(within, units)
         out[source] = cells
     return out
 
 
+def miscalibrated_cells(calibration: dict) -> list[str]:
+    """``group range-bin`` of every cell whose whole 95% interval lies outside the band."""
+    return [
+        f"{group} {b}"
+        for group, cells in calibration.items()
+        for b, c in cells.items()
+        if c.get("verdict") in ("under-covered", "over-covered")
+    ]
+
+
 def format_bound_calibration(calibration: dict, title: str) -> list[str]:
-    """Lines: per group, the share of errors within the 90% bound per range bin (and the count)."""
+    """Lines: per group, the share of errors within the 90% bound per range bin, its 95% interval over
+    the cell's elements, the observations and elements, and the verdict where it is not ``in band``."""
 
     def cell(c: dict) -> str:
         share = c["within_bound_90"]
-        return ("-" if share is None else f"{100 * share:.1f}%") + f" ({c['n']})"
+        if share is None:
+            return f"- ({c['n']})"
+        text = f"{100 * share:.1f}%"
+        if "interval_95" in c:
+            lo, hi = c["interval_95"]
+            text += f" [{100 * lo:.0f}-{100 * hi:.0f}] ({c['n']}; {c['elements']} el)"
+            if c["verdict"] != "in band":
+                text += f" {c['verdict']}"
+        else:
+            text += f" ({c['n']})"
+        return text
 
     lines = [title]
     for group, cells in calibration.items():
         lines.append(f"  {group:<14}" + ", ".join(f"{b} {cell(c)}" for b, c in cells.items()))
+    bad = miscalibrated_cells(calibration)
+    lo, hi = CALIBRATION_BAND
+    lines.append(
+        f"  cells whose 95% interval lies outside {100 * lo:.0f}-{100 * hi:.0f}%: " + (", ".join(bad) if bad else "none")
+    )
     return lines
 
 
