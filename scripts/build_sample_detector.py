@@ -1,7 +1,7 @@
 """Rebuild the detector shipped with te-label (``--model te-label-sample``), and measure it.
 
     .venv/bin/python scripts/build_sample_detector.py [--work DIR] [--epochs 30] [--finetune-epochs 30]
-        [--style random] [--copy-paste 2] [--init WEIGHTS] [--install]
+        [--style random] [--copy-paste 2] [--init WEIGHTS [--hard-negatives]] [--install]
     .venv/bin/python scripts/build_sample_detector.py --measure WEIGHTS [--work DIR] [--update-card]   # measure only
 
 1. generate a training sample (seed 11, 160 frames, 16 scenes: a world no test or demo uses) in
@@ -9,7 +9,9 @@
 2. ``te-label train-detector`` on it: yolo26n from random weights (or ``--init`` weights), the
    recipe, 128 px windows around the TEs at native scale (``--crop 128 --imgsz 128``),
    ``--copy-paste``, ``--preset cpu-tiny``; then a second ``train-detector`` from those weights,
-   same recipe (a warm restart of the schedule);
+   same recipe (a warm restart of the schedule); with ``--hard-negatives``, the ``--init`` weights
+   first detect on the training sample and every confident detection that overlaps no annotation
+   gets a window of its own in the training set, never pasted on (hard-negative mining);
 3. measure (``te-label detect`` at the card's input size, ``te-label eval-detect``) on
    - the in-style held-out sample (seed 21, 80 frames in 8 scenes, default style: another world),
    - the held-out style (seed 21, 80 frames, ``--style holdout``: a look training never drew),
@@ -45,6 +47,9 @@ AP_CONF = 0.001  # the score floor of the detections average precision is comput
 TTA_SCALES = "0.7,1.0,1.4"  # the recipe's multi-scale test-time augmentation
 VAL_SEED, VAL_FRAMES = 31, 20
 TARGET_PRECISION = 0.95
+# Hard negatives: detections down to this score that overlap no annotation (below detect's default
+# 0.25: a look-alike the model half-believes is worth showing as background too)
+HARD_NEGATIVE_CONF = 0.1
 NAME = "te-label-sample"
 NOTE = (
     "Trained only on te-label's generated sample (rendered scenes): it finds generated TEs and nothing else. "
@@ -156,7 +161,9 @@ def rebuild_command(a: argparse.Namespace) -> str:
     if a.init:
         cmd.append("--init PREVIOUS_BUILTIN.pt")
     cmd += [f"--train-frames {a.train_frames}", f"--epochs {a.epochs}", f"--finetune-epochs {a.finetune_epochs}"]
-    cmd += [f"--style {a.style}", f"--copy-paste {a.copy_paste}", "--install"]
+    cmd += [f"--style {a.style}", f"--copy-paste {a.copy_paste}"]
+    cmd += ["--hard-negatives"] if a.hard_negatives else []
+    cmd += ["--install"]
     return " ".join(cmd)
 
 
@@ -172,6 +179,12 @@ def main() -> int:
         "--init-label", default=None, help="how the card names the --init weights (default: their path on this machine)"
     )
     ap.add_argument("--init", type=Path, default=None, help="start round 1 from these weights instead of yolo26n.yaml")
+    ap.add_argument(
+        "--hard-negatives",
+        action="store_true",
+        help="with --init: detect with those weights on the training sample first, and train with a window on each "
+        "confident false detection (train-detector --hard-negatives)",
+    )
     ap.add_argument("--measure", type=Path, default=None, help="only measure these weights (with their card)")
     ap.add_argument(
         "--update-card", action="store_true", help="with --measure: write the figures and thresholds into the weights' card"
@@ -221,6 +234,16 @@ def main() -> int:
         0,
     ]
     start = a.init.resolve() if a.init else "yolo26n.yaml"
+    if a.hard_negatives:
+        if a.init is None:
+            ap.error("--hard-negatives mines with the --init weights: give --init")
+        mined = work / "train-detections.jsonl"
+        if not mined.is_file():
+            te_label(
+                "detect", "--dataroot", train / "nuscenes", "--model", start, "--out", mined, "--no-progress",
+                "--conf", HARD_NEGATIVE_CONF,
+            )  # fmt: skip
+        recipe += ["--hard-negatives", mined, "--hard-negative-conf", HARD_NEGATIVE_CONF]
     if not (det / "model.pt").is_file():
         te_label("train-detector", "--sample", train, "--out", det, "--model", start, "--epochs", a.epochs, *recipe)
     epochs = a.epochs
@@ -261,6 +284,8 @@ def main() -> int:
                 "init": a.init_label or (str(a.init) if a.init else None),
             },
             "copy_paste": a.copy_paste,
+            "hard_negatives": report.get("hard_negatives")
+            and {k: report["hard_negatives"][k] for k in ("conf", "per_image", "found", "images", "windows")},
             "rebuild": rebuild_command(a),
         }
     )

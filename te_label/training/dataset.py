@@ -30,7 +30,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Optional, Sequence
 
+import numpy as np
+
 from te_label.foundation.errors import ConfigError, DatasetError
+from te_label.foundation.geometry.boxes import iou_matrix
 from te_label.foundation.records.classes import NUM_CLASSES, TE_CLASSES, te_class
 from te_label.io.datasets.nuscenes import NuScenesAdapter
 from te_label.training.copy_paste import ElementPool
@@ -48,6 +51,7 @@ class LabelledImage:
     boxes: tuple[tuple[int, float, float, float, float], ...]
     split: Optional[str] = None  # the source's own split ("train", "val"), if any
     source: str = ""  # the annotation file (for error messages)
+    frame_token: str = ""  # the frame's token in its dataset adapter (joins a boxes file of `te-label detect`)
 
 
 # --- sources ---------------------------------------------------------------------------------
@@ -122,6 +126,7 @@ def from_openlanev2(root: str | Path, camera: Optional[str] = None) -> list[Labe
                 tuple(boxes),
                 split,
                 str(path),
+                f"{f.split}/{f.segment}/{f.timestamp}",  # the OpenLane-V2 adapter's frame token
             )
         )
     if not out:
@@ -150,7 +155,13 @@ def from_sample(sample_dir: str | Path, camera: str = "CAM_FRONT") -> list[Label
         view = adapter.load_frame(key).camera(camera)
         out.append(
             LabelledImage(
-                key.frame_token, view.image_path, key.scene_token, tuple(by_frame.get(key.frame_token, ())), None, str(truth_path)
+                key.frame_token,
+                view.image_path,
+                key.scene_token,
+                tuple(by_frame.get(key.frame_token, ())),
+                None,
+                str(truth_path),
+                key.frame_token,
             )
         )
     return out
@@ -214,6 +225,85 @@ def repeat_counts(items: Sequence[LabelledImage], factors: dict[int, float], see
     return counts
 
 
+# --- hard negatives --------------------------------------------------------------------------
+
+XYXY = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class HardNegatives:
+    """Confident false detections per training image (``LabelledImage.key`` -> boxes), and where they came from."""
+
+    boxes: dict[str, tuple[XYXY, ...]]
+    path: str
+    rows: int  # detections in the file
+    frames_matched: int  # its frames that are training images
+    frames_unmatched: int  # its frames that are not (another dataset, or held-out frames)
+
+    @property
+    def count(self) -> int:
+        return sum(len(b) for b in self.boxes.values())
+
+
+def read_hard_negatives(
+    path: str | Path,
+    items: Sequence[LabelledImage],
+    min_score: float = 0.25,
+    per_image: int = 4,
+    max_iou: float = 0.1,
+) -> HardNegatives:
+    """The hard negatives in a boxes file of ``te-label detect`` run on the training images.
+
+    A detection is a hard negative when it scores at least ``min_score`` and overlaps every
+    annotated box of its image by less than ``max_iou`` (any class: a misclassified element is not
+    background); per image the ``per_image`` best-scoring ones are kept. Rows join the images by
+    their ``frame_token`` (the token the dataset adapter gives the frame, which ``detect`` writes).
+    Hard-negative mining is the usual cure for confident false positives on look-alikes (dark
+    windows, cabinets, the backs of signs): random background windows seldom land on them.
+    """
+    from te_label.stages.detect.boxes_file import BOX_FIELDS, read_rows
+
+    path = Path(path).expanduser().resolve()
+    if not path.is_file():
+        raise DatasetError(f"hard-negatives boxes file does not exist: {path}")
+    if not 0.0 <= min_score <= 1.0 or per_image < 1 or not 0.0 <= max_iou < 1.0:
+        raise ConfigError(
+            f"hard negatives need min_score in [0, 1], per_image >= 1 and max_iou in [0, 1), got {min_score}, {per_image}, {max_iou}"
+        )
+    by_token = {it.frame_token or it.key: it for it in items}
+    found: dict[str, list[tuple[float, XYXY]]] = {}
+    rows, matched, unmatched = 0, set(), set()
+    for i, row in enumerate(read_rows(path), 1):
+        if not isinstance(row, dict) or "frame_token" not in row:
+            raise DatasetError(f"hard-negatives boxes file {path} row {i}: needs a frame_token ({row!r})")
+        if row.get("error") or any(row.get(k) is None for k in BOX_FIELDS):
+            continue  # a frame detect could not read, or one without detections
+        rows += 1
+        token = str(row["frame_token"])
+        item = by_token.get(token)
+        if item is None:
+            unmatched.add(token)
+            continue
+        matched.add(token)
+        try:
+            box = tuple(float(row[k]) for k in BOX_FIELDS)
+            score = float(row.get("score", 1.0))
+        except (TypeError, ValueError) as exc:
+            raise DatasetError(f"hard-negatives boxes file {path} row {i}: {exc}") from None
+        if score < min_score or box[2] <= box[0] or box[3] <= box[1]:
+            continue
+        if item.boxes and iou_matrix(np.asarray([box]), np.asarray([b[1:] for b in item.boxes])).max() >= max_iou:
+            continue
+        found.setdefault(item.key, []).append((score, box))  # type: ignore[arg-type]
+    if rows and not matched:
+        raise DatasetError(
+            f"hard-negatives boxes file {path}: none of its {len(unmatched)} frame(s) is a training image "
+            "(run te-label detect on the training data itself)"
+        )
+    boxes = {k: tuple(b for _, b in sorted(v, key=lambda sb: -sb[0])[:per_image]) for k, v in found.items()}
+    return HardNegatives(boxes, str(path), rows, len(matched), len(unmatched))
+
+
 # --- writing ---------------------------------------------------------------------------------
 
 
@@ -226,6 +316,7 @@ class YoloDataset:
     counts: dict = field(default_factory=dict)
     skipped: list[str] = field(default_factory=list)
     pasted: int = 0  # elements pasted onto background windows (copy_paste)
+    hard_windows: list[str] = field(default_factory=list)  # keys of the windows placed on hard negatives
 
 
 def _label_lines(boxes: Iterable[tuple], width: int, height: int) -> list[str]:
@@ -263,12 +354,22 @@ def _link(src: Path, dst: Path) -> None:
         shutil.copyfile(src, dst)
 
 
-def _crops(item: LabelledImage, size: int, rng: random.Random, backgrounds: int, min_visible: float):
-    """Windows of ``size`` px around each TE (random offset) plus background windows.
+def _crops(
+    item: LabelledImage,
+    size: int,
+    rng: random.Random,
+    backgrounds: int,
+    min_visible: float,
+    hard: Sequence[tuple[float, float, float, float]] = (),
+):
+    """Windows of ``size`` px around each TE (random offset), around each hard negative in ``hard``
+    (a confident false detection, ``(x_min, y_min, x_max, y_max)``), plus background windows.
 
-    Yields ``(window, boxes)``: boxes visible at least ``min_visible`` inside the window are
-    clipped to it; the part of a box visible less than that is painted over by the caller
-    (an unlabelled half-element would teach the model that it is background).
+    Yields ``(window, keep, hide, hard_window)``: boxes visible at least ``min_visible`` inside the
+    window are clipped to it (``keep``); the part of a box visible less than that is painted over
+    by the caller (``hide``: an unlabelled half-element would teach the model that it is
+    background). ``hard_window``: the window was placed on a hard negative (copy-paste leaves it
+    alone, so the model sees the look-alike as background).
     """
     from PIL import Image
 
@@ -290,6 +391,13 @@ def _crops(item: LabelledImage, size: int, rng: random.Random, backgrounds: int,
         if any(wx + m <= x1 and x2 + m <= wx + sw and wy + m <= y1 and y2 + m <= wy + sh for wx, wy in windows):
             continue  # already well inside an earlier window
         windows.append((place(x1, x2, sw, width, m), place(y1, y2, sh, height, m)))
+    n_te_windows = len(windows)
+    for x1, y1, x2, y2 in hard:
+        m = max(4.0, 0.15 * max(x2 - x1, y2 - y1))
+        if any(wx + m <= x1 and x2 + m <= wx + sw and wy + m <= y1 and y2 + m <= wy + sh for wx, wy in windows):
+            continue  # already well inside a window: the model sees it there
+        windows.append((place(x1, x2, sw, width, m), place(y1, y2, sh, height, m)))
+    n_hard_end = len(windows)
 
     def touches_te(wx: int, wy: int) -> bool:
         return any(x1 < wx + sw and wx < x2 and y1 < wy + sh and wy < y2 for _, x1, y1, x2, y2 in item.boxes)
@@ -304,7 +412,7 @@ def _crops(item: LabelledImage, size: int, rng: random.Random, backgrounds: int,
             if not touches_te(wx, wy):
                 break
         windows.append((wx, wy))
-    for wx, wy in windows:
+    for w, (wx, wy) in enumerate(windows):
         keep, hide = [], []
         for cls, x1, y1, x2, y2 in item.boxes:
             ix1, iy1, ix2, iy2 = max(x1, wx), max(y1, wy), min(x2, wx + sw), min(y2, wy + sh)
@@ -314,7 +422,7 @@ def _crops(item: LabelledImage, size: int, rng: random.Random, backgrounds: int,
                 continue
             shifted = (cls, ix1 - wx, iy1 - wy, ix2 - wx, iy2 - wy)
             (keep if inter / area >= min_visible else hide).append(shifted)
-        yield (wx, wy, wx + sw, wy + sh), keep, hide
+        yield (wx, wy, wx + sw, wy + sh), keep, hide, n_te_windows <= w < n_hard_end
 
 
 def build_yolo_dataset(
@@ -328,6 +436,7 @@ def build_yolo_dataset(
     min_visible: float = 0.9,
     log=print,
     copy_paste: int = 0,
+    hard_negatives: Optional[HardNegatives] = None,
 ) -> YoloDataset:
     """Write ``out_dir/{images,labels}/{train,val}`` and ``out_dir/data.yaml``.
 
@@ -337,8 +446,13 @@ def build_yolo_dataset(
     their pixel size, which detection reproduces with ``imgsz = image width * imgsz / crop``.
     ``copy_paste`` (with ``crop``): paste up to that many training elements, rescaled to 10-40
     px, onto each background window of the training split (``te_label.training.copy_paste``).
+    ``hard_negatives`` (with ``crop``): a window more around each hard negative of a training
+    image (``read_hard_negatives``), never pasted on.
     """
     from PIL import Image, ImageDraw, UnidentifiedImageError
+
+    if hard_negatives is not None and crop is None:
+        raise ConfigError("hard negatives need windows (crop): a whole image already contains them")
 
     root = Path(out_dir).expanduser().resolve()
     if root.exists():
@@ -370,17 +484,20 @@ def build_yolo_dataset(
                     full = im.convert("RGB")
                 if copy_paste and split == "train":
                     pool.add_from(full, it.boxes)
-                for j, (window, keep, hide) in enumerate(_crops(it, crop, rng, background_crops, min_visible)):
+                hard = hard_negatives.boxes.get(it.key, ()) if hard_negatives is not None and split == "train" else ()
+                for j, (window, keep, hide, hard_window) in enumerate(_crops(it, crop, rng, background_crops, min_visible, hard)):
                     tile = full.crop(window)
                     if hide:
                         draw = ImageDraw.Draw(tile)
                         fill = tuple(int(v) for v in tile.resize((1, 1)).getpixel((0, 0)))
                         for _, x1, y1, x2, y2 in hide:
                             draw.rectangle([x1 - 1, y1 - 1, x2 + 1, y2 + 1], fill=fill)
-                    if copy_paste and split == "train" and not keep:
+                    if copy_paste and split == "train" and not keep and not hard_window:
                         keep = pool.paste(tile, keep, copy_paste)
                         ds.pasted += len(keep)
                     key = f"{it.key}_c{j:02d}"
+                    if hard_window:
+                        ds.hard_windows.append(key)
                     img = img_dir / f"{key}.jpg"
                     tile.save(img, quality=95)
                     write_label(lbl_dir / f"{key}.txt", keep, tile.width, tile.height)

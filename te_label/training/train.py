@@ -45,6 +45,7 @@ from te_label.training.dataset import (
     build_yolo_dataset,
     from_openlanev2,
     from_sample,
+    read_hard_negatives,
     read_label,
     split_items,
     write_label,
@@ -89,6 +90,9 @@ class TrainSettings:
     crop: Optional[int] = None  # train on windows of this size around the TEs, scaled by imgsz / crop
     background_crops: int = 1
     copy_paste: int = 0  # with crop: elements pasted (rescaled to 10-40 px) onto each background window
+    hard_negatives: Optional[str] = None  # with crop: a boxes file of `te-label detect` on the training images
+    hard_negative_conf: float = 0.25  # a detection this confident that overlaps no annotation is a hard negative
+    hard_negatives_per_image: int = 4
     val_fraction: float = 0.2
     mosaic: float = 1.0
     mixup: float = 0.15
@@ -107,6 +111,8 @@ class TrainSettings:
             raise ConfigError(f"epochs must be >= 1 and pseudo_epochs >= 0, got {self.epochs}, {self.pseudo_epochs}")
         if self.copy_paste < 0 or (self.copy_paste and self.crop is None):
             raise ConfigError(f"copy_paste must be >= 0 and needs crop (windows), got {self.copy_paste} with crop {self.crop}")
+        if self.hard_negatives is not None and self.crop is None:
+            raise ConfigError("hard negatives need crop (windows): a whole training image already contains them")
         if self.imgsz < 32 or (self.crop is not None and self.crop < 32):
             raise ConfigError(f"imgsz and crop must be >= 32, got {self.imgsz}, {self.crop}")
         if not 0.0 <= self.val_fraction < 1.0:
@@ -290,6 +296,13 @@ def train_detector(
     )
     train, val = split_items(items, s.val_fraction)
     log(f"annotations: {len(items)} image(s), {sum(len(i.boxes) for i in items)} TE(s); train {len(train)}, held out {len(val)}")
+    hard = None
+    if s.hard_negatives is not None:
+        hard = read_hard_negatives(s.hard_negatives, train, s.hard_negative_conf, s.hard_negatives_per_image)
+        log(
+            f"hard negatives: {hard.count} confident false detection(s) on {len(hard.boxes)} training image(s) "
+            f"from {hard.path} ({hard.rows} detection(s); {hard.frames_unmatched} frame(s) not among the training images)"
+        )
     ds = build_yolo_dataset(
         train,
         val,
@@ -300,6 +313,7 @@ def train_detector(
         background_crops=s.background_crops,
         log=log,
         copy_paste=s.copy_paste,
+        hard_negatives=hard,
     )
     factors = {TE_CLASSES[c].name: round(f, 4) for c, f in ds.class_factors.items()}
     log("repeat factors (class-balanced resampling): " + ", ".join(f"{k} {v:g}" for k, v in factors.items()))
@@ -361,7 +375,24 @@ def train_detector(
             "pseudo_label_round": s.pseudo_epochs > 0,
         },
         "settings": {**asdict(s), "repeat": asdict(s.repeat)},
-        "dataset": {"root": str(ds.root), "data_yaml": str(ds.data_yaml), "crop": s.crop, "skipped": ds.skipped, **ds.counts},
+        "dataset": {
+            "root": str(ds.root),
+            "data_yaml": str(ds.data_yaml),
+            "crop": s.crop,
+            "skipped": ds.skipped,
+            "hard_negative_windows": len(ds.hard_windows),
+            **ds.counts,
+        },
+        "hard_negatives": None
+        if hard is None
+        else {
+            "file": hard.path,
+            "conf": s.hard_negative_conf,
+            "per_image": s.hard_negatives_per_image,
+            "found": hard.count,
+            "images": len(hard.boxes),
+            "windows": len(ds.hard_windows),
+        },
         "repeat_factors": factors,
         "pseudo_labels": pseudo,
         "rounds": rounds,
