@@ -160,6 +160,11 @@ def test_decoding_for_a_model_runs_the_same_guards(tmp_path, jpeg):
     path.write_bytes(bytes(garbled))
     with pytest.raises(FrameError, match=f"frame f0: CAM image cannot be decoded: JPEG data is damaged.*{path.name}"):
         decode_bgr(view, "f0")
+    # training's pseudo-labelling reads images with decode_image_file: the same check
+    from te_label.stages.detect.yolo import decode_image_file
+
+    with pytest.raises(ValueError, match=f"{path.name}: JPEG data is damaged"):
+        decode_image_file(path)
     fifo = tmp_path / "fifo.jpg"
     os.mkfifo(fifo)  # reading it would block forever
     with pytest.raises(FrameError, match="not a regular file"):

@@ -186,6 +186,14 @@ def structure_problem(data: bytes) -> str | None:
     return None
 
 
+def damage(data: bytes) -> str | None:
+    """``"<format> data is damaged (<what>)"`` for a JPEG or PNG whose structure is broken, else None."""
+    problem = structure_problem(data)
+    if problem is None:
+        return None
+    return f"{'JPEG' if data[:2] == _JPEG_SOI else 'PNG'} data is damaged ({problem})"
+
+
 def decode_image_bytes(data: bytes) -> Optional[np.ndarray]:
     """BGR uint8 pixels of an encoded image, or None; a JPEG without its end marker is truncated (ValueError)."""
     import cv2
@@ -212,10 +220,9 @@ def decode_bgr(view: CameraView, frame_token: str) -> np.ndarray:
         raise FrameError(frame_token, f"{view.name} image is missing", path, "image") from None
     except OSError as exc:
         raise FrameError(frame_token, f"{view.name} image cannot be read: {exc}", path, "image") from None
-    problem = structure_problem(data)
+    problem = damage(data)
     if problem:
-        fmt = "JPEG" if data[:2] == _JPEG_SOI else "PNG"
-        raise FrameError(frame_token, f"{view.name} image cannot be decoded: {fmt} data is damaged ({problem})", path, "image")
+        raise FrameError(frame_token, f"{view.name} image cannot be decoded: {problem}", path, "image")
     try:
         img = decode_image_bytes(data)
     except ValueError as exc:
