@@ -145,3 +145,40 @@ def test_a_view_of_the_neighbour_on_the_arm_is_split_off_into_a_track_of_its_own
     near = obs[:5] + [_obs(5, [45.0, 0.0, 1.5], ray_offset_m=0.1)]
     e_near = estimate_track(near, CFG)
     assert 5 in e_near.outliers and e_near.missed == ()
+
+
+def test_a_view_whose_lidar_hit_an_occluder_rejoins_its_element_by_its_ray():
+    """A pole 40 m in front of the light holds the only returns in the box in one frame: that view's
+    point lies 40 m short on its ray, off the other views' rays, so association gives it a track of
+    its own; its ray passes through the light's track, which it joins (its depth rejected)."""
+    from dataclasses import replace
+
+    from te_label.runs.aggregate.scene import AggregateStats, _associate, _rejoin_single_views, _Track
+
+    cams = _drive_by(6, x0=20.0, step_m=8.0)
+    good = [_lidar(k, c, _range(c)) for k, c in enumerate(cams) if k != 1]
+    occluded = _lidar(1, cams[1], _range(cams[1]) - 40.0)
+    plain = _associate(good + [occluded], replace(CFG, rejoin_single_views=False), AggregateStats())
+    assert sorted(len(t.obs) for t in plain) == [1, 5]  # what association alone does
+    stats = AggregateStats()
+    tracks = _associate(good + [occluded], CFG, stats)
+    assert [len(t.obs) for t in tracks] == [6] and stats.rejoined == 1
+    est = tracks[0].estimate
+    assert 1 in est.outliers  # its depth is not used
+    assert np.linalg.norm(est.position_world_m - TARGET) < 0.05
+    # another element on the same ray from that camera (15 m behind the light), seen in the other frames:
+    # which of the two the view belongs to is not clear, it stays alone
+    far = TARGET + 15.0 * (TARGET - cams[1]) / _range(cams[1])
+    behind = []
+    for k, c in enumerate(cams):
+        if k != 1:
+            r = float(np.linalg.norm(far - c))
+            o = replace(_lidar(10 + k, c, _range(c)), p_world=far.copy(), p_mono_world=far.copy(), dir_world=(far - c) / r)
+            behind.append(replace(o, step=k, range_m=r, sigma_mono_m=0.15 * r, sigma_assoc_along_m=0.3 * r))
+    both = _associate(good + behind + [occluded], CFG, AggregateStats())
+    assert sorted(len(t.obs) for t in both) == [1, 5, 5]
+    # a view of a step in which the track's element was seen already is another element's: it stays alone
+    main = next(t for t in plain if len(t.obs) == 5)
+    twin = replace(occluded, step=good[0].step)
+    kept = _rejoin_single_views([main, _Track(twin.kind, [twin], {twin.step}, None)], CFG, AggregateStats())
+    assert sorted(len(t.obs) for t in kept) == [1, 5]

@@ -16,7 +16,9 @@ Noise model of one observation (ray length ``r`` = distance from the camera, ``f
 
 Association gates use the along-ray sigma ``max(own, assoc_depth_sigma_rel * r)`` (a monocular or a
 wrong-surface LiDAR depth must not split a track; the perpendicular distance decides) and add
-``assoc_floor_m`` in every direction.
+``assoc_floor_m`` in every direction. A view whose depth is far enough off to start a track of its
+own anyway (an occluder's or a wall's LiDAR, a few metres to tens of metres out: its point then lies
+off the other views' rays) rejoins its element's track by its ray alone (``rejoin_single_views``).
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ class AggregateConfig:
     merge_chi2: float = 11.34  # 3 dof, 99 %: two tracks never seen together merge below this
     outlier_perp_chi2: float = 13.82  # 2 dof, 99.9 %: a ray this far off is not used
     outlier_along_chi2: float = 10.83  # 1 dof, 99.9 %: a depth this far off along its ray is not used
+    # a view left in a track of its own whose ray passes through exactly one track of its kind (within
+    # outlier_perp_chi2) not seen in its step joins that track: its depth was another surface's
+    rejoin_single_views: bool = True
     lidar_consensus_chi2: float = 16.27  # two LiDAR-supported observations agree below this
     min_baseline_m: float = 1.0  # triangulation needs camera centers at least this far apart
     min_parallax_deg: float = 1.0  # and rays at least this angle apart

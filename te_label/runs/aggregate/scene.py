@@ -65,6 +65,7 @@ class AggregateStats:
     outliers: int = 0  # observations not supporting their track's position
     merges: int = 0
     split_observations: int = 0  # observations whose ray missed their track's position, given tracks of their own
+    rejoined: int = 0  # views alone in a track that joined the one track their ray passes through
     lights_smoothed: int = 0  # light observations whose smoothed state differs from the raw one
     # annotation ids: consecutive observations of a track with the same te_id; consecutive frames'
     # elements sharing a te_id that are in the same track
@@ -89,6 +90,7 @@ class AggregateStats:
             "outlier_observations": self.outliers,
             "track_merges": self.merges,
             "observations_split_off": self.split_observations,
+            "single_views_rejoined": self.rejoined,
             "lights_changed_by_smoothing": self.lights_smoothed,
             "annotation_id_agreement": {
                 "consecutive_track_pairs": self.track_pairs,
@@ -253,7 +255,79 @@ def _kind_codes(kinds: Sequence[str], codes: dict[str, int]) -> np.ndarray:
 
 
 def _associate(observations: Sequence[Observation], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
-    return _split_missed(_merge(_associate_steps(observations, cfg), cfg, stats), cfg, stats)
+    tracks = _split_missed(_merge(_associate_steps(observations, cfg), cfg, stats), cfg, stats)
+    return _rejoin_single_views(tracks, cfg, stats) if cfg.rejoin_single_views else tracks
+
+
+_REJOIN_PAIRS = 500_000  # (view, track) pairs tested at once: a few (pairs, 3) float64 arrays, ~50 MB
+
+
+def _rejoin_single_views(tracks: list[_Track], cfg: AggregateConfig, stats: AggregateStats) -> list[_Track]:
+    """Views alone in a track whose ray passes through exactly one established track join it.
+
+    A view whose LiDAR depth is an occluder's or a wall's (the element's own returns hidden) puts its
+    point metres to tens of metres along its ray from the element: seen from the other frames that
+    point lies off their rays, so association (tight across the ray) leaves the view in a track of its
+    own, and its label keeps the wrong depth with the tight bound of a LiDAR surface. Its ray is
+    right (the box is), so: a view alone in its track, with a ray, joins a track of two or more views
+    of its kind, not seen in its step, that lies ahead on its ray within ``outlier_perp_chi2`` (the
+    perpendicular distance over the view's across-ray sigma, ``assoc_floor_m`` and the track's own
+    spread that way) -- only where exactly one track passes (two elements on one ray: left alone) and
+    only where the track's re-estimate keeps the ray (not ``missed``). The robust fit then rejects
+    the wrong depth as the outlier it is, and the view gets the track's position.
+    """
+    established = [t for t in tracks if len(t.obs) >= 2]
+    singles = [t for t in tracks if len(t.obs) == 1 and t.obs[0].dir_world is not None]
+    if not established or not singles:
+        return tracks
+    x = np.array([t.estimate.position_world_m for t in established], dtype=np.float64)
+    cov = np.array([t.estimate.cov_m2 for t in established], dtype=np.float64)
+    kinds = np.array([t.kind for t in established])
+    joined: dict[int, list[Observation]] = {}  # established index -> views that joined it
+    gone: set[int] = set()  # id() of the single tracks that joined
+    step = max(1, _REJOIN_PAIRS // len(established))
+    for lo in range(0, len(singles), step):
+        chunk = singles[lo : lo + step]
+        origin = np.array([t.obs[0].origin_world for t in chunk], dtype=np.float64)
+        ray = np.array([t.obs[0].dir_world for t in chunk], dtype=np.float64)
+        d = x[None, :, :] - origin[:, None, :]  # (singles, tracks, 3)
+        along = np.einsum("stk,sk->st", d, ray)
+        perp = d - along[:, :, None] * ray[:, None, :]
+        perp2 = np.einsum("stk,stk->st", perp, perp)
+        unit = perp / np.sqrt(np.maximum(perp2, 1e-18))[:, :, None]
+        spread = np.einsum("stk,tkl,stl->st", unit, cov, unit)  # the track's variance across the ray
+        sigma2 = np.array([t.obs[0].sigma_perp_m ** 2 for t in chunk])[:, None] + cfg.assoc_floor_m**2 + spread
+        ok = (along > 0) & (perp2 / sigma2 < cfg.outlier_perp_chi2)
+        ok &= kinds[None, :] == np.array([t.kind for t in chunk])[:, None]
+        for i, t in enumerate(chunk):
+            hits = np.flatnonzero(ok[i])
+            if len(hits) != 1:
+                continue  # no track on the ray, or two elements along it: which one is not clear
+            k = int(hits[0])
+            o = t.obs[0]
+            target = established[k]
+            views = joined.get(k, [])
+            if o.step in target.steps or any(v.step == o.step for v in views):
+                continue  # the element was seen in this step already: this view is another element
+            obs = sorted(target.obs + views + [o], key=lambda v: v.index)
+            if o.index in estimate_track(obs, cfg).missed:
+                continue
+            joined.setdefault(k, []).append(o)
+            gone.add(id(t))
+    if not joined:
+        return tracks
+    out = []
+    index_of = {id(t): k for k, t in enumerate(established)}
+    for t in tracks:
+        if id(t) in gone:
+            continue
+        k = index_of.get(id(t))
+        if k is not None and k in joined:
+            obs = sorted(t.obs + joined[k], key=lambda v: v.index)
+            t = _Track(t.kind, obs, t.steps | {v.step for v in joined[k]}, estimate_track(obs, cfg))
+            stats.rejoined += len(joined[k])
+        out.append(t)
+    return out
 
 
 def _associate_steps(observations: Sequence[Observation], cfg: AggregateConfig) -> _TrackTable:
