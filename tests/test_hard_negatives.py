@@ -33,6 +33,7 @@ def test_only_confident_detections_away_from_every_annotation(tmp_path):
         _row("tok-a", (600, 50, 620, 90), 0.1),  # below the score
         _row("tok-other", (10, 10, 30, 30), 0.9),  # a frame that is not a training image
         {"frame_token": "tok-b", "camera": "CAM_FRONT", "error": "image cannot be decoded"},
+        {**_row("tok-b", (0, 0, 0, 0), 0.9), "x_min": float("nan")},  # a frame without detections (pandas' NaN)
         *[_row("tok-b", (50 * k, 10, 50 * k + 20, 40), 0.3 + 0.1 * k) for k in range(6)],
     ]
     hard = read_hard_negatives(_write(tmp_path / "det.jsonl", rows), items, min_score=0.25, per_image=4)

@@ -245,6 +245,10 @@ class HardNegatives:
         return sum(len(b) for b in self.boxes.values())
 
 
+def _null(v: object) -> bool:
+    return v is None or (isinstance(v, float) and math.isnan(v))
+
+
 def read_hard_negatives(
     path: str | Path,
     items: Sequence[LabelledImage],
@@ -276,7 +280,8 @@ def read_hard_negatives(
     for i, row in enumerate(read_rows(path), 1):
         if not isinstance(row, dict) or "frame_token" not in row:
             raise DatasetError(f"hard-negatives boxes file {path} row {i}: needs a frame_token ({row!r})")
-        if row.get("error") or any(row.get(k) is None for k in BOX_FIELDS):
+        err = row.get("error")
+        if (not _null(err) and str(err).strip()) or any(_null(row.get(k)) for k in BOX_FIELDS):
             continue  # a frame detect could not read, or one without detections
         rows += 1
         token = str(row["frame_token"])
@@ -287,7 +292,7 @@ def read_hard_negatives(
         matched.add(token)
         try:
             box = tuple(float(row[k]) for k in BOX_FIELDS)
-            score = float(row.get("score", 1.0))
+            score = 1.0 if _null(row.get("score")) else float(row["score"])
         except (TypeError, ValueError) as exc:
             raise DatasetError(f"hard-negatives boxes file {path} row {i}: {exc}") from None
         if score < min_score or box[2] <= box[0] or box[3] <= box[1]:
