@@ -136,3 +136,22 @@ def test_style_combines_with_realistic_realism(tmp_path):
     a, b = _lit_green_blue_ratio(real), _lit_green_blue_ratio(styled)
     assert a and len(a) == len(b)
     assert np.median(a) < 0.65 < np.median(b)
+
+
+def test_random_housings_take_dark_tints_but_never_the_held_out_greens():
+    import colorsys
+
+    rng = np.random.default_rng(7)
+    lo, hi = st.HOUSING_HUE_EXCLUDED_DEG
+    hsv = np.array([colorsys.rgb_to_hsv(*(c / 255.0 for c in st._tinted_housing(rng))) for _ in range(2000)])
+    hue = 360.0 * hsv[:, 0]
+    assert not np.any((hue > lo) & (hue < hi))
+    assert hue.min() < 20 and hue.max() > 340 and np.any((hue > 220) & (hue < 260))  # reds, purples, blues
+    assert hsv[:, 1].min() > 0.2 and hsv[:, 2].max() < 0.32  # dark, tinted
+    # scenes draw them for some lights
+    drawn = {look.housing_rgb for _ in range(200) for look in st.scene_style("random", rng, [0, 1, 2]).lights.values()}
+    assert any(colorsys.rgb_to_hsv(*(c / 255.0 for c in rgb))[1] > 0.5 and max(rgb) > 50 for rgb in drawn)
+    # the held-out housings lie in the excluded band
+    for look in st.scene_style("holdout", np.random.default_rng(0), [0, 1, 2]).lights.values():
+        h, _, _ = colorsys.rgb_to_hsv(*(c / 255.0 for c in look.housing_rgb))
+        assert lo < 360.0 * h < hi

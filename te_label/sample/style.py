@@ -6,7 +6,7 @@
   2 grey levels, JPEG quality 90). Choosing it changes nothing in the output.
 - ``random`` (for training data): every scene draws its sky and sun, road, sidewalk, ground and
   window colours, a facade tint, a road/facade texture, the housing colour of each light (black, yellow or grey
-  families), backplates (none, black, black with a white or yellow border), the lamp look (on/off
+  families, or a dark colour of any hue outside 75-195 deg: the held-out greens), backplates (none, black, black with a white or yellow border), the lamp look (on/off
   colours jittered around red/yellow/green, glow strength, shape per light: circles, arrows or
   pedestrian figures) and a sign artwork variant (arrow shaft and head proportions, ring and rim
   widths, blue and red shades) with per-sign wear (fading, dirt); every frame draws exposure,
@@ -62,6 +62,13 @@ _HOUSING_FAMILIES: tuple[tuple[RGB, RGB], ...] = (
     ((85, 88, 90), (140, 142, 145)),  # grey
 )
 _LAMP_SHAPES_RANDOM = ("circle", "arrow", "ped")
+# A fourth housing family: a dark colour of any hue but the band below (so that a model learns the
+# housing's shape, not its colour), e.g. dark blue, aubergine, brown, rust. The band holds the
+# held-out look's dark-green housings (hue ~130 deg), which training never draws.
+_TINTED_HOUSING_PROB = 0.3
+HOUSING_HUE_EXCLUDED_DEG = (75.0, 195.0)
+_TINTED_HOUSING_SAT = (0.25, 0.6)
+_TINTED_HOUSING_VALUE = (0.12, 0.3)
 
 
 @dataclass(frozen=True)
@@ -165,6 +172,17 @@ def _grey(rng: np.random.Generator, lo: int, hi: int) -> RGB:
     return (v, v, v)
 
 
+def _tinted_housing(rng: np.random.Generator) -> RGB:
+    """A dark housing colour of a hue outside ``HOUSING_HUE_EXCLUDED_DEG``."""
+    import colorsys
+
+    lo, hi = HOUSING_HUE_EXCLUDED_DEG
+    margin = 3.0  # the hue of the 8-bit colour may move by a degree or two from the one drawn
+    hue = (hi + margin + rng.uniform(0.0, 360.0 - (hi - lo) - 2 * margin)) % 360.0
+    rgb = colorsys.hsv_to_rgb(hue / 360.0, rng.uniform(*_TINTED_HOUSING_SAT), rng.uniform(*_TINTED_HOUSING_VALUE))
+    return tuple(int(round(255 * c)) for c in rgb)  # type: ignore[return-value]
+
+
 def _jitter(rgb: RGB, rng: np.random.Generator, amp: int) -> RGB:
     return tuple(int(np.clip(c + rng.integers(-amp, amp + 1), 0, 255)) for c in rgb)  # type: ignore[return-value]
 
@@ -189,13 +207,14 @@ def _random_scene(rng: np.random.Generator, te_classes: list[int]) -> SceneStyle
     for k, cid in enumerate(te_classes):
         if cid <= 3:
             lo, hi = _HOUSING_FAMILIES[int(rng.integers(len(_HOUSING_FAMILIES)))]
+            housing = _tinted_housing(rng) if rng.random() < _TINTED_HOUSING_PROB else _rgb(rng, lo, hi)
             plate = rng.random()
             backplate = None if plate < 0.5 else _rgb(rng, (8, 8, 8), (30, 30, 30))
             border = None
             if backplate is not None and rng.random() < 0.6:
                 border = (235, 235, 230) if rng.random() < 0.5 else (235, 190, 20)
             lights[k] = LightLook(
-                housing_rgb=_rgb(rng, lo, hi),
+                housing_rgb=housing,
                 backplate=backplate,
                 backplate_border=border,
                 shape=str(shapes[int(rng.integers(len(shapes)))]) if rng.random() < 0.5 else "circle",
