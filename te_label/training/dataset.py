@@ -245,10 +245,6 @@ class HardNegatives:
         return sum(len(b) for b in self.boxes.values())
 
 
-def _null(v: object) -> bool:
-    return v is None or (isinstance(v, float) and math.isnan(v))
-
-
 def read_hard_negatives(
     path: str | Path,
     items: Sequence[LabelledImage],
@@ -261,45 +257,38 @@ def read_hard_negatives(
     A detection is a hard negative when it scores at least ``min_score`` and overlaps every
     annotated box of its image by less than ``max_iou`` (any class: a misclassified element is not
     background); per image the ``per_image`` best-scoring ones are kept. Rows join the images by
-    their ``frame_token`` (the token the dataset adapter gives the frame, which ``detect`` writes).
+    their ``frame_token`` (the token the dataset adapter gives the frame, which ``detect`` writes);
+    the file is read as ``eval-detect`` reads predictions (error rows and rows without a box are
+    frames, not detections), and a box with a non-finite corner is skipped.
     Hard-negative mining is the usual cure for confident false positives on look-alikes (dark
     windows, cabinets, the backs of signs): random background windows seldom land on them.
     """
-    from te_label.stages.detect.boxes_file import BOX_FIELDS, read_rows
+    from te_label.consumers.evaluation.detect import read_boxes_file
 
-    path = Path(path).expanduser().resolve()
-    if not path.is_file():
-        raise DatasetError(f"hard-negatives boxes file does not exist: {path}")
     if not 0.0 <= min_score <= 1.0 or per_image < 1 or not 0.0 <= max_iou < 1.0:
         raise ConfigError(
             f"hard negatives need min_score in [0, 1], per_image >= 1 and max_iou in [0, 1), got {min_score}, {per_image}, {max_iou}"
         )
+    path = Path(path).expanduser().resolve()
     by_token = {it.frame_token or it.key: it for it in items}
     found: dict[str, list[tuple[float, XYXY]]] = {}
     rows, matched, unmatched = 0, set(), set()
-    for i, row in enumerate(read_rows(path), 1):
-        if not isinstance(row, dict) or "frame_token" not in row:
-            raise DatasetError(f"hard-negatives boxes file {path} row {i}: needs a frame_token ({row!r})")
-        err = row.get("error")
-        if (not _null(err) and str(err).strip()) or any(_null(row.get(k)) for k in BOX_FIELDS):
-            continue  # a frame detect could not read, or one without detections
+    for det in read_boxes_file(path).boxes:
+        if not all(math.isfinite(v) for v in det.xyxy):
+            continue  # a NaN corner (pandas' missing value): no box
         rows += 1
-        token = str(row["frame_token"])
+        token = det.image[0]
         item = by_token.get(token)
         if item is None:
             unmatched.add(token)
             continue
         matched.add(token)
-        try:
-            box = tuple(float(row[k]) for k in BOX_FIELDS)
-            score = 1.0 if _null(row.get("score")) else float(row["score"])
-        except (TypeError, ValueError) as exc:
-            raise DatasetError(f"hard-negatives boxes file {path} row {i}: {exc}") from None
-        if score < min_score or box[2] <= box[0] or box[3] <= box[1]:
+        box = det.xyxy
+        if det.score < min_score or box[2] <= box[0] or box[3] <= box[1]:
             continue
         if item.boxes and iou_matrix(np.asarray([box]), np.asarray([b[1:] for b in item.boxes])).max() >= max_iou:
             continue
-        found.setdefault(item.key, []).append((score, box))  # type: ignore[arg-type]
+        found.setdefault(item.key, []).append((det.score, box))
     if rows and not matched:
         raise DatasetError(
             f"hard-negatives boxes file {path}: none of its {len(unmatched)} frame(s) is a training image "
