@@ -194,6 +194,14 @@ def damage(data: bytes) -> str | None:
     return f"{'JPEG' if data[:2] == _JPEG_SOI else 'PNG'} data is damaged ({problem})"
 
 
+def decode_checked(data: bytes) -> Optional[np.ndarray]:
+    """``decode_image_bytes`` after the structure check: ValueError naming the damage (``damage``)."""
+    problem = damage(data)
+    if problem:
+        raise ValueError(problem)
+    return decode_image_bytes(data)
+
+
 def decode_image_bytes(data: bytes) -> Optional[np.ndarray]:
     """BGR uint8 pixels of an encoded image, or None; a JPEG without its end marker is truncated (ValueError)."""
     import cv2
@@ -220,11 +228,8 @@ def decode_bgr(view: CameraView, frame_token: str) -> np.ndarray:
         raise FrameError(frame_token, f"{view.name} image is missing", path, "image") from None
     except OSError as exc:
         raise FrameError(frame_token, f"{view.name} image cannot be read: {exc}", path, "image") from None
-    problem = damage(data)
-    if problem:
-        raise FrameError(frame_token, f"{view.name} image cannot be decoded: {problem}", path, "image")
     try:
-        img = decode_image_bytes(data)
+        img = decode_checked(data)
     except ValueError as exc:
         raise FrameError(frame_token, f"{view.name} image cannot be decoded: {exc}", path, "image") from None
     if img is None:

@@ -38,7 +38,7 @@ import numpy as np
 from te_label.foundation.errors import ConfigError, FrameError
 from te_label.foundation.records import Box2D, Detection2D, Frame
 from te_label.foundation.records.classes import NUM_CLASSES, TE_CLASSES
-from te_label.io.datasets.images import FrameImages, damage, decode_image_bytes
+from te_label.io.datasets.images import FrameImages, decode_checked
 from te_label.io.datasets.images import decode_bgr as decode_bgr  # re-exported: detect.stream, benchmarks, tests
 from te_label.stages.detect.tiling import Window, tile_windows, uncut
 
@@ -363,14 +363,13 @@ def sanitize(raw: RawBoxes, width: int, height: int, min_side_px: float = 1.0) -
 def decode_image_file(path: str | Path) -> np.ndarray:
     """An image file as a BGR uint8 array; OSError/ValueError when it is missing or bad.
 
-    The structure check of the pipeline's images runs first (``damage``): libjpeg decodes a JPEG
-    with a block of garbage in it with a warning only, which training's pseudo-labels would take.
+    The structure check of the pipeline's images runs first (``decode_checked``): libjpeg decodes a
+    JPEG with a block of garbage in it with a warning only, which training's pseudo-labels would take.
     """
-    data = Path(path).read_bytes()
-    problem = damage(data)
-    if problem:
-        raise ValueError(f"{path}: {problem}")
-    img = decode_image_bytes(data)
+    try:
+        img = decode_checked(Path(path).read_bytes())
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
     if img is None:
         raise ValueError(f"{path} is not an image OpenCV can decode")
     return img
