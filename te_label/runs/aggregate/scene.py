@@ -285,6 +285,7 @@ def _rejoin_single_views(tracks: list[_Track], cfg: AggregateConfig, stats: Aggr
     kinds = np.array([t.kind for t in established])
     joined: dict[int, list[Observation]] = {}  # established index -> views that joined it
     gone: set[int] = set()  # id() of the single tracks that joined
+    accepted: dict[int, tuple[list[Observation], Estimate]] = {}  # established index -> its observations and estimate
     step = max(1, _REJOIN_PAIRS // len(established))
     for lo in range(0, len(singles), step):
         chunk = singles[lo : lo + step]
@@ -310,9 +311,11 @@ def _rejoin_single_views(tracks: list[_Track], cfg: AggregateConfig, stats: Aggr
             if o.step in target.steps or any(v.step == o.step for v in views):
                 continue  # the element was seen in this step already: this view is another element
             obs = sorted(target.obs + views + [o], key=lambda v: v.index)
-            if o.index in estimate_track(obs, cfg).missed:
+            est = estimate_track(obs, cfg)
+            if o.index in est.missed:
                 continue
             joined.setdefault(k, []).append(o)
+            accepted[k] = (obs, est)  # the joined track as it stands: built from this at the end, not estimated again
             gone.add(id(t))
     if not joined:
         return tracks
@@ -323,8 +326,8 @@ def _rejoin_single_views(tracks: list[_Track], cfg: AggregateConfig, stats: Aggr
             continue
         k = index_of.get(id(t))
         if k is not None and k in joined:
-            obs = sorted(t.obs + joined[k], key=lambda v: v.index)
-            t = _Track(t.kind, obs, t.steps | {v.step for v in joined[k]}, estimate_track(obs, cfg))
+            obs, est = accepted[k]
+            t = _Track(t.kind, obs, t.steps | {v.step for v in joined[k]}, est)
             stats.rejoined += len(joined[k])
         out.append(t)
     return out
