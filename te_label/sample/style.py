@@ -30,6 +30,7 @@ sizes (a new layout stream) and so lays a different world.
 
 from __future__ import annotations
 
+import colorsys
 from dataclasses import dataclass, field, replace
 from typing import Optional
 
@@ -174,8 +175,6 @@ def _grey(rng: np.random.Generator, lo: int, hi: int) -> RGB:
 
 def _tinted_housing(rng: np.random.Generator) -> RGB:
     """A dark housing colour of a hue outside ``HOUSING_HUE_EXCLUDED_DEG``."""
-    import colorsys
-
     lo, hi = HOUSING_HUE_EXCLUDED_DEG
     margin = 3.0  # the hue of the 8-bit colour may move by a degree or two from the one drawn
     hue = (hi + margin + rng.uniform(0.0, 360.0 - (hi - lo) - 2 * margin)) % 360.0
