@@ -18,7 +18,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.te-label-installed$(if $(filter core,$(PROFILE)),-core,)
 PYTEST_ARGS ?=
 
-.PHONY: test test-fast lint typecheck demo env schemas clean bench bench-run bench-lift bench-detect bench-cluster bench-gpu bench-aggregate
+.PHONY: test test-fast lint typecheck demo env schemas clean bench bench-run bench-lift bench-detect bench-cluster bench-gpu bench-aggregate quality
 
 $(STAMP): pyproject.toml constraints.txt scripts/setup_env.sh
 	TE_LABEL_PROFILE=$(PROFILE) bash scripts/setup_env.sh $(VENV)
@@ -80,6 +80,11 @@ clean:
 # end-to-end: `te-label lift` with 1 and 2 workers vs a plain sequential loop, peak RSS at 200 / 2,000 frames
 bench-run: $(STAMP)
 	$(PY) benchmarks/bench_run.py --frames 2000 --rss-frames 200,2000 --repeat 2 --out bench_out/run
+
+# label quality on a fresh realistic sample (seed 30 x 800 frames, resumable under quality_out/; ~6 minutes):
+# robust against the reference and lidar-median rules, tails per group, calibration of the 90% bound
+quality: $(STAMP)
+	$(PY) scripts/quality_report.py quality_out --seeds 30 --frames 800 --json quality_out/report.json --markdown quality_out/report.md
 
 # every benchmark (minutes; not part of `make test`)
 bench: bench-run bench-lift bench-detect

@@ -90,3 +90,32 @@ def test_eval_3d_shows_the_aggregated_errors_beside_the_single_frame_ones(sample
     assert report["matched"] > 0 and report["aggregated"] == json.loads(
         json.dumps(evaluate_aggregate(out, sample20 / "truth.parquet"))
     )
+
+
+def _cell_counts(calibration: dict) -> dict:
+    return {(g, b): (c["n"], c.get("elements")) for g, cells in calibration.items() for b, c in cells.items() if c["n"]}
+
+
+def test_pooled_evaluations_keep_each_sample_apart(sample_run, sample20):
+    # the same run twice is two samples: twice the observations, the tracks and the calibration cells' elements
+    # (a pool that let the second sample's elements fall onto the first's would count each element once)
+    from te_label.consumers.evaluation.aggregate import evaluate_aggregate_pooled
+    from te_label.consumers.evaluation.lift3d import evaluate, evaluate_pooled
+
+    out, _ = sample_run
+    truth = sample20 / "truth.parquet"
+    one, two = evaluate_aggregate(out, truth), evaluate_aggregate_pooled([(out, truth), (out, truth)])
+    assert evaluate_aggregate_pooled([(out, truth)]) == one
+    assert two["matched"] == 2 * one["matched"] > 0
+    assert two["by_track"]["n"] == 2 * one["by_track"]["n"]
+    assert two["identity"]["observations"] == 2 * one["identity"]["observations"]
+    assert two["identity"]["agreement"] == pytest.approx(one["identity"]["agreement"])
+    assert two["lidar_supported"]["aggregated_median_m"] == pytest.approx(one["lidar_supported"]["aggregated_median_m"])
+    c1, c2 = _cell_counts(one["bound_calibration"]), _cell_counts(two["bound_calibration"])
+    assert c1 and c2 == {k: (2 * n, 2 * e) for k, (n, e) in c1.items()}
+
+    s1, s2 = evaluate(out, truth), evaluate_pooled([(out, truth), (out, truth)])
+    assert s2["matched"] == 2 * s1["matched"] and s2["truth_elements"] == 2 * s1["truth_elements"]
+    assert s2["overall"]["median_error_m"] == pytest.approx(s1["overall"]["median_error_m"])
+    c1, c2 = _cell_counts(s1["bound_calibration"]), _cell_counts(s2["bound_calibration"])
+    assert c1 and c2 == {k: (2 * n, 2 * e) for k, (n, e) in c1.items()}

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -87,8 +87,11 @@ def _track_stats(errors: dict[tuple, list[float]], flagged: set[tuple]) -> dict:
 
 def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
     """Errors by range bin and method, and identity agreement (when the truth has ``element_id``)."""
+    return evaluate_aggregate_pooled([(run_dir, truth_path)])
 
-    run_dir = Path(run_dir)
+
+def _aggregate_rows(run_dir: Path, truth_path: str | Path):
+    """(aggregate row, its element, the element's truth row or None) over the run's aggregate tables."""
     rows = read_truth(
         truth_path,
         ("frame_token", "te_id", "center_ego_m"),
@@ -98,6 +101,18 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
     if not files:
         raise OutputError(f"no aggregate tables in {run_dir / AGGREGATE_DIR} (run te-label aggregate first)")
     truth, _ = assign_truth(run_folder_shards(run_dir)[1], rows)
+    for f in files:
+        for row in pq.read_table(f, columns=["frame_token", "scene_token", "tes"]).to_pylist():
+            for te in row["tes"]:
+                yield row, te, truth.get((row["frame_token"], str(te["te_id"])))
+
+
+def evaluate_aggregate_pooled(pairs: Sequence[tuple[str | Path, str | Path]]) -> dict:
+    """``evaluate_aggregate`` over several (run folder, truth table) pairs as one set.
+
+    Samples are independent: with more than one pair, scenes (and so tracks and truth elements) are
+    told apart by the pair's position, so that two samples' scene tokens never meet.
+    """
     bins: dict[str, tuple[list, list]] = {_bin_name(lo, hi): ([], []) for lo, hi in RANGE_BINS_M}
     methods: dict[str, tuple[list, list]] = defaultdict(lambda: ([], []))
     contingency: dict[str, dict[tuple, int]] = defaultdict(lambda: defaultdict(int))
@@ -108,46 +123,49 @@ def evaluate_aggregate(run_dir: str | Path, truth_path: str | Path) -> dict:
     calibration: list[Matched] = []  # per observation: its track's method as the group, the aggregated error and bound
     track_bounds: dict[tuple, tuple[str, float]] = {}
     n_obs = unmatched = 0
-    for f in files:
-        for row in pq.read_table(f, columns=["frame_token", "scene_token", "tes"]).to_pylist():
-            for te in row["tes"]:
-                t = truth.get((row["frame_token"], str(te["te_id"])))
-                if t is None:
-                    unmatched += 1
-                    continue
-                n_obs += 1
-                c = np.asarray(t["center_ego_m"])
-                e_single = float(np.linalg.norm(np.asarray(te["center_ego_m"]) - c))
-                e_agg = float(np.linalg.norm(np.asarray(te["agg_center_ego_m"]) - c))
-                r = float(np.linalg.norm(c))
-                for lo, hi in RANGE_BINS_M:
-                    if lo <= r < hi:
-                        bins[_bin_name(lo, hi)][0].append(e_single)
-                        bins[_bin_name(lo, hi)][1].append(e_agg)
-                        if te.get("error_bound_90_m") is not None:
-                            within[_bin_name(lo, hi)].append(e_agg <= te["error_bound_90_m"])
-                if te.get("error_bound_90_m") is not None:
-                    calibration.append(
-                        Matched(row["frame_token"], str(te["te_id"]), te["kind"], te["method"], e_agg, 0.0, r,
-                                error_bound_90_m=te["error_bound_90_m"],
-                                label_range_m=float(np.linalg.norm(te["agg_center_ego_m"])),
-                                element=element_key(t)
-                                or (f"{row['scene_token']}:track:{te['track_id']}" if te["track_id"] is not None else None))
-                    )  # fmt: skip
-                methods[te["method"]][0].append(e_single)
-                methods[te["method"]][1].append(e_agg)
-                if (_truth_support(t) or 0) > 0:
-                    lidar_supported[0].append(e_single)
-                    lidar_supported[1].append(e_agg)
-                if te["track_id"] is not None:
-                    key = (row["scene_token"], te["track_id"])
-                    track_errors[key].append(e_agg)
+    for k, (run_dir, truth_path) in enumerate(pairs):
+        prefix = f"{k}/" if len(pairs) > 1 else ""
+        for row, te, t in _aggregate_rows(Path(run_dir), truth_path):
+            scene = prefix + row["scene_token"]
+            if t is None:
+                unmatched += 1
+                continue
+            n_obs += 1
+            c = np.asarray(t["center_ego_m"])
+            e_single = float(np.linalg.norm(np.asarray(te["center_ego_m"]) - c))
+            e_agg = float(np.linalg.norm(np.asarray(te["agg_center_ego_m"]) - c))
+            r = float(np.linalg.norm(c))
+            for lo, hi in RANGE_BINS_M:
+                if lo <= r < hi:
+                    bins[_bin_name(lo, hi)][0].append(e_single)
+                    bins[_bin_name(lo, hi)][1].append(e_agg)
                     if te.get("error_bound_90_m") is not None:
-                        track_bounds[key] = (te["method"], float(te["error_bound_90_m"]))
-                    if te.get("quality") == "inconsistent":
-                        flagged.add(key)
-                if "element_id" in t and te["track_id"] is not None:
-                    contingency[row["scene_token"]][(te["track_id"], t["element_id"])] += 1
+                        within[_bin_name(lo, hi)].append(e_agg <= te["error_bound_90_m"])
+            if te.get("error_bound_90_m") is not None:
+                el = element_key(t)
+                track = f"{scene}:track:{te['track_id']}" if te["track_id"] is not None else None
+                calibration.append(
+                    Matched(
+                        row["frame_token"], str(te["te_id"]), te["kind"], te["method"], e_agg, 0.0, r,
+                        error_bound_90_m=te["error_bound_90_m"],
+                        label_range_m=float(np.linalg.norm(te["agg_center_ego_m"])),
+                        element=prefix + el if el is not None else track,
+                    )
+                )  # fmt: skip
+            methods[te["method"]][0].append(e_single)
+            methods[te["method"]][1].append(e_agg)
+            if (_truth_support(t) or 0) > 0:
+                lidar_supported[0].append(e_single)
+                lidar_supported[1].append(e_agg)
+            if te["track_id"] is not None:
+                key = (scene, te["track_id"])
+                track_errors[key].append(e_agg)
+                if te.get("error_bound_90_m") is not None:
+                    track_bounds[key] = (te["method"], float(te["error_bound_90_m"]))
+                if te.get("quality") == "inconsistent":
+                    flagged.add(key)
+            if "element_id" in t and te["track_id"] is not None:
+                contingency[scene][(te["track_id"], t["element_id"])] += 1
     all_single = [e for s, _ in bins.values() for e in s]
     all_agg = [e for _, a in bins.values() for e in a]
     report = {
@@ -250,4 +268,4 @@ def format_report(report: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["evaluate_aggregate", "format_report", "RANGE_BINS_M"]
+__all__ = ["evaluate_aggregate", "evaluate_aggregate_pooled", "format_report", "RANGE_BINS_M"]

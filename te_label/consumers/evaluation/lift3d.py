@@ -26,7 +26,7 @@ a JSON report, and a PNG plot of the error against range per method (``plot_erro
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterator, Mapping, Optional, Sequence
 
@@ -373,6 +373,23 @@ def report_of(matched: list[Matched], n_truth: int, unmatched: int, unlifted: in
 
 def evaluate(shards: str | Path | Sequence[Path], truth_path: str | Path) -> dict:
     matched, n_truth, unmatched, unlifted = _match(shards, truth_path)
+    return report_of(matched, n_truth, unmatched, unlifted)
+
+
+def evaluate_pooled(pairs: Sequence[tuple[str | Path | Sequence[Path], str | Path]]) -> dict:
+    """``evaluate`` over several (shards, truth table) pairs as one set (e.g. samples of several seeds).
+
+    Samples are independent: with more than one pair, each matched element's truth element is told
+    apart by the pair's position, so the calibration cells count the elements of every sample.
+    """
+    matched: list[Matched] = []
+    n_truth = unmatched = unlifted = 0
+    for k, (shards, truth_path) in enumerate(pairs):
+        m, n, u, ul = _match(shards, truth_path)
+        if len(pairs) > 1:
+            m = [replace(x, element=None if x.element is None else f"{k}/{x.element}") for x in m]
+        matched += m
+        n_truth, unmatched, unlifted = n_truth + n, unmatched + u, unlifted + ul
     return report_of(matched, n_truth, unmatched, unlifted)
 
 

@@ -1,0 +1,63 @@
+"""scripts/quality_report.py as a user runs it: real te-label processes per step, pooled tables, resume (issue 12)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SCRIPT = REPO / "scripts" / "quality_report.py"
+
+
+def _report(work: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(SCRIPT), str(work), "--seeds", "31,32", "--frames", "10", *extra],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=REPO,
+    )
+
+
+def test_two_seeds_are_labelled_with_every_rule_pooled_and_resumed(tmp_path):
+    work = tmp_path / "q"
+    proc = _report(work, "--json", str(tmp_path / "r.json"), "--markdown", str(tmp_path / "r.md"))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    r = json.loads((tmp_path / "r.json").read_text())
+    assert r["seeds"] == [31, 32] and set(r["rules"]) == {"robust", "reference", "lidar-median"}
+    per_seed = []
+    for seed in (31, 32):
+        from te_label.consumers.evaluation.lift3d import evaluate
+
+        per_seed.append(evaluate(work / f"s{seed}" / "run", work / f"s{seed}" / "sample" / "truth.parquet"))
+        for rule in ("reference", "lidar-median"):  # the baselines' re-lifts, aggregated
+            assert (work / f"s{seed}" / "run" / "fusion" / rule / "aggregate.json").exists()
+    robust = r["rules"]["robust"]
+    # pooled: the two samples' elements added up, never merged
+    assert robust["single_frame"]["matched"] == sum(s["matched"] for s in per_seed) > 0
+    cells = robust["single_frame"]["bound_calibration"]["lidar"]
+    assert sum(c["n"] for c in cells.values()) == sum(c["n"] for s in per_seed for c in s["bound_calibration"]["lidar"].values())
+    assert robust["aggregated"]["by_track"]["n"] > 0
+    # the printed tables: one row per rule with the LiDAR-supported figures, then the calibration with verdicts
+    text = (tmp_path / "r.md").read_text()
+    assert text == proc.stdout[: len(text)]
+    for rule in ("`robust`", "`reference`", "`lidar-median`"):
+        assert rule in text
+    assert "Single-frame 90% bound" in text and "Aggregated 90% bound" in text
+    assert "miscalibrated cells (robust):" in proc.stdout
+
+    # a second call finds every step done: no te-label process runs again, the same figures come out
+    logs = {s: (work / f"s{s}" / "log.txt").read_text() for s in (31, 32)}
+    again = _report(work, "--json", str(tmp_path / "r2.json"))
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert {s: (work / f"s{s}" / "log.txt").read_text() for s in (31, 32)} == logs
+    assert json.loads((tmp_path / "r2.json").read_text()) == r
+
+
+def test_a_failing_step_names_its_log(tmp_path):
+    work = tmp_path / "q"
+    (work / "s31").mkdir(parents=True)
+    (work / "s31" / "sample").write_text("not a folder")  # te-label sample cannot write there
+    proc = _report(work)
+    assert proc.returncode != 0
+    assert "te-label sample failed" in proc.stderr and str(work / "s31" / "log.txt") in proc.stderr
