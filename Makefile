@@ -81,7 +81,7 @@ clean:
 bench-run: $(STAMP)
 	$(PY) benchmarks/bench_run.py --frames 2000 --rss-frames 200,2000 --repeat 2 --out bench_out/run
 
-# label quality on a fresh realistic sample (seed 30 x 800 frames, resumable under quality_out/; ~6 minutes):
+# label quality on a fresh realistic sample (seed 30 x 800 frames, resumable under quality_out/; ~3 minutes):
 # robust against the reference and lidar-median rules, tails per group, calibration of the 90% bound
 quality: $(STAMP)
 	$(PY) scripts/quality_report.py quality_out --seeds 30 --frames 800 --json quality_out/report.json --markdown quality_out/report.md

@@ -18,7 +18,7 @@
    once at one scale and once with the recipe's multi-scale TTA (0.7, 1.0, 1.4), every detection
    down to score 0.001 kept (average precision is the area under the whole precision-recall curve,
    as Ultralytics' val and the OpenLane-V2 devkit compute it: a score floor of 0.25 cuts the curve
-   and lowers AP); and choose per-class thresholds for precision 0.95 on a validation sample (seed 31, 20
+   and lowers AP); and choose per-class thresholds for precision 0.95 on a validation sample (seed 31, 80
    frames, the training style) with ``te-label calibrate-detect``, then report precision and
    recall at those thresholds on both held-out sets;
 4. with ``--install``: copy the weights to ``te_label/stages/detect/weights/te-yolo26n-sample.pt`` and
@@ -45,7 +45,8 @@ TRAIN_SEED, TRAIN_FRAMES = 11, 160
 HELD_OUT_SEED, HELD_OUT_FRAMES = 21, 80
 AP_CONF = 0.001  # the score floor of the detections average precision is computed on
 TTA_SCALES = "0.7,1.0,1.4"  # the recipe's multi-scale test-time augmentation
-VAL_SEED, VAL_FRAMES = 31, 20
+# 8 scenes like the held-out sets: on 20 frames (2 scenes) one or two false detections moved a class's threshold far
+VAL_SEED, VAL_FRAMES = 31, 80
 TARGET_PRECISION = 0.95
 # Hard negatives: detections down to this score that overlap no annotation (below detect's default
 # 0.25: a look-alike the model half-believes is worth showing as background too)

@@ -18,7 +18,7 @@ an interrupted report resumes. Then, over all seeds as one set (each sample's el
   (``te_label.consumers.evaluation.lift3d.bound_calibration``).
 
 Seeds 1 and 4-14 are those the bounds were fitted on (``scripts/fit_bound_calibration.py``): report
-on others. ``make quality`` runs seed 30 x 800 frames (80 scenes; ~6 minutes on two cores).
+on others. ``make quality`` runs seed 30 x 800 frames (80 scenes; ~3 minutes on two cores).
 """
 
 from __future__ import annotations
