@@ -31,8 +31,8 @@ a track method):
 
 The printout gives per group the observations (n), elements (el), the factor in use, the fitted one
 with its interval, and the factor the rule chooses. It changes no code (copy the chosen factors by
-hand). The aggregation is recorded by wrapping ``te_label.runs.aggregate.scene._element`` in this
-process only.
+hand). The tracks' estimates are recorded with ``aggregate_run(..., on_element=...)`` while each run is
+aggregated again into a temporary copy (the aggregate table keeps only the calibrated bound).
 """
 
 from __future__ import annotations
@@ -55,9 +55,8 @@ sys.path.insert(0, str(REPO))
 from te_label.consumers.evaluation.lift3d import assign_truth, read_truth  # noqa: E402
 from te_label.io.shards.reader import run_folder_shards  # noqa: E402
 from te_label.runs.aggregate import estimate as est  # noqa: E402
-from te_label.runs.aggregate import run as run_mod  # noqa: E402
-from te_label.runs.aggregate import scene as scene_mod  # noqa: E402
 from te_label.runs.aggregate.records import METHOD_SINGLE  # noqa: E402
+from te_label.runs.aggregate.run import aggregate_run  # noqa: E402
 from te_label.stages.lift import uncertainty  # noqa: E402
 
 QUANTILE = 0.9
@@ -108,16 +107,9 @@ def _aggregate_once(
     run: Path, truth: dict[tuple[str, str], dict[str, Any]]
 ) -> dict[tuple[str, int], list[tuple[float, float, float, int]]]:
     recorded: dict[tuple[str, str], est.Estimate] = {}
-    scene_rows: list[Any] = []
-    element, aggregate_scene = scene_mod._element, run_mod.aggregate_scene  # type: ignore[attr-defined]
 
-    def record_scene(rows: Any, *args: Any, **kwargs: Any) -> Any:
-        scene_rows[:] = [rows]
-        return aggregate_scene(rows, *args, **kwargs)
-
-    def record_element(te: Any, o: Any, track_id: Any, track: Any, *args: Any, **kwargs: Any) -> Any:
-        recorded[(scene_rows[0][o.frame_index]["frame_token"], str(te["te_id"]))] = track.estimate
-        return element(te, o, track_id, track, *args, **kwargs)
+    def record(frame_token: str, te_id: str, estimate: est.Estimate) -> None:
+        recorded[(frame_token, te_id)] = estimate
 
     groups: dict[tuple[str, int], list[tuple[float, float, float, int]]] = defaultdict(list)
     with tempfile.TemporaryDirectory() as tmp:
@@ -129,11 +121,7 @@ def _aggregate_once(
                 shutil.copytree(src, copy / name)
             elif src.is_file():
                 shutil.copy2(src, copy / name)
-        scene_mod._element, run_mod.aggregate_scene = record_element, record_scene  # type: ignore[attr-defined]
-        try:
-            run_mod.aggregate_run(copy, force=True, log=lambda _: None)
-        finally:
-            scene_mod._element, run_mod.aggregate_scene = element, aggregate_scene  # type: ignore[attr-defined]
+        aggregate_run(copy, force=True, log=lambda _: None, on_element=record)
         for f in sorted((copy / "aggregate").glob("*.parquet")):
             for row in pq.read_table(f, columns=["frame_token", "tes"]).to_pylist():
                 for te in row["tes"]:
@@ -142,7 +130,7 @@ def _aggregate_once(
                     if t is None or e is None or e.method == METHOD_SINGLE:
                         continue  # a track seen once keeps its single-frame bound
                     err = float(np.linalg.norm(np.asarray(te["agg_center_ego_m"]) - np.asarray(t["center_ego_m"])))
-                    key = (e.method, est._range_bin(e.mean_range_m))
+                    key = (e.method, est.range_bin(e.mean_range_m))
                     groups[key].append((err, e.bound_raw_m, e.bound_floor_m, int(t["element_id"])))
     return groups
 

@@ -119,3 +119,33 @@ def test_pooled_evaluations_keep_each_sample_apart(sample_run, sample20):
     assert s2["overall"]["median_error_m"] == pytest.approx(s1["overall"]["median_error_m"])
     c1, c2 = _cell_counts(s1["bound_calibration"]), _cell_counts(s2["bound_calibration"])
     assert c1 and c2 == {k: (2 * n, 2 * e) for k, (n, e) in c1.items()}
+
+
+def test_on_element_sees_every_placed_element_with_its_tracks_estimate(sample_run, sample20, tmp_path):
+    # the hook scripts/fit_bound_calibration.py records the uncalibrated bounds with, on a real run
+    import shutil
+
+    from te_label.runs.aggregate.records import METHOD_SINGLE
+    from te_label.runs.aggregate.run import aggregate_run
+
+    out, _ = sample_run
+    copy = tmp_path / "run"
+    shutil.copytree(out, copy)
+    seen: dict = {}
+    aggregate_run(copy, force=True, log=lambda _: None, on_element=lambda f, t, e: seen.setdefault((f, t), e))
+    rows = [
+        (row["frame_token"], te)
+        for p in sorted((copy / "aggregate").glob("*.parquet"))
+        for row in pq.read_table(p, columns=["frame_token", "tes"]).to_pylist()
+        for te in row["tes"]
+    ]
+    assert rows and set(seen) == {(f, te["te_id"]) for f, te in rows}
+    for f, te in rows:
+        e = seen[(f, te["te_id"])]
+        assert e.method == te["method"] and e.quality == te["quality"]
+        if e.method != METHOD_SINGLE:  # a track seen once keeps its single-frame bound
+            assert te["error_bound_90_m"] == pytest.approx(e.error_bound_90_m)
+            assert e.error_bound_90_m >= e.bound_floor_m and e.bound_raw_m > 0
+    # the tables are those of a run without the hook
+    for p in sorted((out / "aggregate").glob("*.parquet")):
+        assert pq.read_table(copy / "aggregate" / p.name).to_pylist() == pq.read_table(p).to_pylist()

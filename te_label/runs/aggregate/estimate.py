@@ -100,7 +100,8 @@ BOUND_CALIBRATION: dict[tuple[str, int], float] = {
 }
 
 
-def _range_bin(range_m: float) -> int:
+def range_bin(range_m: float) -> int:
+    """The index of BOUND_CALIBRATION's range bin (0-15, 15-30, 30-60, 60+ m) of a range."""
     return sum(range_m >= e for e in RANGE_BINS_M)
 
 
@@ -403,7 +404,7 @@ def _single(o: Observation) -> Estimate:
     # sigma_perp^2 (twice, across it), or sigma_along^2 thrice without a ray: no eigvalsh needed
     # (it was most of the cost of a scene of single-frame elements)
     sigma = o.sigma_along_m if o.dir_world is None else max(o.sigma_along_m, o.sigma_perp_m)
-    bound = Z90 * sigma * BOUND_CALIBRATION[(METHOD_SINGLE, _range_bin(o.range_m))]
+    bound = Z90 * sigma * BOUND_CALIBRATION[(METHOD_SINGLE, range_bin(o.range_m))]
     return Estimate(
         o.p_world.copy(), cov, METHOD_SINGLE, (o.index,), (), int(o.is_lidar), sigma,
         None, None, None, None, QUALITY_SINGLE, bound,
@@ -456,7 +457,7 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
         # every frame and does not average out: the track is no better than its best single frame
         own = [o.error_bound_90_m for o in sup if o.error_bound_90_m is not None]
         floor = max(floor, min(own, default=0.0))
-    bound = max(raw * BOUND_CALIBRATION[(method, _range_bin(mean_range))], floor)
+    bound = max(raw * BOUND_CALIBRATION[(method, range_bin(mean_range))], floor)
     # a ray that misses beyond its gate even with the association floor added to its sigma: another element's
     # view (lights on one arm are 1.5 m apart), not the tail of this one's noise
     perp2_m2 = _chi2(t, x[None])[0][0] * t.s_perp**2
@@ -526,4 +527,4 @@ def _quality(
     return QUALITY_OK, []
 
 
-__all__ = ["Observation", "Estimate", "estimate_track"]
+__all__ = ["Observation", "Estimate", "estimate_track", "range_bin", "BOUND_CALIBRATION"]

@@ -34,7 +34,7 @@ from te_label.pipeline.run_folder import RunFolder
 from te_label.runs.aggregate.calib import AdapterCalibration
 from te_label.runs.aggregate.config import AggregateConfig
 from te_label.runs.aggregate.records import AGGREGATE_DIR, AGGREGATE_SCHEMA, AGGREGATE_SCHEMA_VERSION, AggregateFrame
-from te_label.runs.aggregate.scene import AggregateStats, aggregate_scene
+from te_label.runs.aggregate.scene import AggregateStats, ElementHook, aggregate_scene
 
 _KEY_COLUMNS = ["dataset", "log", "scene", "scene_token"]
 _SHARD_NAME = re.compile(r"^(?P<dataset>.+)-(?P<index>\d{5,})-(?P<digest>[0-9a-f]+)$")
@@ -147,9 +147,19 @@ def _segments(files: list[_File]) -> Iterator[list[tuple[int, _File]]]:
 
 
 def aggregate_run(
-    run_dir: Path, *, force: bool = False, log: Callable[[str], None] = print, config: Optional[AggregateConfig] = None
+    run_dir: Path,
+    *,
+    force: bool = False,
+    log: Callable[[str], None] = print,
+    config: Optional[AggregateConfig] = None,
+    on_element: Optional[ElementHook] = None,
 ) -> dict:
-    """Write ``RUN/aggregate/`` for a labelled run folder; returns the summary (also in ``RUN/aggregate.json``)."""
+    """Write ``RUN/aggregate/`` for a labelled run folder; returns the summary (also in ``RUN/aggregate.json``).
+
+    ``on_element(frame_token, te_id, estimate)``, when given, is called for every element placed, with its
+    track's ``Estimate`` (what the table keeps of it is the position, method, quality and calibrated bound;
+    ``scripts/fit_bound_calibration.py`` needs the uncalibrated bound and floor too).
+    """
     t0 = time.perf_counter()
     cfg = config or AggregateConfig()
     agg_hash = cfg.config_hash()
@@ -187,7 +197,7 @@ def aggregate_run(
     if any(f.needed for f in files):
         calibration = _open_calibration(folder, log)
         for seg in _segments(files):
-            written += _run_segment(seg, out_dir, cfg, agg_hash, calibration, stats)
+            written += _run_segment(seg, out_dir, cfg, agg_hash, calibration, stats, on_element)
         if calibration is not None and calibration.rejected:
             log(f"note: {calibration.rejected} frame(s) did not match the run's dataset; their rays came from the shard fit")
     skipped = sum(1 for f in files if not f.todo)
@@ -214,6 +224,7 @@ def _run_segment(
     agg_hash: str,
     calibration: Optional[AdapterCalibration],
     stats: AggregateStats,
+    on_element: Optional[ElementHook] = None,
 ) -> int:
     """Stream the files of one contiguous segment; returns the number of files written."""
     results: dict[int, dict[int, AggregateFrame]] = {k: {} for k, _ in seg}
@@ -225,7 +236,7 @@ def _run_segment(
     def flush_scene() -> None:
         if not scene_rows:
             return
-        frames = aggregate_scene([r for _, _, r in scene_rows], cfg, calibration, stats)
+        frames = aggregate_scene([r for _, _, r in scene_rows], cfg, calibration, stats, on_element)
         for (k, i, _), frame in zip(scene_rows, frames):
             results[k][i] = frame
         scene_rows.clear()

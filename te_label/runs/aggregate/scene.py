@@ -19,7 +19,7 @@ from __future__ import annotations
 import heapq
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -554,8 +554,15 @@ def _frame(row: Mapping[str, Any], fallback: Optional[str], calibration: str, te
     )
 
 
+ElementHook = Callable[[str, str, Estimate], None]  # (frame_token, te_id, the track's estimate) of each element placed
+
+
 def aggregate_scene(
-    rows: Sequence[Mapping[str, Any]], cfg: AggregateConfig, calibration: Optional[AdapterCalibration], stats: AggregateStats
+    rows: Sequence[Mapping[str, Any]],
+    cfg: AggregateConfig,
+    calibration: Optional[AdapterCalibration],
+    stats: AggregateStats,
+    on_element: Optional[ElementHook] = None,
 ) -> list[AggregateFrame]:
     """The aggregate rows of one scene's frames rows (plain dicts as the shards hold them), in input order."""
     stats.scenes += 1
@@ -630,6 +637,8 @@ def aggregate_scene(
             te = row["tes"][o.te_index]
             tid, track, smoothed = assigned[o.index]
             tes.append(_element(te, o, tid, track, smoothed[o.index], poses[k], v.get(te["camera"]) if v else None))
+            if on_element is not None:
+                on_element(row["frame_token"], str(te["te_id"]), track.estimate)
             stats.methods[tes[-1].method] += 1
             stats.outliers += tes[-1].role == ROLE_OUTLIER
             stats.lights_smoothed += tes[-1].raw_state is not None and tes[-1].raw_state != tes[-1].smoothed_state
@@ -723,4 +732,4 @@ def _track_bound(e: Estimate, te: Mapping[str, Any]) -> float:
     return float(e.error_bound_90_m)
 
 
-__all__ = ["aggregate_scene", "AggregateStats"]
+__all__ = ["aggregate_scene", "AggregateStats", "ElementHook"]
