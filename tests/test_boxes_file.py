@@ -151,3 +151,40 @@ def test_jsonl_rows_are_read_one_object_per_line(tmp_path):
             continue
         with pytest.raises(DatasetError, match=f"line {line_no}: not JSON"):
             read_rows(path)
+
+
+def test_nan_is_a_missing_value_in_both_readers(sample6, tmp_path):
+    """NaN (what pandas writes for an empty number cell, and Python's json for float('nan')) reads as missing:
+    a NaN box is a frame seen without TEs, a NaN error is no error, a NaN kind is no kind; in the lift's
+    boxes source and in eval-detect's reader alike."""
+    from te_label.consumers.evaluation.detect import read_boxes_file
+
+    nan = float("nan")
+    truth = [t for t in _truth_rows(sample6) if t["in_openlanev2"]]
+    frames = sorted({t["frame_token"] for t in _truth_rows(sample6)})
+    rows = [
+        {
+            "frame_token": t["frame_token"],
+            "x_min": t["x_min_px"],
+            "y_min": t["y_min_px"],
+            "x_max": t["x_max_px"],
+            "y_max": t["y_max_px"],
+            "class_id": t["class_id"],
+            "score": 0.5,
+            "error": nan,
+            "kind": nan if i % 2 else None,
+        }
+        for i, t in enumerate(truth)
+    ]
+    empty = [f for f in frames if f not in {t["frame_token"] for t in truth}] or frames[:1]
+    rows += [{"frame_token": f, "x_min": nan, "y_min": nan, "x_max": nan, "y_max": nan, "error": nan} for f in empty]
+    boxes = tmp_path / "boxes.jsonl"
+    boxes.write_text("\n".join(json.dumps(r) for r in rows) + "\n")  # json writes NaN as NaN
+    assert "NaN" in boxes.read_text()
+    read = read_boxes_file(boxes)
+    assert len(read.boxes) == len(truth) and not read.errors and set(empty) <= {img[0] for img in read.images}
+    out = tmp_path / "run"
+    run_cli("lift", "--dataroot", sample6 / "nuscenes", "--boxes", boxes, "--out", out, "--no-progress", check=True)
+    labelled = read_table(out).to_pylist()
+    assert all(r["status"] == "ok" for r in labelled)
+    assert sum(len(r["tes"]) for r in labelled) == len(truth)

@@ -27,7 +27,6 @@ with no detections. ``ring_front_center`` and ``CAM_FRONT`` name the same front 
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
@@ -39,7 +38,7 @@ from te_label.foundation.geometry.boxes import iou_matrix
 from te_label.foundation.records import te_class, te_class_by_name
 from te_label.foundation.records.classes import TE_CLASSES
 from te_label.io.datasets import open_adapter
-from te_label.stages.detect.boxes_file import BOX_FIELDS, read_rows
+from te_label.stages.detect.boxes_file import BOX_FIELDS, is_missing, read_rows
 from te_label.stages.detect.openlanev2 import OpenLaneV2Boxes
 
 Image = tuple[str, str]  # (frame_token, camera)
@@ -66,10 +65,6 @@ class Boxes:
 # --- reading ---------------------------------------------------------------------------------
 
 
-def _is_null(v: object) -> bool:
-    return v is None or (isinstance(v, float) and math.isnan(v))
-
-
 def read_boxes_file(path: str | Path) -> Boxes:
     """A boxes file (``te-label detect`` output, or any in that format) as boxes and the images it covers."""
 
@@ -82,22 +77,22 @@ def read_boxes_file(path: str | Path) -> Boxes:
             raise DatasetError(f"boxes file {path} row {i}: needs a frame_token ({row!r})")
         image = (str(row["frame_token"]), str(row.get("camera") or "CAM_FRONT"))
         images.add(image)
-        if not _is_null(row.get("error")) and str(row.get("error")).strip():
+        if not is_missing(row.get("error")) and str(row.get("error")).strip():
             errors.add(image)
             continue
         vals = [row.get(k) for k in BOX_FIELDS]
-        if all(_is_null(v) for v in vals):
+        if all(is_missing(v) for v in vals):
             continue
         try:
             xyxy = tuple(float(v) for v in vals)
-            if not _is_null(row.get("class_id")):
+            if not is_missing(row.get("class_id")):
                 cid = te_class(int(row["class_id"])).class_id
             else:
                 cid = te_class_by_name(str(row["class_name"])).class_id
         except Exception as exc:  # noqa: BLE001
             raise DatasetError(f"boxes file {path} row {i}: {exc}") from None
         score = row.get("score")
-        boxes.append(Box(image, cid, xyxy, 1.0 if _is_null(score) else float(score)))
+        boxes.append(Box(image, cid, xyxy, 1.0 if is_missing(score) else float(score)))
     return Boxes(boxes, images, errors)
 
 

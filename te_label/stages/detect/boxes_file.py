@@ -79,6 +79,11 @@ def _as_int(value: object) -> object:
     return int(as_float) if as_float.is_integer() else value
 
 
+def is_missing(value: object) -> bool:
+    """None or NaN: a missing value (pandas writes an empty cell of a number column as NaN)."""
+    return value is None or (isinstance(value, float) and math.isnan(value))
+
+
 def _is_number(value: object) -> bool:
     """An int or float that is not a bool (JSON ``true`` is not 1 px)."""
     return isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -105,12 +110,12 @@ class BoxesFile:
         token = frame.key.frame_token
         for row_no, row in rows:
             error = row.get("error")
-            if error is not None and not (isinstance(error, float) and math.isnan(error)) and str(error).strip():
+            if not is_missing(error) and str(error).strip():
                 raise FrameError(token, f"row {row_no}: detection failed: {error}", self.path, "boxes")
         out, where = [], []
         for row_no, row in rows:
             vals = [row.get(k) for k in BOX_FIELDS]
-            if all(v is None or (isinstance(v, float) and math.isnan(v)) for v in vals):
+            if all(is_missing(v) for v in vals):
                 continue  # frame seen, no TE
             where_row = f"row {row_no}"
             bad = [k for k, v in zip(BOX_FIELDS, vals) if not _is_number(v)]
@@ -131,7 +136,7 @@ class BoxesFile:
                 raise FrameError(token, f"{where_row}: score {score!r} is not a finite number", self.path, "boxes")
             te_id = row.get("te_id")
             kind = row.get("kind")
-            if isinstance(kind, float) and math.isnan(kind):
+            if is_missing(kind):
                 kind = None  # NaN: a missing value as pandas writes it (as for the box fields)
             if kind is not None and kind not in KINDS:
                 raise FrameError(token, f"{where_row}: kind {kind!r} is not one of {', '.join(KINDS)}", self.path, "boxes")
