@@ -13,24 +13,15 @@ def _truth_rows(sample):
     return pq.read_table(sample / "truth.parquet").to_pylist()
 
 
+def _box_row(t, **extra):
+    """A boxes-file row of the truth's box ``t`` (its frame, box and class)."""
+    box = {k: t[f"{k}_px"] for k in ("x_min", "y_min", "x_max", "y_max")}
+    return {"frame_token": t["frame_token"], **box, "class_id": t["class_id"], **extra}
+
+
 def test_boxes_jsonl_equals_openlanev2_source(sample6, tmp_path):
     truth = [t for t in _truth_rows(sample6) if t["in_openlanev2"]]
-    lines = [
-        json.dumps(
-            {
-                "frame_token": t["frame_token"],
-                "camera": "CAM_FRONT",
-                "x_min": t["x_min_px"],
-                "y_min": t["y_min_px"],
-                "x_max": t["x_max_px"],
-                "y_max": t["y_max_px"],
-                "class_id": t["class_id"],
-                "score": 0.5,
-                "te_id": t["te_id"],
-            }
-        )
-        for t in truth
-    ]
+    lines = [json.dumps(_box_row(t, camera="CAM_FRONT", score=0.5, te_id=t["te_id"])) for t in truth]
     olv2 = tmp_path / "olv2"
     run_cli(
         "run",
@@ -162,20 +153,7 @@ def test_nan_is_a_missing_value_in_both_readers(sample6, tmp_path):
     nan = float("nan")
     truth = [t for t in _truth_rows(sample6) if t["in_openlanev2"]]
     frames = sorted({t["frame_token"] for t in _truth_rows(sample6)})
-    rows = [
-        {
-            "frame_token": t["frame_token"],
-            "x_min": t["x_min_px"],
-            "y_min": t["y_min_px"],
-            "x_max": t["x_max_px"],
-            "y_max": t["y_max_px"],
-            "class_id": t["class_id"],
-            "score": 0.5,
-            "error": nan,
-            "kind": nan if i % 2 else None,
-        }
-        for i, t in enumerate(truth)
-    ]
+    rows = [_box_row(t, score=0.5, error=nan, kind=nan if i % 2 else None) for i, t in enumerate(truth)]
     empty = [f for f in frames if f not in {t["frame_token"] for t in truth}] or frames[:1]
     rows += [{"frame_token": f, "x_min": nan, "y_min": nan, "x_max": nan, "y_max": nan, "error": nan} for f in empty]
     boxes = tmp_path / "boxes.jsonl"
