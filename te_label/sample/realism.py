@@ -92,7 +92,7 @@ def _pick(rng: np.random.Generator, weights: list[float]) -> int:
 def te_parts(rng: np.random.Generator, class_id: int, cam_x: np.ndarray, x_cap: float) -> Optional[dict]:
     """One realistic TE with its support (road frame), or None when no frame can host it (as ``world._te_parts``)."""
     from te_label.foundation.records.classes import LIGHT
-    from te_label.sample.world import _box, _Part, _place_x
+    from te_label.sample.world import _box, _mast_arm, _Part, _place_x, _sign_on_post, _te_record
 
     cls = te_class(class_id)
     light = cls.kind == LIGHT
@@ -147,37 +147,16 @@ def te_parts(rng: np.random.Generator, class_id: int, cam_x: np.ndarray, x_cap: 
             top = z + 0.5 * oh + max(top_above, 0.3)
             parts.append(_box("pole", [c[0] - 0.07, c[1] - 0.07, 0.0], [c[0] + 0.07, c[1] + 0.07, top], METAL_RGB))
         else:
-            side = np.sign(y) if abs(y) > 0.5 else rng.choice([-1.0, 1.0])
-            pole_y = side * rng.uniform(4.2, 5.0)
-            c = housing_center
-            arm_z = z + 0.5 * oh + 0.075
-            parts.append(_box("pole", [c[0] - 0.09, pole_y - 0.09, 0.0], [c[0] + 0.09, pole_y + 0.09, arm_z + 0.075], METAL_RGB))
-            y0, y1 = sorted([pole_y, c[1]])
-            parts.append(_box("arm", [c[0] - 0.075, y0, arm_z - 0.075], [c[0] + 0.075, y1, arm_z + 0.075], METAL_RGB))
+            parts += _mast_arm(rng, housing_center, y, z + 0.5 * oh + 0.075, METAL_RGB)
         if pad > 0:
             plate_c = face_center - normal * (d + 0.01)
             parts.append(_Part("box", "backplate", plate_c, road_R_face, np.array([0.5 * ow, 0.01, 0.5 * oh]), (20, 20, 22)))
         parts.append(housing)
         face_part = housing
     else:
-        disc = _Part("disc", "sign", face_center, road_R_face, np.array([0.5 * w, 0.0, 0.5 * w]), (0, 0, 0))
-        c = face_center - normal * 0.06
-        top = z + 0.5 * w + top_above if top_above else z
-        parts = [_box("pole", [c[0] - 0.035, c[1] - 0.035, 0.0], [c[0] + 0.035, c[1] + 0.035, top], METAL_RGB), disc]
-        face_part = disc
-    return dict(
-        parts=parts,
-        face_part=face_part,
-        face_center=face_center,
-        normal=normal,
-        right=right,
-        up=up,
-        width=w,
-        height=h,
-        mount=mount,
-        reference_frame=j,
-        **extra,
-    )
+        parts = _sign_on_post(face_center, road_R_face, normal, w, z + 0.5 * w + top_above if top_above else z, METAL_RGB)
+        face_part = parts[-1]
+    return _te_record(parts, face_part, face_center, normal, right, up, w, h, mount, j, **extra)
 
 
 def add_close_walls(

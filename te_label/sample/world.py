@@ -349,21 +349,47 @@ def _te_parts(
             pole = _box("pole", [c[0] - 0.07, c[1] - 0.07, 0.0], [c[0] + 0.07, c[1] + 0.07, bottom], metal)
             parts = [housing, pole]
         else:
-            side = np.sign(y) if abs(y) > 0.5 else rng.choice([-1.0, 1.0])
-            pole_y = side * rng.uniform(4.2, 5.0)
-            c = housing_center
-            arm_z = z + 0.5 * h + 0.075
-            pole = _box("pole", [c[0] - 0.09, pole_y - 0.09, 0.0], [c[0] + 0.09, pole_y + 0.09, arm_z + 0.075], metal)
-            y0, y1 = sorted([pole_y, c[1]])
-            arm = _box("arm", [c[0] - 0.075, y0, arm_z - 0.075], [c[0] + 0.075, y1, arm_z + 0.075], metal)
-            parts = [pole, arm, housing]
+            parts = [*_mast_arm(rng, housing_center, y, z + 0.5 * h + 0.075, metal), housing]
         face_part = housing
     else:
-        disc = _Part("disc", "sign", face_center, road_R_face, np.array([0.5 * w, 0.0, 0.5 * w]), (0, 0, 0))
-        c = face_center - normal * 0.06
-        pole = _box("pole", [c[0] - 0.035, c[1] - 0.035, 0.0], [c[0] + 0.035, c[1] + 0.035, z], metal)
-        parts = [pole, disc]
-        face_part = disc
+        parts = _sign_on_post(face_center, road_R_face, normal, w, z, metal)
+        face_part = parts[-1]
+    return _te_record(parts, face_part, face_center, normal, right, up, w, h, mount, j)
+
+
+def _mast_arm(rng: np.random.Generator, head: np.ndarray, y: float, arm_z: float, color: RGB) -> list[_Part]:
+    """A pole beside the road (on the element's side, 4.2-5 m out) and the arm from it to the head at ``head``."""
+    side = np.sign(y) if abs(y) > 0.5 else rng.choice([-1.0, 1.0])
+    pole_y = side * rng.uniform(4.2, 5.0)
+    pole = _box("pole", [head[0] - 0.09, pole_y - 0.09, 0.0], [head[0] + 0.09, pole_y + 0.09, arm_z + 0.075], color)
+    y0, y1 = sorted([pole_y, head[1]])
+    arm = _box("arm", [head[0] - 0.075, y0, arm_z - 0.075], [head[0] + 0.075, y1, arm_z + 0.075], color)
+    return [pole, arm]
+
+
+def _sign_on_post(
+    face_center: np.ndarray, road_R_face: np.ndarray, normal: np.ndarray, w: float, top_z: float, color: RGB
+) -> list[_Part]:
+    """A round sign of diameter ``w`` and its post (6 cm behind, up to ``top_z``): [post, disc]."""
+    disc = _Part("disc", "sign", face_center, road_R_face, np.array([0.5 * w, 0.0, 0.5 * w]), (0, 0, 0))
+    c = face_center - normal * 0.06
+    return [_box("pole", [c[0] - 0.035, c[1] - 0.035, 0.0], [c[0] + 0.035, c[1] + 0.035, top_z], color), disc]
+
+
+def _te_record(
+    parts: list[_Part],
+    face_part: _Part,
+    face_center: np.ndarray,
+    normal: np.ndarray,
+    right: np.ndarray,
+    up: np.ndarray,
+    w: float,
+    h: float,
+    mount: str,
+    reference_frame: int,
+    **extra: object,
+) -> dict:
+    """What a TE builder returns: its parts, the face (the part the box outlines) and the face's frame."""
     return dict(
         parts=parts,
         face_part=face_part,
@@ -374,7 +400,8 @@ def _te_parts(
         width=w,
         height=h,
         mount=mount,
-        reference_frame=j,
+        reference_frame=reference_frame,
+        **extra,
     )
 
 
