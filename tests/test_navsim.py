@@ -49,6 +49,12 @@ def _pickle_frames(root, log):
         return pickle.load(fh)
 
 
+def _navsim_run(fixture, boxes, out, stages, *extra, **kwargs):
+    """``te-label run --pipeline pipelines/navsim.yaml`` over the fixture with a boxes file, into ``out``."""
+    args = ("--dataroot", fixture.root, "--boxes", boxes, "--stages", stages, *extra, "--out", out, "--no-progress")
+    return run_cli("run", "--pipeline", REPO / "pipelines" / "navsim.yaml", *args, **kwargs)
+
+
 def test_frame_keys_order_and_metadata(fixture):
     a = open_adapter("navsim", str(fixture.root))
     assert a.split == "mini" and a.cameras == ("CAM_F0",)
@@ -153,23 +159,8 @@ def test_non_identity_lidar2ego_is_ignored_and_reported(fixture, tmp_path, capfd
     # the warning reaches the user once per log (the run's parent process opens the adapter)
     out = tmp_path / "run"
     boxes = fixture.write_boxes(tmp_path / "boxes.jsonl")
-    proc = run_cli(
-        "run",
-        "--pipeline",
-        REPO / "pipelines" / "navsim.yaml",
-        "--dataroot",
-        fixture.root,
-        "--boxes",
-        boxes,
-        "--stages",
-        "lift",
-        "--out",
-        out,
-        "--no-progress",
-        "--no-aggregate",
-        check=True,
-        subprocess=True,  # the warning is once per log and process: a fresh process, as a user runs it
-    )
+    # the warning is once per log and process: a fresh process, as a user runs it
+    proc = _navsim_run(fixture, boxes, out, "lift", "--no-aggregate", check=True, subprocess=True)
     warned = [line for line in proc.stderr.splitlines() if "lidar2ego is not the identity" in line]
     assert len(warned) == 2 and any(LOG_A in w for w in warned) and any(LOG_B in w for w in warned)
 
@@ -290,21 +281,7 @@ def test_bad_sensor_files_are_frame_errors(fixture_copy):
 def test_end_to_end_with_a_boxes_file(fixture, tmp_path):
     boxes = fixture.write_boxes(tmp_path / "boxes.jsonl")
     out = tmp_path / "run"
-    proc = run_cli(
-        "run",
-        "--pipeline",
-        REPO / "pipelines" / "navsim.yaml",
-        "--dataroot",
-        fixture.root,
-        "--boxes",
-        boxes,
-        "--stages",
-        "lift,navsim-meta",
-        "--out",
-        out,
-        "--no-progress",
-        check=True,
-    )
+    proc = _navsim_run(fixture, boxes, out, "lift,navsim-meta", check=True)
     assert re.search(r"^frames +5 ", proc.stdout, re.M)
     rows = {r["frame_token"]: r for r in read_table(out).to_pylist()}
     assert list(rows) == [f.token for f in fixture.frames]
@@ -361,87 +338,20 @@ def test_end_to_end_with_a_boxes_file(fixture, tmp_path):
     toks = tmp_path / "t.txt"
     toks.write_text(f"{fixture.frames[0].token}\n{fixture.frames[4].token}\n")
     out2 = tmp_path / "run2"
-    run_cli(
-        "run",
-        "--pipeline",
-        REPO / "pipelines" / "navsim.yaml",
-        "--dataroot",
-        fixture.root,
-        "--boxes",
-        boxes,
-        "--stages",
-        "lift",
-        "--tokens",
-        toks,
-        "--out",
-        out2,
-        "--no-progress",
-        check=True,
-    )
+    _navsim_run(fixture, boxes, out2, "lift", "--tokens", toks, check=True)
     assert read_table(out2).column("frame_token").to_pylist() == [fixture.frames[0].token, fixture.frames[4].token]
     out3 = tmp_path / "run3"
-    run_cli(
-        "run",
-        "--pipeline",
-        REPO / "pipelines" / "navsim.yaml",
-        "--dataroot",
-        fixture.root,
-        "--boxes",
-        boxes,
-        "--stages",
-        "lift",
-        "--log",
-        LOG_B,
-        "--out",
-        out3,
-        "--no-progress",
-        check=True,
-    )
+    _navsim_run(fixture, boxes, out3, "lift", "--log", LOG_B, check=True)
     assert set(read_table(out3).column("log").to_pylist()) == {LOG_B}
     out4 = tmp_path / "run4"  # --log and --tokens together AND: the listed frames, each of which must lie in the logs
     toks_b = tmp_path / "tb.txt"
     toks_b.write_text(f"{fixture.frames[4].token}\n{fixture.frames[3].token}\n")
-    run_cli(
-        "run",
-        "--pipeline",
-        REPO / "pipelines" / "navsim.yaml",
-        "--dataroot",
-        fixture.root,
-        "--boxes",
-        boxes,
-        "--stages",
-        "lift",
-        "--log",
-        LOG_B,
-        "--tokens",
-        toks_b,
-        "--out",
-        out4,
-        "--no-progress",
-        check=True,
-    )
+    _navsim_run(fixture, boxes, out4, "lift", "--log", LOG_B, "--tokens", toks_b, check=True)
     assert read_table(out4).column("frame_token").to_pylist() == [fixture.frames[3].token, fixture.frames[4].token]
     config = json.loads((out4 / "config.json").read_text())["config"]
     assert config["logs"] == [LOG_B] and config["tokens"] == [fixture.frames[4].token, fixture.frames[3].token]
     assert config["scenes"] is None
-    outside = run_cli(
-        "run",
-        "--pipeline",
-        REPO / "pipelines" / "navsim.yaml",
-        "--dataroot",
-        fixture.root,
-        "--boxes",
-        boxes,
-        "--stages",
-        "lift",
-        "--log",
-        LOG_B,
-        "--tokens",
-        toks,
-        "--out",
-        tmp_path / "run5",
-        "--no-progress",
-    )
+    outside = _navsim_run(fixture, boxes, tmp_path / "run5", "lift", "--log", LOG_B, "--tokens", toks)
     assert outside.returncode == 3 and fixture.frames[0].token in outside.stderr  # listed, but not in LOG_B
     bad = run_cli("run", "--dataroot", fixture.root, "--boxes", boxes, "--log", LOG_B, "--out", tmp_path / "x")
     assert bad.returncode == 2 and "--log and --tokens select NAVSIM" in bad.stderr
