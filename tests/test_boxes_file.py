@@ -6,6 +6,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from conftest import run_cli
 
+from te_label.foundation.records.classes import TE_CLASSES
 from te_label.io.shards.reader import read_table
 
 
@@ -56,21 +57,7 @@ def test_boxes_jsonl_equals_openlanev2_source(sample6, tmp_path):
 
 def test_boxes_parquet_with_class_names_and_errors(sample6, tmp_path):
     truth = [t for t in _truth_rows(sample6) if t["in_openlanev2"]]
-    names = [
-        "unknown",
-        "red",
-        "green",
-        "yellow",
-        "go_straight",
-        "turn_left",
-        "turn_right",
-        "no_left_turn",
-        "no_right_turn",
-        "u_turn",
-        "no_u_turn",
-        "slight_left",
-        "slight_right",
-    ]
+    names = [c.name for c in TE_CLASSES]  # by class id
     rows = [
         {
             "frame_token": t["frame_token"],

@@ -34,6 +34,7 @@ from conftest import REPO, need, run_cli
 from detect_common import boxes_rows as _rows
 from detect_common import recall as _recall
 
+from te_label.foundation.records.classes import TE_CLASSES
 from te_label.io.shards.reader import read_table
 
 # trains a detector (minutes on CPU); the module fixture's training counts against the first test's
@@ -452,21 +453,7 @@ def test_pseudo_labels_add_confident_boxes_that_no_label_covers(trained, tmp_pat
         base.append((img, label, [dup]))
     s = TrainSettings(imgsz=128, crop=128, pseudo_conf=0.3, pseudo_iou=0.3)
     added = pseudo_label(out_dir / "model.pt", base, s, "cpu")
-    assert sum(added.values()) > 0 and set(added) <= {
-        "unknown",
-        "red",
-        "green",
-        "yellow",
-        "go_straight",
-        "turn_left",
-        "turn_right",
-        "no_left_turn",
-        "no_right_turn",
-        "u_turn",
-        "no_u_turn",
-        "slight_left",
-        "slight_right",
-    }
+    assert sum(added.values()) > 0 and set(added) <= {c.name for c in TE_CLASSES}
     on_real, total = 0, 0
     for img, label, (dup,) in base:
         w, h = Image.open(img).size
