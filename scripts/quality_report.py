@@ -169,6 +169,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--markdown", type=Path, help="write the tables here (also printed)")
     a = p.parse_args(argv)
     seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
+    if not seeds or a.frames < 1:
+        p.error("give at least one seed (--seeds) and one frame (--frames)")
     if FIT_SEEDS & set(seeds):
         print(f"note: seeds {sorted(FIT_SEEDS & set(seeds))} are among those the bounds were fitted on", file=sys.stderr)
     labelled = [label_seed(a.work, s, a.frames) for s in seeds]
