@@ -29,4 +29,7 @@ depth:
   backend: size-prior
 fusion:
   method: robust
+  # the detector's box-centre error (share of the box's long side, 1 sigma) widens the 90% bounds, which were fitted
+  # on annotated boxes; 0.03: te-label-sample on its in-style held-out set (te-label eval-detect prints it for yours)
+  box_center_sigma_rel: 0.03
 frames_per_shard: 500

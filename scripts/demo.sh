@@ -27,7 +27,7 @@ echo "Detection with the built-in detector (te-label-sample: a yolo26n trained b
 echo "another generated sample; it only knows generated scenes, real use needs weights trained on OpenLane-V2):"
 "$TL" detect --dataroot "$OUT/sample/nuscenes" --model te-label-sample --out "$OUT/detections.jsonl" --no-progress
 "$TL" eval-detect "$OUT/detections.jsonl" --truth "$OUT/sample/truth.parquet" --json "$OUT/eval_detect.json"
-"$TL" lift --dataroot "$OUT/sample/nuscenes" --boxes "$OUT/detections.jsonl" --out "$OUT/run-detected" --no-progress
+"$TL" lift --dataroot "$OUT/sample/nuscenes" --boxes "$OUT/detections.jsonl" --box-center-sigma-rel 0.03 --out "$OUT/run-detected" --no-progress
 "$TL" inspect "$OUT/run-detected"
 echo
 echo "The same as one job: te-label run with the detect stage (pipelines/detect.yaml, built-in model):"

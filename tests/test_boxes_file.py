@@ -153,3 +153,20 @@ def test_nan_is_a_missing_value_in_both_readers(sample6, tmp_path):
     labelled = read_table(out).to_pylist()
     assert all(r["status"] == "ok" for r in labelled)
     assert sum(len(r["tes"]) for r in labelled) == len(truth)
+
+
+def test_a_detectors_box_centre_error_widens_the_bounds_not_the_labels(sample6, tmp_path):
+    truth = [t for t in _truth_rows(sample6) if t["in_openlanev2"]]
+    boxes = tmp_path / "boxes.jsonl"
+    boxes.write_text("\n".join(json.dumps(_box_row(t, score=0.9)) for t in truth) + "\n")
+    runs = {}
+    for rel in ("0", "0.05"):
+        out = tmp_path / f"run{rel}"
+        args = ("--dataroot", sample6 / "nuscenes", "--boxes", boxes, "--out", out, "--no-progress")
+        run_cli("lift", *args, "--box-center-sigma-rel", rel, check=True)
+        runs[rel] = {(r["frame_token"], te["te_id"]): te for r in read_table(out).to_pylist() for te in r["tes"]}
+    a, b = runs["0"], runs["0.05"]
+    assert a.keys() == b.keys() and a
+    assert all(a[k]["center_ego_m"] == b[k]["center_ego_m"] for k in a)  # the same labels
+    wider = [b[k]["error_bound_90_m"] > a[k]["error_bound_90_m"] for k in a if a[k]["error_bound_90_m"] is not None]
+    assert wider and all(wider)

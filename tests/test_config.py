@@ -59,3 +59,15 @@ def test_hash_ignores_how_a_model_runs_but_not_what_it_is():
     assert all(s.config_hash() == a.config_hash() for s in same)
     assert len({a.config_hash(), *(o.config_hash() for o in other)}) == 4
     assert a.detect.model is None  # the built-in detector, chosen when the detector opens
+
+
+def test_the_box_centre_error_changes_the_hash_only_when_set():
+    # added after runs existed: a run that does not set it keeps its hash (and resumes)
+    base = {"out": "/x", "dataroot": "/d", "openlanev2": "/o"}
+    a = load_config(None, base)
+    zero = load_config(None, {**base, "fusion": {"box_center_sigma_rel": 0.0}})
+    set_ = load_config(None, {**base, "fusion": {"box_center_sigma_rel": 0.03}})
+    assert "box_center_sigma_rel" not in a.hashed_dict()["fusion"]
+    assert a.config_hash() == zero.config_hash() != set_.config_hash()
+    det = load_config("pipelines/detect.yaml", {"out": "/x", "dataroot": "/d"})
+    assert det.fusion.box_center_sigma_rel == 0.03

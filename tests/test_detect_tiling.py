@@ -162,3 +162,22 @@ def test_copy_paste_puts_small_elements_on_background_windows(sample6, tmp_path)
         if plain_lbl.is_file() and not plain_lbl.read_text().strip() and lbl.read_text().strip():
             sides += [max(b[3] - b[1], b[4] - b[2]) for b in read_label(lbl, 128, 128)]
     assert sides and min(sides) >= 9 and max(sides) <= 41  # pasted boxes at 10-40 px
+
+
+def test_box_center_error_of_matched_detections():
+    from te_label.consumers.evaluation.calibrate import RADIUS90_PER_SIGMA, box_center_error
+
+    # ten 40 px boxes, their detections shifted right by 0, 1, ..., 9 px (IoU >= 0.63: all match)
+    truth = [_box(f"f{i}", 1, 100.0, w=40.0) for i in range(10)]
+    preds = [_box(f"f{i}", 1, 100.0 + i, 0.9, w=40.0) for i in range(10)]
+    # not counted: below the score, the wrong class, and a box too far off to match (IoU < 0.5)
+    truth += [_box("g", 1, 300.0), _box("h", 2, 300.0), _box("k", 1, 300.0)]
+    preds += [_box("g", 1, 303.0, 0.1), _box("h", 3, 300.0, 0.9), _box("k", 1, 312.0, 0.9)]
+    images = sorted({b.image for b in truth})
+    r = box_center_error(truth, preds, images, conf=0.25)
+    shifts = np.arange(10.0)
+    assert r["matched"] == 10
+    assert r["median_px"] == pytest.approx(np.median(shifts)) and r["p90_px"] == pytest.approx(np.percentile(shifts, 90))
+    assert r["median_rel"] == pytest.approx(np.median(shifts) / 40.0)
+    assert r["sigma_rel"] == pytest.approx(np.percentile(shifts / 40.0, 90) / RADIUS90_PER_SIGMA)
+    assert box_center_error(truth, [], images)["matched"] == 0

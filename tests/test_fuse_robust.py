@@ -159,3 +159,23 @@ def test_surfaces_split_by_depth_gaps_and_both_scorers_agree():
             assert (p.num_points, p.num_in_footprint, p.plausible) == (q.num_points, q.num_in_footprint, q.plausible)
             assert p.depth_m == pytest.approx(q.depth_m, abs=1e-9) and p.score == pytest.approx(q.score, abs=1e-9)
             assert p.depth_spread_m == pytest.approx(q.depth_spread_m, abs=1e-9)
+
+
+def test_a_detectors_box_centre_error_widens_the_lateral_bound():
+    # the bound's lateral term is the box centre's error at the element's depth: 1 px for an annotation,
+    # and a detector's share of the box's long side on top (in quadrature); the depth term is untouched
+    from te_label.stages.lift import uncertainty
+    from te_label.stages.lift.robust import BoxContext
+
+    box = (100.0, 100.0, 140.0, 180.0)  # long side 80 px
+    assert uncertainty.box_center_sigma_px(box) == pytest.approx(uncertainty.BOX_CENTER_SIGMA_PX)
+    assert uncertainty.box_center_sigma_px(box, 0.05) == pytest.approx(np.hypot(1.0, 4.0))
+
+    def bound(sigma_px: float) -> float:
+        ctx = BoxContext(box, np.zeros((0, 2)), 1000.0, 1000.0, "traffic_light", 0.3, 1.0, sigma_px)
+        return uncertainty.lidar_bound_m(40.0, 0.0, 20, [], 40.0, ctx)
+
+    z90, f = uncertainty.Z90, uncertainty.CALIBRATION[("lidar", uncertainty.range_bin(40.0))]
+    along = z90 * uncertainty.LIDAR_FLOOR_M
+    for sigma_px in (1.0, np.hypot(1.0, 4.0)):
+        assert bound(sigma_px) == pytest.approx(f * np.hypot(along, z90 * sigma_px * 40.0 / 1000.0))

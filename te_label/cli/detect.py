@@ -320,7 +320,10 @@ def eval_cmd(
         "(default: an annotated image without a row counts with no detections, as DET_t needs).",
     ),
     size_bins: bool = typer.Option(
-        False, "--size-bins", help="Also report recall per box-size bin (sqrt(w*h) < 16, 16-32, >= 32 px) at --size-conf."
+        False,
+        "--size-bins",
+        help="Also report recall per box-size bin (sqrt(w*h) < 16, 16-32, >= 32 px) and the box centres' error "
+        "(fusion.box_center_sigma_rel) at --size-conf.",
     ),
     size_conf: float = typer.Option(0.25, "--size-conf", help="Score a detection needs to count for --size-bins."),
 ) -> None:
@@ -332,7 +335,7 @@ def eval_cmd(
         report = evaluate(predictions, truth, dataroot, dataset, version, max_det, predicted_only)
         typer.echo(format_report(report))
         if size_bins:
-            from te_label.consumers.evaluation.calibrate import size_report
+            from te_label.consumers.evaluation.calibrate import center_report, size_report
 
             report["recall_by_size"] = size_report(predictions, truth, dataroot, size_conf, predicted_only)
             typer.echo(
@@ -343,6 +346,14 @@ def eval_cmd(
                     if v["gt"]
                 )
             )
+            c = report["box_center_error"] = center_report(predictions, truth, dataroot, size_conf, predicted_only)
+            if c["matched"]:
+                typer.echo(
+                    f"box centre error of matched detections (score >= {size_conf:g}, n={c['matched']}): median "
+                    f"{c['median_px']:.2f} px / p90 {c['p90_px']:.2f} px; {100 * c['median_rel']:.1f}% / "
+                    f"{100 * c['p90_rel']:.1f}% of the long side; sigma_rel {c['sigma_rel']:.3f} "
+                    "(fusion.box_center_sigma_rel for the lift's bounds)"
+                )
         if json_out:
             write_report(report, json_out)
         return 0

@@ -54,6 +54,12 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
         fusion: Optional[str] = typer.Option(
             None, "--fusion", help="Fusion rule: robust (default), reference, lidar-cluster, lidar-median, mono."
         ),
+        box_center_sigma_rel: Optional[float] = typer.Option(
+            None,
+            "--box-center-sigma-rel",
+            help="Boxes from a detector: their centres' 1-sigma error as a share of the long side, which widens the "
+            "robust rule's 90% bounds (eval-detect --size-bins measures it; 0.03 for te-label-sample). Default 0: annotated boxes.",
+        ),
         frames_per_shard: Optional[int] = typer.Option(
             None, "--frames-per-shard", help="Frames per Parquet shard (default 500)."
         ),
@@ -129,7 +135,7 @@ def _label_command(command_stages: tuple[str, ...]) -> Callable:
                     "device": depth_device,
                     "cache_dir": str(depth_cache) if depth_cache else None,
                 },
-                "fusion": {"method": fusion},
+                "fusion": {"method": fusion, "box_center_sigma_rel": box_center_sigma_rel},
                 "topo": {"encoder": encoder},
                 "detect": {"model": detect_model},
                 "frames_per_shard": frames_per_shard,

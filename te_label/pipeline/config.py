@@ -111,6 +111,9 @@ class FusionConfig:
     min_depth_m: float = 1.0
     cluster_eps_m: float = 0.6  # lidar-cluster: DBSCAN radius
     cluster_min_points: int = 2  # lidar-cluster: DBSCAN core-point neighbours (the point included)
+    # robust rule's bound: the box centre's 1-sigma error as a share of the box's long side, on top of the 1 px of
+    # an annotation (in quadrature): what a detector's boxes add; eval-detect measures it (box centre sigma_rel)
+    box_center_sigma_rel: float = hashed_unless_default(0.0)
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,8 @@ SCORE_RESOLUTION = 1e-5  # te-label detect writes scores rounded to 5 decimals
 
 
 def _matched_at_50(truth: Sequence[Box], preds: Sequence[Box], images: set[Image], class_aware: bool = True):
-    """Per prediction (score, matched) and per ground truth matched, grouped by class (or pooled)."""
+    """Per prediction (score, matched) and per ground truth matched, grouped by class (or pooled); and the
+    detection each matched ground truth took (``id(Box)`` -> Box)."""
     gt_by: dict = {}
     dt_by: dict = {}
     for b in truth:
@@ -50,6 +51,7 @@ def _matched_at_50(truth: Sequence[Box], preds: Sequence[Box], images: set[Image
     scores: dict[int, list[float]] = {}
     tps: dict[int, list[bool]] = {}
     gt_hit: dict[int, bool] = {}  # id(Box) -> matched
+    match_of: dict[int, Box] = {}  # id(Box) of a matched ground truth -> its detection
     for key in set(gt_by) | set(dt_by):
         c = key[0]
         g = gt_by.get(key, [])
@@ -69,9 +71,10 @@ def _matched_at_50(truth: Sequence[Box], preds: Sequence[Box], images: set[Image
                     best, j = ious[di, gi], gi
             if j >= 0:
                 taken[j] = True
+                match_of[id(g[j])] = d[di]
         for gi, b in enumerate(g):
             gt_hit[id(b)] = bool(taken[gi])
-    return scores, tps, gt_hit
+    return scores, tps, gt_hit, match_of
 
 
 def class_thresholds(
@@ -81,7 +84,7 @@ def class_thresholds(
     if not 0.0 < target_precision <= 1.0:
         raise ValueError(f"target precision must lie in (0, 1], got {target_precision}")
     ims = set(images)
-    scores, tps, _ = _matched_at_50(truth, preds, ims)
+    scores, tps, _, _ = _matched_at_50(truth, preds, ims)
     n_gt = {c.class_id: 0 for c in TE_CLASSES}
     for b in truth:
         if b.image in ims:
@@ -132,7 +135,7 @@ def class_thresholds(
 def precision_recall(truth: Sequence[Box], preds: Sequence[Box], images: Sequence[Image]) -> dict:
     """Precision and recall (IoU >= 0.5, class-aware) of every prediction given, per class and overall."""
     ims = set(images)
-    _, tps, _ = _matched_at_50(truth, preds, ims)
+    _, tps, _, _ = _matched_at_50(truth, preds, ims)
     n_gt: dict[int, int] = {}
     for b in truth:
         if b.image in ims:
@@ -173,8 +176,8 @@ def recall_by_size(
     """Per size bin: ground truths, class-aware and class-agnostic recall of detections >= ``conf``."""
     ims = set(images)
     kept = [b for b in preds if b.score >= conf]
-    _, _, aware = _matched_at_50(truth, kept, ims, class_aware=True)
-    _, _, agnostic = _matched_at_50(truth, kept, ims, class_aware=False)
+    _, _, aware, _ = _matched_at_50(truth, kept, ims, class_aware=True)
+    _, _, agnostic, _ = _matched_at_50(truth, kept, ims, class_aware=False)
     names = bin_names(edges)
     n = np.zeros(len(names), dtype=int)
     hit_a = np.zeros(len(names), dtype=int)
@@ -194,6 +197,53 @@ def recall_by_size(
         }
         for k, name in enumerate(names)
     }
+
+
+# the 90% radius of a 2D isotropic Gaussian is sqrt(-2 ln 0.1) = 2.146 of its per-axis sigma
+RADIUS90_PER_SIGMA = 2.146
+
+
+def box_center_error(truth: Sequence[Box], preds: Sequence[Box], images: Sequence[Image], conf: float = 0.25) -> dict:
+    """How far the centres of matched detections (score >= ``conf``, class-aware, IoU >= 0.5) lie from
+    their ground truth's: in pixels, and as a share of the ground truth's long side (a detector's
+    error grows with the box); ``sigma_rel`` is the per-axis 1-sigma share whose 2D 90% radius is the
+    observed 90th percentile (``p90_rel / 2.146``): the lift's ``fusion.box_center_sigma_rel``."""
+    ims = set(images)
+    kept = [b for b in preds if b.score >= conf]
+    _, _, _, match_of = _matched_at_50(truth, kept, ims, class_aware=True)
+    px, rel = [], []
+    for g in truth:
+        d = match_of.get(id(g))
+        if g.image not in ims or d is None:
+            continue
+        e = float(
+            np.hypot(0.5 * (d.xyxy[0] + d.xyxy[2] - g.xyxy[0] - g.xyxy[2]), 0.5 * (d.xyxy[1] + d.xyxy[3] - g.xyxy[1] - g.xyxy[3]))
+        )
+        px.append(e)
+        rel.append(e / max(g.xyxy[2] - g.xyxy[0], g.xyxy[3] - g.xyxy[1], 1e-9))
+    if not px:
+        return {"matched": 0}
+    p90_rel = float(np.percentile(rel, 90))
+    return {
+        "matched": len(px),
+        "conf": conf,
+        "median_px": float(np.median(px)),
+        "p90_px": float(np.percentile(px, 90)),
+        "median_rel": float(np.median(rel)),
+        "p90_rel": p90_rel,
+        "sigma_rel": p90_rel / RADIUS90_PER_SIGMA,
+    }
+
+
+def center_report(
+    pred_path: str | Path,
+    truth_path: str | Path,
+    dataroot: Optional[str | Path] = None,
+    conf: float = 0.25,
+    predicted_only: bool = False,
+) -> dict:
+    truth, preds, images = _load(pred_path, truth_path, dataroot, predicted_only)
+    return box_center_error(truth.boxes, preds.boxes, images, conf)
 
 
 def _load(pred_path: str | Path, truth_path: str | Path, dataroot: Optional[str | Path], predicted_only: bool = False):

@@ -50,6 +50,7 @@ class FusionParams:
     min_depth_m: float = 1.0  # LiDAR points closer to the camera than this are ignored
     cluster_eps_m: float = 0.6  # lidar-cluster: DBSCAN neighbourhood radius
     cluster_min_points: int = 2  # lidar-cluster: neighbours (the point included) that make a core point
+    box_center_sigma_rel: float = 0.0  # robust: the box centre's extra 1-sigma error, share of its long side (detectors)
 
 
 @dataclass(frozen=True)

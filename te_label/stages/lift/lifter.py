@@ -21,6 +21,7 @@ from te_label.stages.depth import BoxDepth, DepthBackend, provides_reference
 from te_label.stages.lift.fuse import FUSION_METHODS, NEEDS_CONTEXT, NEEDS_POINTS, NEEDS_REFERENCE, FusionParams
 from te_label.stages.lift.project import ProjectedPoints, project_to_camera
 from te_label.stages.lift.robust import BoxContext, reference_sigma_log
+from te_label.stages.lift.uncertainty import box_center_sigma_px
 
 
 def _vec3(p: list[float]) -> tuple[float, float, float]:
@@ -189,6 +190,7 @@ def lift_frame(
                     det.element_kind,  # the source's kind (OpenLane-V2 category), else the class's
                     sigma_log,
                     1.0 / float(rays_z[j]),
+                    box_center_sigma_px(boxes_px[j], params.box_center_sigma_rel),
                 )
             fused = fuse(depths, ref_z, params, points_cam_m=pts, **extra)
             fused_list.append((i, det, ref, ref_z, depths.size, fused))

@@ -81,6 +81,7 @@ class BoxContext:
     kind: str  # traffic_light | road_sign
     reference_sigma_log: float = DEFAULT_REFERENCE_SIGMA_LOG
     ray_scale: float = 1.0  # |ray| / z of the box center's viewing ray (3D error per metre of depth error)
+    center_sigma_px: float = 1.0  # the box centre's 1-sigma error (uncertainty.box_center_sigma_px)
 
 
 class Surface(NamedTuple):

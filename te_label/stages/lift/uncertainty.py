@@ -6,7 +6,8 @@ and range bin (``CALIBRATION``), so that about 90% of true errors fall below it:
 - **LiDAR depth**: the depth error of the chosen surface (the spread of its points over the
   square root of their number, and a floor ``LIDAR_FLOOR_M`` for the range noise and for the
   element's depth extent: housing, backplate, pole), along the viewing ray; the lateral error of
-  the box center (``BOX_CENTER_SIGMA_PX``); at least the distance to any other plausible surface
+  the box center (``BOX_CENTER_SIGMA_PX``, and a detector's localisation error ``box_center_sigma_rel``
+  of the box's long side: ``box_center_sigma_px``; the factors below were fitted on annotated boxes); at least the distance to any other plausible surface
   the rule could not rule out (``robust.AMBIGUITY_SCORE``); and, when the chosen surface lies
   outside the reference's own 90% interval, a share of the distance to the reference (the surface
   may be an occluder or a wall the reference does not explain);
@@ -71,8 +72,15 @@ def range_bin(depth_m: float) -> int:
     return len(RANGE_BINS_M)
 
 
+def box_center_sigma_px(box_px: Sequence[float], sigma_rel: float = 0.0) -> float:
+    """The box centre's 1-sigma error: ``BOX_CENTER_SIGMA_PX`` (an annotation's) and, in quadrature, ``sigma_rel``
+    of the box's long side (a detector's localisation error grows with the box; ``eval-detect`` measures it)."""
+    long_side = max(box_px[2] - box_px[0], box_px[3] - box_px[1])
+    return math.hypot(BOX_CENTER_SIGMA_PX, sigma_rel * long_side)
+
+
 def _lateral_m(depth_m: float, ctx: "BoxContext") -> float:
-    return Z90 * BOX_CENTER_SIGMA_PX * depth_m / ctx.fx_px
+    return Z90 * ctx.center_sigma_px * depth_m / ctx.fx_px
 
 
 def lidar_bound_m(
