@@ -97,3 +97,24 @@ def test_a_ray_of_another_element_is_dropped():
     obs.append(_obs(5, [45.0, 0.0, 1.5], ray_offset_m=1.5))  # the neighbour on the arm
     e = estimate_track(obs, CFG)
     assert 5 in e.outliers and np.linalg.norm(e.position_world_m - TARGET) < 0.05
+
+
+def test_a_shared_box_bias_widens_the_bound_however_many_frames():
+    # LiDAR views of one element from a camera driving by: with no shared bias the bound shrinks as frames add up;
+    # a box bias one element's boxes share from frame to frame (a detector's) does not average out: the bound
+    # stays at least its 90% across the ray, and the position is the same
+    from te_label.runs.aggregate.estimate import BOUND_CALIBRATION, Z90, range_bin
+
+    def track(n, bias_m):
+        obs = [_obs(k, [20.0 + 4.0 * k, 0.0, 1.5], lidar=True) for k in range(n)]
+        for o in obs:
+            o.sigma_box_bias_m = bias_m
+        return estimate_track(obs, CFG)
+
+    for n in (3, 12):
+        plain, biased = track(n, 0.0), track(n, 0.3)
+        assert np.allclose(plain.position_world_m, biased.position_world_m)
+        assert plain.method == biased.method == METHOD_LIDAR
+        f = BOUND_CALIBRATION[(METHOD_LIDAR, range_bin(biased.mean_range_m))]
+        assert biased.error_bound_90_m >= f * Z90 * 0.3 > 2 * plain.error_bound_90_m
+    assert track(12, 0.0).error_bound_90_m < track(3, 0.0).error_bound_90_m

@@ -170,3 +170,24 @@ def test_a_detectors_box_centre_error_widens_the_bounds_not_the_labels(sample6, 
     assert all(a[k]["center_ego_m"] == b[k]["center_ego_m"] for k in a)  # the same labels
     wider = [b[k]["error_bound_90_m"] > a[k]["error_bound_90_m"] for k in a if a[k]["error_bound_90_m"] is not None]
     assert wider and all(wider)
+    # the aggregation takes the run's value as the bias one element's boxes share over its frames: on the same
+    # frames, the same positions as without it and wider bounds for the tracks of several views
+    import shutil
+
+    from te_label.runs.aggregate.config import AggregateConfig
+    from te_label.runs.aggregate.run import aggregate_run
+
+    run = tmp_path / "run0.05"
+    without = tmp_path / "without"
+    shutil.copytree(run, without)
+    run_cli("aggregate", run, "--force", check=True)
+    aggregate_run(without, force=True, log=lambda _: None, config=AggregateConfig(box_bias_sigma_rel=0.0))
+
+    def elements(out):
+        tables = sorted((out / "aggregate").glob("*.parquet"))
+        return {(r["frame_token"], te["te_id"]): te for p in tables for r in pq.read_table(p).to_pylist() for te in r["tes"]}
+
+    a, b = elements(without), elements(run)
+    assert a.keys() == b.keys() and all(a[k]["agg_center_ego_m"] == b[k]["agg_center_ego_m"] for k in a)
+    tracks = [k for k in a if a[k]["method"] == "lidar-fused"]
+    assert tracks and all(b[k]["error_bound_90_m"] > a[k]["error_bound_90_m"] for k in tracks)

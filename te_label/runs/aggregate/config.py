@@ -14,6 +14,11 @@ Noise model of one observation (ray length ``r`` = distance from the camera, ``f
   monocular element's own 90% bound where the lift stated one, and ``reference_sigma_rel * r`` for the
   reference depth of a LiDAR observation.
 
+A detector's boxes are off by much the same for one element in every frame: ``box_bias_sigma_rel`` of
+the box's long side (the run's ``fusion.box_center_sigma_rel``) is added across the ray to the
+bound's covariance of a track as one shared error, not divided by its frames (the fit and the
+association do not use it).
+
 Association gates use the along-ray sigma ``max(own, assoc_depth_sigma_rel * r)`` (a monocular or a
 wrong-surface LiDAR depth must not split a track; the perpendicular distance decides) and add
 ``assoc_floor_m`` in every direction. A view whose depth is far enough off to start a track of its
@@ -53,6 +58,11 @@ class AggregateConfig:
     # a view left in a track of its own whose ray passes through exactly one track of its kind (within
     # outlier_perp_chi2) not seen in its step joins that track: its depth was another surface's
     rejoin_single_views: bool = True
+    # the share of a box's long side by which one element's boxes are off the same way in every frame (1 sigma,
+    # across the ray): a detector's bias, which a track's frames do not average out; it widens the tracks' 90%
+    # bounds only. aggregate_run takes the run's fusion.box_center_sigma_rel (the detector's whole centre error,
+    # of which the built-in detector shares ~80% from frame to frame); 0 for annotated boxes
+    box_bias_sigma_rel: float = 0.0
     lidar_consensus_chi2: float = 16.27  # two LiDAR-supported observations agree below this
     min_baseline_m: float = 1.0  # triangulation needs camera centers at least this far apart
     min_parallax_deg: float = 1.0  # and rays at least this angle apart
@@ -60,7 +70,10 @@ class AggregateConfig:
     hmm: LightHMM = field(default_factory=LightHMM)
 
     def hashed(self) -> dict:
-        return json.loads(json.dumps(dataclasses.asdict(self), sort_keys=True))
+        d = dataclasses.asdict(self)
+        if not d["box_bias_sigma_rel"]:  # added after aggregates existed: those without it keep their hash
+            del d["box_bias_sigma_rel"]
+        return json.loads(json.dumps(d, sort_keys=True))
 
     def config_hash(self) -> str:
         return hashlib.sha256(json.dumps(self.hashed(), sort_keys=True).encode()).hexdigest()[:16]

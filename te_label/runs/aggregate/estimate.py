@@ -131,6 +131,9 @@ class Observation:
     # widened where the lift found another plausible surface); the depth is tested with it
     error_bound_90_m: Optional[float] = None  # the single-frame element's own bound, where the lift stated one
     has_reference: bool = True  # p_mono_world is a monocular depth (False: the lift had none, e.g. backend none)
+    # across the ray: the box centre's error that one element's boxes share from frame to frame (a detector's bias),
+    # which a track's frames do not average out (AggregateConfig.box_bias_sigma_rel)
+    sigma_box_bias_m: float = 0.0
 
     @staticmethod
     def covs(obs: Sequence["Observation"], along_sigma_m: np.ndarray) -> np.ndarray:
@@ -450,7 +453,8 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
     spread = float(np.sqrt(np.mean([np.sum((o.p_world - x) ** 2) for o in sup]))) if len(sup) > 1 else None
     quality, alternatives = _quality(obs, t, fit, best, cov, method, lid_in, cfg)
     mean_range = float(np.mean([o.range_m for o in obs]))
-    raw = Z90 * _sigma_max(cov)
+    cov_bound = cov + _shared_box_bias(obs, ray_in)
+    raw = Z90 * _sigma_max(cov_bound)
     floor = max(alternatives, default=0.0)
     if method == METHOD_MONO:
         # no parallax: the depth is the prior's, whose error (the element's size against the prior) is the same in
@@ -469,7 +473,7 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
         tuple(supporting),
         tuple(outliers),
         int(lid_in.sum()),
-        _sigma_max(cov),
+        _sigma_max(cov_bound),
         spread,
         residual,
         baseline,
@@ -482,6 +486,17 @@ def estimate_track(obs: Sequence[Observation], cfg: AggregateConfig) -> Estimate
         mean_range,
         tuple(o.index for k, o in enumerate(obs) if missed[k]),
     )
+
+
+def _shared_box_bias(obs: Sequence[Observation], ray_in: np.ndarray) -> np.ndarray:
+    """The covariance of the box bias the rays that hold share: the mean of their across-ray bias variances
+    (not divided by their number: one element's boxes are off the same way in every frame), zero without one."""
+    rays = [o for k, o in enumerate(obs) if ray_in[k] and o.dir_world is not None and o.sigma_box_bias_m > 0]
+    if not rays:
+        return np.zeros((3, 3))
+    d = np.array([o.dir_world for o in rays], dtype=np.float64)
+    s2 = np.array([o.sigma_box_bias_m for o in rays]) ** 2
+    return np.einsum("n,nij->ij", s2, np.eye(3)[None] - d[:, :, None] * d[:, None, :]) / len(rays)
 
 
 def _quality(

@@ -18,6 +18,7 @@ are deferred (reported, not written) until a later call finds the gap filled.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import time
@@ -134,6 +135,17 @@ def _plan(folder: RunFolder, files: list[_File], force: bool, agg_hash: str, out
                 changed = True
 
 
+def _box_center_sigma_rel(files: list[_File]) -> float:
+    """The run's ``fusion.box_center_sigma_rel`` (a detector's box-centre error; 0 for annotated boxes)."""
+    for f in files:
+        try:
+            fusion = json.loads(f.meta.get("config", "{}")).get("fusion", {})
+        except (ValueError, AttributeError):
+            continue
+        return float(fusion.get("box_center_sigma_rel", 0.0) or 0.0)
+    return 0.0
+
+
 def _segments(files: list[_File]) -> Iterator[list[tuple[int, _File]]]:
     seg: list[tuple[int, _File]] = []
     for k, f in enumerate(files):
@@ -161,8 +173,6 @@ def aggregate_run(
     ``scripts/fit_bound_calibration.py`` needs the uncalibrated bound and floor too).
     """
     t0 = time.perf_counter()
-    cfg = config or AggregateConfig()
-    agg_hash = cfg.config_hash()
     folder = RunFolder(run_dir)
     paths = folder.require_shards()
     out_dir = folder.table_dir(AGGREGATE_DIR)
@@ -191,6 +201,8 @@ def aggregate_run(
                 int(m["index"]) if m else None,
             )
         )
+    cfg = config or AggregateConfig(box_bias_sigma_rel=_box_center_sigma_rel(files))
+    agg_hash = cfg.config_hash()
     _plan(folder, files, force, agg_hash, out_dir, log)
     stats = AggregateStats()
     written = 0

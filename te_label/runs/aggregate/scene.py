@@ -203,6 +203,7 @@ def _observation(
         sigma_consensus_m=plain,
         error_bound_90_m=float(te["error_bound_90_m"]) if te.get("error_bound_90_m") is not None else None,
         has_reference=has_reference and view is not None,
+        sigma_box_bias_m=range_m * cfg.box_bias_sigma_rel * _box_long_side_px(te) / fx,
     )
 
 
