@@ -15,7 +15,9 @@ an interrupted report resumes. Then, over all seeds as one set (each sample's el
 - for the default rule, the same per depth source and per range bin, the monocular elements'
   relative depth error, and the calibration of the 90% bound per depth source (single-frame) or track
   method (aggregated) and range bin, with each cell's elements, 95% interval and verdict
-  (``te_label.consumers.evaluation.lift3d.bound_calibration``).
+  (``te_label.consumers.evaluation.lift3d.bound_calibration``);
+- with ``--detector``, the same tails and calibration for labels lifted from the built-in detector's
+  boxes (``pipelines/detect.yaml``: its box-centre error in the bounds) instead of the annotated ones.
 
 Seeds 1 and 4-14 are those the bounds were fitted on (``scripts/fit_bound_calibration.py``): report
 on others. ``make quality`` runs seed 30 x 800 frames (80 scenes; ~3 minutes on two cores).
@@ -42,6 +44,7 @@ from te_label.consumers.evaluation.lift3d import (  # noqa: E402
 )
 
 RULES = ("robust", "reference", "lidar-median")
+DETECTOR = "robust, detector boxes"  # --detector: the built-in detector's boxes instead of the annotated ones
 FIT_SEEDS = {1, *range(4, 15)}
 
 
@@ -63,8 +66,9 @@ def _call(*args: object, log: Path) -> None:
         raise SystemExit(f"te-label {cmd[1]} failed (exit {proc.returncode}): see {log}")
 
 
-def label_seed(work: Path, seed: int, frames: int) -> dict[str, Path]:
-    """The sample of one seed, labelled with every rule and aggregated: rule -> run folder (and 'truth')."""
+def label_seed(work: Path, seed: int, frames: int, detector: bool = False) -> dict[str, Path]:
+    """The sample of one seed, labelled with every rule and aggregated: rule -> run folder (and 'truth'); with
+    ``detector`` also labelled from the built-in detector's boxes (``pipelines/detect.yaml``) as 'detector'."""
     d = work / f"s{seed}"
     d.mkdir(parents=True, exist_ok=True)
     log = d / "log.txt"
@@ -80,20 +84,22 @@ def label_seed(work: Path, seed: int, frames: int) -> dict[str, Path]:
     runs = {"robust": run, **{rule: run / "fusion" / rule for rule in RULES[1:]}}
     if any(not (p / "run.json").exists() for p in runs.values()):
         _call("eval-3d", run, "--truth", truth, "--fusion", ",".join(RULES[1:]), log=log)
+    if detector:
+        runs[DETECTOR] = d / "run-detector"
+        if not (runs[DETECTOR] / "run.json").exists():
+            _call(
+                "run", "--pipeline", REPO / "pipelines" / "detect.yaml", "--dataroot", sample / "nuscenes",
+                "--out", runs[DETECTOR], "--no-progress", log=log,
+            )  # fmt: skip
     for p in runs.values():
         if not (p / "aggregate.json").exists():
             _call("aggregate", p, log=log)
     return {**runs, "truth": truth}
 
 
-def _cells(s: dict) -> dict:
-    keys = ("n", "median_error_m", "p90_error_m", "share_over_0.5m", "share_over_2m")
-    return {k: s.get(k) for k in keys}
-
-
 def report(labelled: list[dict[str, Path]], seeds: list[int], frames: int) -> dict:
     out: dict = {"seeds": seeds, "frames_per_seed": frames, "rules": {}}
-    for rule in RULES:
+    for rule in [r for r in (*RULES, DETECTOR) if r in labelled[0]]:
         pairs = [(lab[rule], lab["truth"]) for lab in labelled]
         single, agg = evaluate_pooled(pairs), evaluate_aggregate_pooled(pairs)
         out["rules"][rule] = {"single_frame": single, "aggregated": agg}
@@ -157,6 +163,10 @@ def markdown(r: dict) -> str:
         single["bound_calibration"], "Single-frame 90% bound, per depth source and range bin:"
     )
     lines += format_bound_calibration(agg["bound_calibration"], "Aggregated 90% bound, per track method and range bin:")
+    det = r["rules"].get(DETECTOR)
+    if det:
+        lines += format_bound_calibration(det["single_frame"]["bound_calibration"], f"`{DETECTOR}`: single-frame 90% bound:")
+        lines += format_bound_calibration(det["aggregated"]["bound_calibration"], f"`{DETECTOR}`: aggregated 90% bound:")
     return "\n".join(lines) + "\n"
 
 
@@ -167,13 +177,14 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--frames", type=int, default=800, help="keyframes per seed (10 per scene)")
     p.add_argument("--json", type=Path, help="write the pooled reports as JSON here")
     p.add_argument("--markdown", type=Path, help="write the tables here (also printed)")
+    p.add_argument("--detector", action="store_true", help="also label each sample from the built-in detector's boxes")
     a = p.parse_args(argv)
     seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
     if not seeds or a.frames < 1:
         p.error("give at least one seed (--seeds) and one frame (--frames)")
     if FIT_SEEDS & set(seeds):
         print(f"note: seeds {sorted(FIT_SEEDS & set(seeds))} are among those the bounds were fitted on", file=sys.stderr)
-    labelled = [label_seed(a.work, s, a.frames) for s in seeds]
+    labelled = [label_seed(a.work, s, a.frames, a.detector) for s in seeds]
     r = report(labelled, seeds, a.frames)
     text = markdown(r)
     print(text, end="")
@@ -181,9 +192,10 @@ def main(argv: Optional[list[str]] = None) -> int:
         a.markdown.write_text(text)
     if a.json:
         a.json.write_text(json.dumps(r, indent=1, sort_keys=True))
-    bad = miscalibrated_cells(r["rules"]["robust"]["single_frame"]["bound_calibration"])
-    bad += miscalibrated_cells(r["rules"]["robust"]["aggregated"]["bound_calibration"])
-    print(f"miscalibrated cells (robust): {', '.join(bad) if bad else 'none'}")
+    for rule in [k for k in ("robust", DETECTOR) if k in r["rules"]]:
+        bad = miscalibrated_cells(r["rules"][rule]["single_frame"]["bound_calibration"])
+        bad += miscalibrated_cells(r["rules"][rule]["aggregated"]["bound_calibration"])
+        print(f"miscalibrated cells ({rule}): {', '.join(bad) if bad else 'none'}")
     return 0
 
 

@@ -61,3 +61,33 @@ def test_a_failing_step_names_its_log(tmp_path):
     proc = _report(work)
     assert proc.returncode != 0
     assert "te-label sample failed" in proc.stderr and str(work / "s31" / "log.txt") in proc.stderr
+
+
+def test_detector_boxes_are_reported_beside_the_annotated_ones(tmp_path):
+    work = tmp_path / "q"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(SCRIPT),
+            str(work),
+            "--seeds",
+            "33",
+            "--frames",
+            "10",
+            "--detector",
+            "--json",
+            str(tmp_path / "r.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=REPO,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    r = json.loads((tmp_path / "r.json").read_text())
+    det = r["rules"]["robust, detector boxes"]
+    assert det["single_frame"]["matched"] > 0 and det["single_frame"]["bound_calibration"]
+    config = json.loads((work / "s33" / "run-detector" / "config.json").read_text())["config"]
+    assert config["box_source"] == "detector" and config["fusion"]["box_center_sigma_rel"] == 0.03
+    assert "`robust, detector boxes`: single-frame 90% bound" in proc.stdout
+    assert "miscalibrated cells (robust, detector boxes):" in proc.stdout
