@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from conftest import need
+
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "quality_report.py"
 
@@ -64,6 +66,7 @@ def test_a_failing_step_names_its_log(tmp_path):
 
 
 def test_detector_boxes_are_reported_beside_the_annotated_ones(tmp_path):
+    need("ultralytics", "cv2", extra="models")  # the built-in detector
     work = tmp_path / "q"
     proc = subprocess.run(
         [
