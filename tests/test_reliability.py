@@ -532,8 +532,14 @@ def test_a_flipped_byte_in_a_page_is_caught_by_its_checksum(sample, tmp_path):
     run_job(_cfg(sample, out), **QUIET)
     f = shard_files(out)[0]
     assert table_problem(f, 3) is None
+    # a byte of page data: the last bytes of the largest column chunk are its last page's body (the file's
+    # middle may be the footer, whose statistics Parquet does not checksum; with pyarrow 27 the footer is 3/4 of it)
+    md = pq.ParquetFile(f).metadata
+    chunks = [md.row_group(0).column(j) for j in range(md.num_columns)]
+    c = max(chunks, key=lambda c: c.total_compressed_size)
+    start = c.dictionary_page_offset if c.has_dictionary_page else c.data_page_offset
     data = bytearray(f.read_bytes())
-    data[len(data) // 3] ^= 0x01
+    data[start + c.total_compressed_size - 2] ^= 0x01
     f.write_bytes(bytes(data))
     assert table_problem(f, 3) is not None
 
