@@ -2,25 +2,32 @@
 
 Training (module fixture, through ``te-label train-detector``): the easy sample (seed 0, 20
 frames, two scenes, all 13 classes) as 128 px windows around its TEs at native pixel scale plus
-background windows, 8 epochs with the recipe (mosaic + mixup, no HSV, no flip, repeat factors, cls
-gain 1.0) and ``--preset cpu-tiny``: about 90 s on one CPU core. Detection runs on the full
+background windows, 12 epochs with the recipe (mosaic + mixup, no HSV, no flip, repeat factors, cls
+gain 1.0) and ``--preset cpu-tiny``: about 2 min on one CPU core. Detection runs on the full
 1600x900 frames of an easy 6-frame sample (seed 3: another generated world, never seen in
 training) at imgsz 1600 (native scale).
 
 Both samples pin ``realism="easy"`` (the default is realistic): what this module tests is
 train-detector's recipe and the detect -> eval -> lift chain on the model it writes, and its
-recall floor asks whether a 90-second training learned anything that carries to another world.
+recall floor asks whether a two-minute training learned anything that carries to another world.
 That needs a look such a training can learn: on the realistic samples (five head types,
 backplates, occluders, 200 mm heads at 80 m) the same training reached a class-agnostic recall of
 0.13, too close to nothing to tell a working pipeline from a broken one. Detection on realistic
 scenes is measured with the shipped model (``test_detect_builtin.py``).
 
 The recall bound is class-agnostic (a TE counts when one predicted box overlaps it at IoU >= 0.5,
-one-to-one, conf 0.25): a from-scratch model after a CPU minute and a half localises TEs far
+one-to-one, conf 0.25): a from-scratch model after two CPU minutes localises TEs far
 better than it names them. The class-aware recall is bounded lower. Measured when the test was
-written (torch 2.14.1 CPU, Ultralytics 8.4.190): 91 held-out TEs, 177 boxes, class-agnostic
+written (8 epochs, torch 2.14.1 CPU, Ultralytics 8.4.190): 91 held-out TEs, 177 boxes, class-agnostic
 recall 0.42, class-aware 0.24; with TTA (0.8, 1.0, 1.25) 0.62 and 0.31. A model this small
 trained on ten frames of one world instead did not generalise (0.17), hence two scenes.
+
+Why 12 epochs: so short a training from scratch is chaotic. With the packages a fresh install got
+on 2026-12-24 (OpenCV 5.1.0.95, which draws and encodes the sample's pixels a little differently)
+8 epochs gave a class-agnostic recall of 0.17 / 0.43 / 0.34 / 0.18 for training seeds 0-3 (seed 0,
+the test's, failed the floor; with OpenCV 5.0.0.93 0.23), 12 epochs 0.40 / 0.52 / 0.69 / 0.47
+(class-aware 0.20 / 0.30 / 0.46 / 0.28, at most 0.85 boxes per TE): the floors are unchanged and
+now hold over seeds, not on one lucky draw.
 """
 
 import json
@@ -45,11 +52,12 @@ need("torch", "ultralytics", extra="models")
 RECALL_BOUND = 0.3  # class-agnostic, IoU >= 0.5, conf 0.25, on the held-out sample (measured 0.42)
 CLASS_RECALL_BOUND = 0.15  # class-aware, same matching (measured 0.24)
 BOXES_PER_TE_BOUND = 3.0  # the recall must not come from a carpet of boxes (measured 1.9)
+EPOCHS = 12  # see the module docstring
 TRAIN_ARGS = [
     "--model",
     "yolo26n.yaml",
     "--epochs",
-    "8",
+    str(EPOCHS),
     "--crop",
     "128",
     "--imgsz",
@@ -139,7 +147,7 @@ def test_training_follows_the_recipe(trained, train_sample, held_out):
     # what Ultralytics was actually given
     args = yaml.safe_load((out / "runs" / "round1" / "args.yaml").read_text())
     assert (args["hsv_h"], args["hsv_s"], args["hsv_v"], args["fliplr"]) == (0.0, 0.0, 0.0, 0.0)
-    assert args["mosaic"] == 1.0 and args["mixup"] == 0.1 and args["cls"] == 1.0 and args["close_mosaic"] == 1
+    assert args["mosaic"] == 1.0 and args["mixup"] == 0.1 and args["cls"] == 1.0 and args["close_mosaic"] == EPOCHS // 5
     # class-balanced resampling: unknown down, rare signs up, printed and saved
     factors = report["repeat_factors"]
     assert factors["unknown"] == 0.5 and max(factors.values()) > 1.0 and factors["green"] >= 1.0
