@@ -3,6 +3,18 @@
 Conventions converted here: calibrated_sensor is sensor -> ego (translation m, quaternion
 w, x, y, z); ego_pose is ego -> global at that sample_data's timestamp; images are undistorted.
 Frames are keyframes (samples), ordered by scene name then timestamp.
+
+Where the nuScenes devkit (github.com/nutonomy/nuscenes-devkit, the specification) decides them:
+- docs/schema_nuscenes.md l.33-35 and l.60-61: translation "in meters: x, y, z", rotation
+  "as quaternion: w, x, y, z", camera_intrinsic a 3x3 (empty for sensors that are not cameras).
+- python-sdk/nuscenes/nuscenes.py l.885-903 (NuScenesExplorer.map_pointcloud_to_image): a LiDAR
+  point goes to the ego frame by the LiDAR's calibrated_sensor, to global by the ego_pose *of the
+  LiDAR's sample_data*, back to the ego frame by the ego_pose *of the camera's sample_data*, then into
+  the camera: two poses per frame (here: LidarSweep.world_SE3_ego and CameraView.world_SE3_ego, joined
+  by Frame.cam_SE3_lidar); l.961 view_points(..., camera_intrinsic, normalize=True) is the pinhole.
+- python-sdk/nuscenes/utils/data_classes.py l.257 (LidarPointCloud.from_file): a .pcd.bin is float32
+  records of 5 (x, y, z, intensity, ring index), lidar_io.load_nuscenes_bin.
+tests/test_nuscenes_golden.py checks a hand-written dataroot against those steps.
 """
 
 from __future__ import annotations
