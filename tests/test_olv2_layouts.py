@@ -330,3 +330,40 @@ def test_subset_pipeline_key_and_flag(tmp_path):
         "run", "--dataset", "openlanev2", "--dataroot", root, "--openlanev2", root, "--subset", "Z", "--out", tmp_path / "o2"
     )
     assert proc.returncode == 2 and "subset selects OpenLane-V2" in proc.stderr  # a configuration error
+
+
+def _devkit_project(points_ego, intrinsic, extrinsic):
+    """openlanev2/centerline/visualization/pv.py l.43-57 (_project), written out: the camera-frame points are
+    pinv(extrinsic.rotation) @ (p - extrinsic.translation) (extrinsic: camera -> ego), those with z > 0 are kept
+    and go through intrinsic.K, divided by their last row. Returns the pixels and the kept mask."""
+    import numpy as np
+
+    cam = np.linalg.pinv(np.array(extrinsic["rotation"])) @ (points_ego.T - np.array(extrinsic["translation"]).reshape(3, -1))
+    kept = cam[2] > 0
+    img = np.array(intrinsic["K"]) @ cam[:, kept]
+    return (img / img[-1:])[:2].T, kept
+
+
+def test_lanes_land_where_the_devkit_draws_them(layout):
+    """Golden: every camera of both subsets puts the lane centerlines (ego frame) on the pixels the devkit's
+    perspective-view drawing computes; a camera -> ego extrinsic read the other way round fails it."""
+    import numpy as np
+
+    subset, root, frames = layout
+    cams = olv2_fixture.A_CAMERAS if subset == "A" else olv2_fixture.B_CAMERAS
+    adapter = OpenLaneV2Adapter(root, cameras=("CAM_FRONT",) + cams[1:])
+    f = next(f for f in frames if f["annotated"])
+    key = next(k for k in adapter.frame_keys() if k.frame_token == f["token"])
+    frame = adapter.load_frame(key)
+    points = np.array([p for lane in f["info"]["annotation"]["lane_centerline"] for p in lane["points"]], dtype=float)
+    seen = 0
+    for view, cam in zip(frame.cameras, cams):
+        sensor = f["info"]["sensor"][cam]
+        expected, kept = _devkit_project(points, sensor["intrinsic"], sensor["extrinsic"])
+        points_cam = view.camera.ego_SE3_cam.inverse().transform_points(points).reshape(-1, 3)
+        assert np.array_equal(points_cam[:, 2] > 0, kept), cam
+        uv, _ = view.camera.project_cam(points_cam[kept])
+        ahead = points_cam[kept, 2] > 0.1  # not the points in the camera's plane (z ~ 1e-16: pixels ~ 1e19)
+        np.testing.assert_allclose(uv[ahead], expected[ahead], atol=1e-6, err_msg=cam)
+        seen += int(ahead.sum())
+    assert seen >= len(points)  # the front cameras see the lanes ahead

@@ -12,7 +12,10 @@ official id ranges.
 Conventions converted here:
 
 - camera: ``sensor.<camera>.extrinsic`` is camera -> ego (3x3 ``rotation``, ``translation`` in
-  m), ``intrinsic.K`` the 3x3 pinhole matrix; the images are treated as undistorted (a non-zero
+  m), ``intrinsic.K`` the 3x3 pinhole matrix (the devkit's perspective-view drawing,
+  openlanev2/centerline/visualization/pv.py l.43-57 ``_project``: camera points are
+  ``pinv(rotation) @ (p_ego - translation)``, kept where z > 0, then ``K``; golden test
+  ``tests/test_olv2_layouts.py::test_lanes_land_where_the_devkit_draws_them``); the images are treated as undistorted (a non-zero
   ``distortion`` is ignored and passed on in ``Frame.metadata['openlanev2.distortion']``). The
   image size is read from the image's header.
 - pose: ``pose`` is ego -> world at the front camera's time (``world_SE3_ego``).
