@@ -5,14 +5,9 @@ w, x, y, z; calibrated_sensor = sensor -> ego; ego_pose = ego -> global at that 
 timestamp; LIDAR_TOP .pcd.bin = float32 records of 5), with a LiDAR and a camera that see the world at
 different times (the ego moved 0.9 m and turned 0.6 deg between them, as on a car at 10 m/s).
 
-The expected pixels follow nuscenes-devkit python-sdk/nuscenes/nuscenes.py,
-NuScenesExplorer.map_pointcloud_to_image, step by step (l.885-903: rotate then translate by the
-LiDAR's calibrated_sensor, then by its ego_pose; translate by minus, then rotate by the transpose
-of, the camera's ego_pose, then of the camera's calibrated_sensor; l.961 view_points(...,
-camera_intrinsic, normalize=True) from utils/geometry_utils.py; l.967 depths > min_dist), with the
-rotation matrix of a unit quaternion written out here (what pyquaternion's ``rotation_matrix`` is),
-independently of te-label's SE3. The devkit's image mask (l.968-971) keeps points 1 px inside the
-border; te-label keeps the whole image, so the test's points lie well inside it.
+The expected pixels follow the devkit's NuScenesExplorer.map_pointcloud_to_image step by step
+(``nuscenes_devkit.py``, which quotes its lines), independently of te-label's SE3. The devkit's image
+mask keeps points 1 px inside the border; te-label keeps the whole image, so only that border differs.
 """
 
 from __future__ import annotations
@@ -23,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from nuscenes_devkit import lidar_point_of, map_pointcloud_to_image
 from PIL import Image
 
 from te_label.io.datasets.nuscenes import NuScenesAdapter
@@ -58,38 +54,9 @@ POSE_LIDAR = {"rotation": _yaw_quat(37.0, 0.4), "translation": [411.3, 1180.9, 0
 POSE_CAM = {"rotation": _yaw_quat(37.6, 0.4), "translation": [412.02, 1181.44, 0.02], "timestamp": 1_532_402_927_612_460}
 
 
-def _R(q) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def _devkit_pixels(points_lidar: np.ndarray, min_dist: float = 1.0):
-    """The devkit's map_pointcloud_to_image on (N, 3) LiDAR points: pixels (N, 2), depths (N,), kept mask."""
-    pc = points_lidar.T.astype(np.float64)  # the devkit keeps points as (dims, N)
-    pc = _R(LIDAR_ROTATION) @ pc + np.array(LIDAR_TRANSLATION)[:, None]  # first step: ego at the sweep's time
-    pc = _R(POSE_LIDAR["rotation"]) @ pc + np.array(POSE_LIDAR["translation"])[:, None]  # second: global
-    pc = _R(POSE_CAM["rotation"]).T @ (pc - np.array(POSE_CAM["translation"])[:, None])  # third: ego at the image's
-    ego_cam = pc.copy()
-    pc = _R(CAM_ROTATION).T @ (pc - np.array(CAM_TRANSLATION)[:, None])  # fourth: the camera
-    depths = pc[2]
-    view = np.array(K) @ pc  # view_points(points, intrinsic, normalize=True)
-    uv = (view[:2] / view[2:3]).T
-    return uv, depths, depths > min_dist, ego_cam.T, pc.T
-
-
-def _devkit_lidar_point(point_cam: np.ndarray) -> np.ndarray:
-    """The devkit's four steps run backwards: where in the LiDAR frame a camera-frame point lies."""
-    p = _R(CAM_ROTATION) @ point_cam + np.array(CAM_TRANSLATION)
-    p = _R(POSE_CAM["rotation"]) @ p + np.array(POSE_CAM["translation"])
-    p = _R(POSE_LIDAR["rotation"]).T @ (p - np.array(POSE_LIDAR["translation"]))
-    return _R(LIDAR_ROTATION).T @ (p - np.array(LIDAR_TRANSLATION))
+CS_LIDAR = {"rotation": LIDAR_ROTATION, "translation": LIDAR_TRANSLATION}
+CS_CAM = {"rotation": CAM_ROTATION, "translation": CAM_TRANSLATION, "camera_intrinsic": K}
+CHAIN = (CS_LIDAR, POSE_LIDAR, POSE_CAM, CS_CAM)  # the records the devkit reads, in its order
 
 
 def _write_dataroot(root: Path, points: np.ndarray) -> Path:
@@ -144,8 +111,8 @@ def frame(tmp_path):
     known_cam = np.array([[(u - cx) / fx * z, (v - cy) / fy * z, z] for u, v, z in KNOWN])
     rng = np.random.default_rng(7)
     scattered = rng.uniform([-30, -30, -2], [30, 30, 6], size=(400, 3))  # LiDAR frame, all around the car
-    near = _devkit_lidar_point(np.array([0.1, 0.2, 0.8]))  # in front of the camera, closer than min_dist
-    points = np.vstack([np.array([_devkit_lidar_point(p) for p in known_cam]), near[None], scattered])
+    near = lidar_point_of([0.1, 0.2, 0.8], *CHAIN)  # in front of the camera, closer than min_dist
+    points = np.vstack([np.array([lidar_point_of(p, *CHAIN) for p in known_cam]), near[None], scattered])
     root = _write_dataroot(tmp_path / "nuscenes", points)
     adapter = NuScenesAdapter(root)
     (key,) = adapter.frame_keys()
@@ -168,23 +135,18 @@ def test_every_point_as_the_devkit_maps_it(frame):
     f, points = frame
     view = f.camera("CAM_FRONT")
     proj = project_to_camera(f.lidar.load(), f.cam_SE3_lidar("CAM_FRONT"), view.camera, min_depth_m=1.0)
-    uv, depths, kept, ego_cam, cam = _devkit_pixels(points.astype(np.float64))
-    inside = kept & (uv[:, 0] > 1) & (uv[:, 0] < W - 1) & (uv[:, 1] > 1) & (uv[:, 1] < H - 1)  # the devkit's mask
-    border = kept & ~inside & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    d = map_pointcloud_to_image(points, *CHAIN, W, H, min_dist=1.0)
+    uv, inside = d["uv"], d["kept"]
+    border = d["front"] & ~inside & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
     assert inside.sum() >= 20  # the scatter puts a fair share in front of the camera
     assert set(proj.index) - set(np.flatnonzero(border)) == set(np.flatnonzero(inside))
     order = np.argsort(proj.index)
     sel = np.isin(proj.index[order], np.flatnonzero(inside))
     np.testing.assert_allclose(proj.uv_px[order][sel], uv[inside], atol=1e-3)
-    np.testing.assert_allclose(proj.depth_m[order][sel], depths[inside], atol=1e-5)
+    np.testing.assert_allclose(proj.depth_m[order][sel], d["depth"][inside], atol=1e-5)
     # the frames between: the camera's ego frame (at the image's time) and the camera frame itself
     ego_SE3_cam = view.camera.ego_SE3_cam
-    np.testing.assert_allclose(ego_SE3_cam.transform_points(cam[inside]).reshape(-1, 3), ego_cam[inside], atol=1e-6)
+    np.testing.assert_allclose(ego_SE3_cam.transform_points(d["cam"][inside]).reshape(-1, 3), d["ego_cam"][inside], atol=1e-6)
     # one pose for both sensors (the LiDAR's for the camera too) is off by pixels: the adapter kept both
-    naive_cam = _R(CAM_ROTATION).T @ (
-        _R(LIDAR_ROTATION) @ points[inside].T.astype(np.float64)
-        + np.array(LIDAR_TRANSLATION)[:, None]
-        - np.array(CAM_TRANSLATION)[:, None]
-    )
-    naive_uv = ((np.array(K) @ naive_cam)[:2] / naive_cam[2]).T
-    assert np.median(np.linalg.norm(naive_uv - uv[inside], axis=1)) > 5.0
+    naive = map_pointcloud_to_image(points, CS_LIDAR, POSE_LIDAR, POSE_LIDAR, CS_CAM, W, H)
+    assert np.median(np.linalg.norm(naive["uv"][inside] - uv[inside], axis=1)) > 5.0

@@ -95,3 +95,39 @@ def test_run_on_real_keyframe(nuscenes_mini, nuscenes_mini_olv2, tmp_path):
         p_cam_l = frame.cam_SE3_lidar("CAM_FRONT").transform_points(np.array(te["center_lidar_m"]))
         np.testing.assert_allclose(p_cam_l, te["center_cam_m"], atol=1e-9)
         assert te["depth_m"] == pytest.approx(te["center_cam_m"][2])
+
+
+def test_every_point_lands_where_the_devkit_maps_it(nuscenes_mini, frame):
+    """The real keyframe's sweep, projected by te-label and by the devkit's steps on the raw tables
+    (``nuscenes_devkit.map_pointcloud_to_image``): the same points, on the same pixels."""
+    from nuscenes_devkit import map_pointcloud_to_image
+
+    tables = {
+        n: json.loads((nuscenes_mini / "v1.0-mini" / f"{n}.json").read_text())
+        for n in ("sample_data", "calibrated_sensor", "ego_pose", "sensor")
+    }
+    by_token = {n: {r["token"]: r for r in rows} for n, rows in tables.items()}
+    channel = {c["token"]: by_token["sensor"][c["sensor_token"]]["channel"] for c in tables["calibrated_sensor"]}
+    sd = {
+        channel[r["calibrated_sensor_token"]]: r
+        for r in tables["sample_data"]
+        if r["sample_token"] == frame.key.frame_token and r["is_key_frame"]
+    }
+    cam, lidar = sd["CAM_FRONT"], sd["LIDAR_TOP"]
+    chain = (
+        by_token["calibrated_sensor"][lidar["calibrated_sensor_token"]],
+        by_token["ego_pose"][lidar["ego_pose_token"]],
+        by_token["ego_pose"][cam["ego_pose_token"]],
+        by_token["calibrated_sensor"][cam["calibrated_sensor_token"]],
+    )
+    points = frame.lidar.load()
+    d = map_pointcloud_to_image(points, *chain, cam["width"], cam["height"], min_dist=1.0)
+    proj = project_to_camera(points, frame.cam_SE3_lidar("CAM_FRONT"), frame.camera("CAM_FRONT").camera, min_depth_m=1.0)
+    kept = np.flatnonzero(d["kept"])
+    assert 2500 <= len(kept) <= 3600
+    # te-label keeps the devkit's 1 px border as well; otherwise the same points
+    assert set(kept) <= set(proj.index) and len(set(proj.index) - set(kept)) <= 0.02 * len(kept)
+    order = np.argsort(proj.index)
+    sel = np.isin(proj.index[order], kept)
+    np.testing.assert_allclose(proj.uv_px[order][sel], d["uv"][kept], atol=1e-3)
+    np.testing.assert_allclose(proj.depth_m[order][sel], d["depth"][kept], atol=1e-4)
