@@ -15,7 +15,8 @@ an interrupted report resumes. Then, over all seeds as one set (each sample's el
 - for the default rule, the same per depth source and per range bin, the monocular elements'
   relative depth error, and the calibration of the 90% bound per depth source (single-frame) or track
   method (aggregated) and range bin, with each cell's elements, 95% interval and verdict
-  (``te_label.consumers.evaluation.lift3d.bound_calibration``);
+  (``te_label.consumers.evaluation.lift3d.bound_calibration``), and of the single-frame LiDAR labels by
+  where their surface lies against the reference (``bound_calibration_by_reference``);
 - with ``--detector``, the same tails and calibration for labels lifted from the built-in detector's
   boxes (``pipelines/detect.yaml``: its box-centre error in the bounds) instead of the annotated ones.
 
@@ -162,6 +163,11 @@ def markdown(r: dict) -> str:
     lines += [""] + format_bound_calibration(
         single["bound_calibration"], "Single-frame 90% bound, per depth source and range bin:"
     )
+    if single.get("bound_calibration_by_reference"):
+        lines += format_bound_calibration(
+            single["bound_calibration_by_reference"],
+            "Single-frame LiDAR labels by z = log(depth / reference) / the reference's sigma:",
+        )
     lines += format_bound_calibration(agg["bound_calibration"], "Aggregated 90% bound, per track method and range bin:")
     det = r["rules"].get(DETECTOR)
     if det:
@@ -196,6 +202,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         bad = miscalibrated_cells(r["rules"][rule]["single_frame"]["bound_calibration"])
         bad += miscalibrated_cells(r["rules"][rule]["aggregated"]["bound_calibration"])
         print(f"miscalibrated cells ({rule}): {', '.join(bad) if bad else 'none'}")
+        by_ref = miscalibrated_cells(r["rules"][rule]["single_frame"].get("bound_calibration_by_reference", {}))
+        print(f"  and by agreement with the reference ({rule}, single-frame LiDAR): {', '.join(by_ref) if by_ref else 'none'}")
     return 0
 
 

@@ -73,3 +73,32 @@ def test_frames_of_one_element_widen_the_interval():
     lines = format_bound_calibration({"lidar": {"15-30m": grouped}}, "t")
     assert "80.0% [" in lines[1] and "(600; 30 el) consistent" in lines[1]
     assert lines[-1].endswith("outside 85-95%: none")
+
+
+def test_lidar_labels_are_also_binned_by_their_agreement_with_the_reference():
+    import math
+
+    from te_label.consumers.evaluation.lift3d import bound_calibration_by_reference, reference_sigmas
+
+    # z = log(depth / reference) / the backend's sigma: 0.30 for the size prior, 0.25 for a network
+    assert reference_sigmas({"depth_m": 60.0, "reference_depth_m": 50.0, "reference_source": "size-prior"}) == pytest.approx(
+        math.log(1.2) / 0.30
+    )
+    assert reference_sigmas({"depth_m": 60.0, "reference_depth_m": 50.0, "reference_source": "depth-anything"}) == pytest.approx(
+        math.log(1.2) / 0.25
+    )
+    assert reference_sigmas({"depth_m": 60.0, "reference_depth_m": None, "reference_source": "size-prior"}) is None
+
+    def m(z, within, source="lidar", element=None):
+        return Matched("f", "0", "traffic_light", source, 0.1 if within else 1.0, 0.0, 40.0, error_bound_90_m=0.5,
+                       label_range_m=40.0, element=element, reference_z=z)  # fmt: skip
+
+    matched = [m(-2.0, False), m(-1.5, True), m(0.0, True), m(0.9, True), m(1.2, False), m(1.64, True), m(3.0, True)]
+    matched += [m(0.0, False, source="mono"), m(None, False)]  # a monocular label, a label without a reference: out
+    cells = bound_calibration_by_reference(matched)["lidar"]
+    assert list(cells) == ["z<-1", "-1..1", "1..1.64", "z>1.64"]
+    assert [(c["n"], c["within_bound_90"]) for c in cells.values()] == [(2, 0.5), (2, 1.0), (2, 0.5), (1, 1.0)]
+    assert bound_calibration_by_reference([m(0.0, True, source="mono")]) == {}
+    # 120 elements in front of their reference, 60% within: miscalibrated there, and named
+    cal = bound_calibration_by_reference([m(-2.0, k < 72, element=f"s:{k}") for k in range(120)])
+    assert cal["lidar"]["z<-1"]["verdict"] == "under-covered" and miscalibrated_cells(cal) == ["lidar z<-1"]

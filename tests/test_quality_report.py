@@ -40,13 +40,18 @@ def test_two_seeds_are_labelled_with_every_rule_pooled_and_resumed(tmp_path):
     cells = robust["single_frame"]["bound_calibration"]["lidar"]
     assert sum(c["n"] for c in cells.values()) == sum(c["n"] for s in per_seed for c in s["bound_calibration"]["lidar"].values())
     assert robust["aggregated"]["by_track"]["n"] > 0
+    # every single-frame LiDAR label with a reference falls in one cell of the slice by agreement with it
+    by_ref = robust["single_frame"]["bound_calibration_by_reference"]["lidar"]
+    assert set(by_ref) == {"z<-1", "-1..1", "1..1.64", "z>1.64"}  # the JSON sorts its keys
+    assert 0 < sum(c["n"] for c in by_ref.values()) <= sum(c["n"] for c in cells.values())
     # the printed tables: one row per rule with the LiDAR-supported figures, then the calibration with verdicts
     text = (tmp_path / "r.md").read_text()
     assert text == proc.stdout[: len(text)]
     for rule in ("`robust`", "`reference`", "`lidar-median`"):
         assert rule in text
     assert "Single-frame 90% bound" in text and "Aggregated 90% bound" in text
-    assert "miscalibrated cells (robust):" in proc.stdout
+    assert "miscalibrated cells (robust):" in proc.stdout and "by agreement with the reference (robust" in proc.stdout
+    assert "Single-frame LiDAR labels by z = log(depth / reference)" in text
 
     # a second call finds every step done: no te-label process runs again, the same figures come out
     logs = {s: (work / f"s{s}" / "log.txt").read_text() for s in (31, 32)}

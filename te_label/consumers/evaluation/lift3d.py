@@ -59,6 +59,8 @@ class Matched:
     element: Optional[str] = (
         None  # the truth element (scene:element_id) when the truth names it: frames of one are not independent
     )
+    # log(depth / reference depth) in units of the reference's declared sigma (reference_sigmas), when it had one
+    reference_z: Optional[float] = None
 
 
 def range_bin_name(lo: float, hi: float) -> str:
@@ -144,6 +146,7 @@ def _match(shards: str | Path | Sequence[Path], truth_path: str | Path) -> tuple
                     te.get("error_bound_90_m"),
                     float(np.linalg.norm(p)),
                     element_key(t),
+                    reference_sigmas(te),
                 )
             )
     n_truth = sum(1 for t in truth if t["frame_token"] in labelled_frames)
@@ -296,6 +299,44 @@ def bound_calibration(matched: list[Matched]) -> dict:
     return out
 
 
+# z = log(depth / reference) / sigma: a surface in front of the reference by over one sigma (an occluder, a
+# pole), agreeing within one, behind it but inside its 90% interval, beyond that interval (behind)
+REFERENCE_Z_BINS = (("z<-1", -np.inf, -1.0), ("-1..1", -1.0, 1.0), ("1..1.64", 1.0, 1.645), ("z>1.64", 1.645, np.inf))
+
+
+def reference_sigmas(te: Mapping) -> Optional[float]:
+    """log(depth / reference depth) of a lifted element over its reference backend's declared sigma
+    (``reference_sigma_log``: 0.30 for the size prior, 0.25 for the networks), None without a reference."""
+    from te_label.stages.depth.dense import DenseDepthBackend
+    from te_label.stages.depth.size_prior import SizePriorDepth
+
+    ref, depth = te.get("reference_depth_m"), te.get("depth_m")
+    if not ref or not depth or ref <= 0 or depth <= 0:
+        return None
+    sigma = (
+        SizePriorDepth.reference_sigma_log
+        if te.get("reference_source") == SizePriorDepth.name
+        else DenseDepthBackend.reference_sigma_log
+    )
+    return float(np.log(depth / ref) / sigma)
+
+
+def bound_calibration_by_reference(matched: list[Matched]) -> dict:
+    """LiDAR labels by where their surface lies against the reference (``REFERENCE_Z_BINS``): the share within
+    the 90% bound, as ``bound_calibration``'s cells. The bound's factors are fitted per range bin; this slice
+    shows whether a surface far from the reference (an occluder, a wall behind) is as well bounded."""
+    group = [m for m in matched if m.depth_source == "lidar" and m.error_bound_90_m is not None and m.reference_z is not None]
+    cells: dict = {}
+    for name, lo, hi in REFERENCE_Z_BINS:
+        g = [m for m in group if lo <= m.reference_z < hi]  # type: ignore[operator]
+        if not g:
+            cells[name] = {"n": 0, "within_bound_90": None}
+            continue
+        within = np.array([m.error_m <= m.error_bound_90_m for m in g])  # type: ignore[operator]
+        cells[name] = _cell(within, [m.element if m.element is not None else ("observation", i) for i, m in enumerate(g)])
+    return {"lidar": cells} if group else {}
+
+
 def miscalibrated_cells(calibration: dict) -> list[str]:
     """``group range-bin`` of every cell whose whole 95% interval lies outside the band."""
     return [
@@ -363,6 +404,9 @@ def report_of(matched: list[Matched], n_truth: int, unmatched: int, unlifted: in
         }
     if any(m.error_bound_90_m is not None for m in matched):
         report["bound_calibration"] = bound_calibration(matched)
+        by_reference = bound_calibration_by_reference(matched)
+        if by_reference:
+            report["bound_calibration_by_reference"] = by_reference
     if any(m.has_background_points is not None for m in matched):
         report["by_background_points"] = {
             "with": _stats([m for m in matched if m.has_background_points]),
@@ -420,6 +464,11 @@ def format_report(report: dict) -> str:
         lines += format_bound_calibration(
             report["bound_calibration"],
             "errors within the 90% bound per depth source and range bin of the label (calibrated: ~90% each; n):",
+        )
+    if report.get("bound_calibration_by_reference"):
+        lines += format_bound_calibration(
+            report["bound_calibration_by_reference"],
+            "LiDAR labels within the 90% bound by z = log(depth / reference) / the reference's sigma (n):",
         )
     return "\n".join(lines)
 
