@@ -3,7 +3,8 @@
 The dataroot is written by hand the way the devkit's tables are (v1.0-*/<table>.json lists; quaternions
 w, x, y, z; calibrated_sensor = sensor -> ego; ego_pose = ego -> global at that sample_data's
 timestamp; LIDAR_TOP .pcd.bin = float32 records of 5), with a LiDAR and a camera that see the world at
-different times (the ego moved 0.9 m and turned 0.6 deg between them, as on a car at 10 m/s).
+different times (35 ms apart; the ego moved 0.9 m and turned 0.6 deg between them, a fast car in a
+bend: more than the usual offsets, so a pose taken at the wrong time shows).
 
 The expected pixels follow the devkit's NuScenesExplorer.map_pointcloud_to_image step by step
 (``nuscenes_devkit.py``, which quotes its lines), independently of te-label's SE3. The devkit's image
