@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import numpy as np
 import olv2_fixture
 import pytest
 from conftest import run_cli
@@ -336,8 +337,6 @@ def _devkit_project(points_ego, intrinsic, extrinsic):
     """openlanev2/centerline/visualization/pv.py l.43-57 (_project), written out: the camera-frame points are
     pinv(extrinsic.rotation) @ (p - extrinsic.translation) (extrinsic: camera -> ego), those with z > 0 are kept
     and go through intrinsic.K, divided by their last row. Returns the pixels and the kept mask."""
-    import numpy as np
-
     cam = np.linalg.pinv(np.array(extrinsic["rotation"])) @ (points_ego.T - np.array(extrinsic["translation"]).reshape(3, -1))
     kept = cam[2] > 0
     img = np.array(intrinsic["K"]) @ cam[:, kept]
@@ -347,8 +346,6 @@ def _devkit_project(points_ego, intrinsic, extrinsic):
 def test_lanes_land_where_the_devkit_draws_them(layout):
     """Golden: every camera of both subsets puts the lane centerlines (ego frame) on the pixels the devkit's
     perspective-view drawing computes; a camera -> ego extrinsic read the other way round fails it."""
-    import numpy as np
-
     subset, root, frames = layout
     cams = olv2_fixture.A_CAMERAS if subset == "A" else olv2_fixture.B_CAMERAS
     adapter = OpenLaneV2Adapter(root, cameras=("CAM_FRONT",) + cams[1:])

@@ -189,6 +189,8 @@ def test_real_frame_sees_the_world_as_the_nuscenes_keyframe_does(nuscenes_mini, 
     """The real OpenLane-V2 frame (camera -> ego extrinsic, ego -> global pose at the camera's time) and its
     nuScenes keyframe put the keyframe's LiDAR points on the same CAM_FRONT pixels: the two adapters read
     one camera and one pose in the same frames."""
+    from dataclasses import replace
+
     from te_label.stages.lift import project_to_camera
 
     nus = NuScenesAdapter(nuscenes_mini)
@@ -198,9 +200,8 @@ def test_real_frame_sees_the_world_as_the_nuscenes_keyframe_does(nuscenes_mini, 
     view = olv2.load_frame(key).camera("CAM_FRONT")
     assert view.timestamp_us == nus_frame.camera("CAM_FRONT").timestamp_us
     points = nus_frame.lidar.load()
-    world_SE3_lidar = nus_frame.lidar.world_SE3_ego.compose(nus_frame.lidar.ego_SE3_lidar)
-    olv2_cam_SE3_lidar = view.world_SE3_ego.compose(view.camera.ego_SE3_cam).inverse().compose(world_SE3_lidar)
+    seen_by_olv2 = replace(nus_frame, cameras=(view,))  # the keyframe's sweep, OpenLane-V2's camera and pose
     a = project_to_camera(points, nus_frame.cam_SE3_lidar("CAM_FRONT"), nus_frame.camera("CAM_FRONT").camera)
-    b = project_to_camera(points, olv2_cam_SE3_lidar, view.camera)
+    b = project_to_camera(points, seen_by_olv2.cam_SE3_lidar("CAM_FRONT"), view.camera)
     assert len(a.index) > 2500 and np.array_equal(a.index, b.index)
     np.testing.assert_allclose(b.uv_px, a.uv_px, atol=1e-6)  # the info file copies the tables; the LiDAR-time pose: 13 px off

@@ -25,6 +25,7 @@ a JSON report, and a PNG plot of the error against range per method (``plot_erro
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -288,13 +289,7 @@ def bound_calibration(matched: list[Matched]) -> dict:
                 and m.error_bound_90_m is not None
                 and lo <= (m.range_m if m.label_range_m is None else m.label_range_m) < hi
             ]
-            if not group:
-                cells[range_bin_name(lo, hi)] = {"n": 0, "within_bound_90": None}
-                continue
-            within = np.array([m.error_m <= m.error_bound_90_m for m in group])  # type: ignore[operator]
-            # an observation without an element is its own unit
-            units = [m.element if m.element is not None else ("observation", i) for i, m in enumerate(group)]
-            cells[range_bin_name(lo, hi)] = _cell(within, units)
+            cells[range_bin_name(lo, hi)] = _cell_of(group)
         out[source] = cells
     return out
 
@@ -304,21 +299,26 @@ def bound_calibration(matched: list[Matched]) -> dict:
 REFERENCE_Z_BINS = (("z<-1", -np.inf, -1.0), ("-1..1", -1.0, 1.0), ("1..1.64", 1.0, 1.645), ("z>1.64", 1.645, np.inf))
 
 
+@functools.cache
+def _reference_sigma_log(source: str) -> float:
+    """The declared ``reference_sigma_log`` of the backend registered as ``source`` (the shard's
+    ``reference_source`` is the backend's name), read as the lift reads it; the lift's default otherwise."""
+    from te_label.stages.depth import depth_backend_class
+    from te_label.stages.lift.robust import DEFAULT_REFERENCE_SIGMA_LOG, reference_sigma_log
+
+    try:
+        return reference_sigma_log(depth_backend_class(source))
+    except (ConfigError, ImportError):
+        return DEFAULT_REFERENCE_SIGMA_LOG
+
+
 def reference_sigmas(te: Mapping) -> Optional[float]:
     """log(depth / reference depth) of a lifted element over its reference backend's declared sigma
     (``reference_sigma_log``: 0.30 for the size prior, 0.25 for the networks), None without a reference."""
-    from te_label.stages.depth.dense import DenseDepthBackend
-    from te_label.stages.depth.size_prior import SizePriorDepth
-
     ref, depth = te.get("reference_depth_m"), te.get("depth_m")
     if not ref or not depth or ref <= 0 or depth <= 0:
         return None
-    sigma = (
-        SizePriorDepth.reference_sigma_log
-        if te.get("reference_source") == SizePriorDepth.name
-        else DenseDepthBackend.reference_sigma_log
-    )
-    return float(np.log(depth / ref) / sigma)
+    return float(np.log(depth / ref) / _reference_sigma_log(str(te.get("reference_source"))))
 
 
 def bound_calibration_by_reference(matched: list[Matched]) -> dict:
@@ -328,13 +328,16 @@ def bound_calibration_by_reference(matched: list[Matched]) -> dict:
     group = [m for m in matched if m.depth_source == "lidar" and m.error_bound_90_m is not None and m.reference_z is not None]
     cells: dict = {}
     for name, lo, hi in REFERENCE_Z_BINS:
-        g = [m for m in group if lo <= m.reference_z < hi]  # type: ignore[operator]
-        if not g:
-            cells[name] = {"n": 0, "within_bound_90": None}
-            continue
-        within = np.array([m.error_m <= m.error_bound_90_m for m in g])  # type: ignore[operator]
-        cells[name] = _cell(within, [m.element if m.element is not None else ("observation", i) for i, m in enumerate(g)])
+        cells[name] = _cell_of([m for m in group if lo <= m.reference_z < hi])  # type: ignore[operator]
     return {"lidar": cells} if group else {}
+
+
+def _cell_of(group: list[Matched]) -> dict:
+    """``_cell`` of labels that all have a bound (an empty cell says so); a label without an element is its own unit."""
+    if not group:
+        return {"n": 0, "within_bound_90": None}
+    within = np.array([m.error_m <= m.error_bound_90_m for m in group])  # type: ignore[operator]
+    return _cell(within, [m.element if m.element is not None else ("observation", i) for i, m in enumerate(group)])
 
 
 def miscalibrated_cells(calibration: dict) -> list[str]:

@@ -84,10 +84,15 @@ def provides_reference(backend: object) -> bool:
     return bool(getattr(backend, "provides_reference", True))
 
 
-def open_depth_backend(name: str, **options) -> DepthBackend:
+def depth_backend_class(name: str) -> type:
+    """The class of the depth backend registered as ``name`` (``BACKENDS``), imported, not instantiated."""
     try:
         target = BACKENDS[name]
     except KeyError:
         raise ConfigError(f"unknown depth backend {name!r}; known: {sorted(BACKENDS)}") from None
     module_name, cls_name = target.split(":")
-    return getattr(importlib.import_module(module_name), cls_name)(**options)
+    return getattr(importlib.import_module(module_name), cls_name)
+
+
+def open_depth_backend(name: str, **options) -> DepthBackend:
+    return depth_backend_class(name)(**options)
