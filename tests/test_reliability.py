@@ -13,6 +13,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from conftest import TE_LABEL, run_cli, sample_config, shard_tables
@@ -398,9 +399,15 @@ def _mutate(sample: Path, frame: str, frames: dict, how: str) -> tuple[str, ...]
         os.mkfifo(image)
         return ("not a regular file", str(image))
     if how == "jpeg-garbled":
+        # 1 KiB of garbage in the scan data, with a stray start-of-image marker in it: the structure walk must
+        # name it without a decode. Garbage bytes alone (os.urandom, as this was) left the file's structure
+        # intact in ~2% of runs (no 0xFF among 1,024 bytes: (255/256)^1024), which only a decode
+        # (--strict-images) can tell, and the test failed at random
         data = bytearray(image.read_bytes())
         n = len(data)
-        data[n // 2 : n // 2 + 1024] = os.urandom(1024)
+        garbage = np.random.default_rng(19).integers(0, 256, 1024, dtype=np.uint8)
+        garbage[512:514] = (0xFF, 0xD8)
+        data[n // 2 : n // 2 + 1024] = garbage.tobytes()
         image.write_bytes(bytes(data))
         return ("cannot be decoded", str(image))
     if how == "huge-sweep":
